@@ -1,0 +1,482 @@
+"""The render core: one warm Blender (Cycles, CPU) session that renders scenes to numpy arrays.
+
+Per view it renders up to two passes:
+
+- an **RGB** render with the scene's lights and materials, ``render.samples`` samples, the configured
+  denoiser and the Standard view transform;
+- a **data** render at 1 sample per pixel with a 0.01 px pixel filter and the thickness shader as the view
+  layer's material override, which yields depth, instance ids and thickness exactly per pixel
+  (``shaders/README.md``).
+
+Only the crop region is rendered when ``render.crop`` is set (Cycles render border, cropped to it). Meshes
+are loaded once per session and reused; everything else a scene creates is removed before the next one.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import bpy
+import numpy as np
+import OpenEXR
+import trimesh
+
+from dataset_spec.scene import PASSES, Scene, SceneError
+from shaders import ID_STRIDE, THICKNESS_GRAPH
+from xsection.camera import BLENDER_FROM_OPENCV, blender_camera_params
+
+from . import compat
+from .nodegraph import build_material
+
+DATA_FILTER_WIDTH_PX = 0.01
+MAX_CACHED_MESHES = 64
+
+
+@dataclass
+class RenderResult:
+    """Arrays of one view, all (h, w) of the rendered region (the crop, or the full frame).
+
+    - ``rgb``: (h, w, 3) uint8 sRGB, **straight (not premultiplied) alpha**;
+    - ``alpha``: (h, w) float32 coverage in [0, 1];
+    - ``depth``: (h, w) float32 metres, planar z, 0 where no surface;
+    - ``instance``: (h, w) int32, 0 background, object index + 1 otherwise;
+    - ``thickness``: (h, w) float32 metres, ``z_exit - z_entry``, 0 where no object or no exit;
+    - ``crop``: (x0, y0, x1, y1) of the region in full-frame pixel-corner coordinates;
+    - ``stats``: timings and per-object diagnostics (watertight, pixels, pixels without an exit).
+    """
+
+    crop: tuple
+    full_size: tuple
+    rgb: np.ndarray | None = None
+    alpha: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    instance: np.ndarray | None = None
+    thickness: np.ndarray | None = None
+    stats: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+
+    def arrays(self) -> dict:
+        return {k: getattr(self, k) for k in ("rgb", "alpha", "depth", "instance", "thickness")
+                if getattr(self, k) is not None}
+
+    def full_frame(self) -> dict:
+        """The arrays pasted into zero-filled (H, W) full-frame arrays."""
+        w, h = self.full_size
+        x0, y0, x1, y1 = self.crop
+        out = {}
+        for key, a in self.arrays().items():
+            full = np.zeros((h, w, *a.shape[2:]), a.dtype)
+            full[y0:y1, x0:x1] = a
+            out[key] = full
+        return out
+
+
+@dataclass
+class _CachedMesh:
+    data: object
+    material: object
+    watertight: bool
+    trimesh: trimesh.Trimesh
+    last_used: float
+
+
+class BlenderRenderer:
+    """A Blender session. Only one per process: bpy's state is process-global.
+
+    >>> with BlenderRenderer() as r:
+    ...     result = r.render(scene)
+    """
+
+    _instance_alive = False
+
+    def __init__(self, threads: int | None = None, workdir: Path | None = None):
+        if BlenderRenderer._instance_alive:
+            raise RuntimeError("a BlenderRenderer is already open in this process; reuse it (bpy state is global)")
+        BlenderRenderer._instance_alive = True
+        self._own_tmp = tempfile.TemporaryDirectory(prefix="xsection-render-", dir=_fast_tmp())
+        self.workdir = Path(workdir) if workdir else Path(self._own_tmp.name)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        self.threads = threads
+        self._meshes: dict[str, _CachedMesh] = {}
+        self._scene_objects: list = []
+        self.views_rendered = 0
+        self._setup()
+
+    # -- session -----------------------------------------------------------------------------------
+
+    def _setup(self) -> None:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        sc = bpy.context.scene
+        self.scene = sc
+        sc.render.engine = "CYCLES"
+        sc.cycles.device = "CPU"
+        if self.threads:
+            sc.render.threads_mode = "FIXED"
+            sc.render.threads = self.threads
+        sc.render.resolution_percentage = 100
+        sc.render.film_transparent = True
+        sc.cycles.sample_clamp_direct = 0.0
+        sc.cycles.sample_clamp_indirect = 0.0
+        sc.cycles.transparent_max_bounces = 64
+        sc.cycles.use_adaptive_sampling = False
+        sc.view_settings.view_transform = "Standard"
+        sc.view_settings.look = "None"
+        sc.view_settings.exposure = 0.0
+        sc.view_settings.gamma = 1.0
+        compat.disable_compositing(sc)
+        compat.set_float_exr(sc.render.image_settings)
+        self.view_layer = sc.view_layers[0]
+        self.data_material = build_material(THICKNESS_GRAPH, "xsection_data")
+        self.data_material.use_fake_user = True
+
+        cam_data = bpy.data.cameras.new("xsection_camera")
+        self.camera = bpy.data.objects.new("xsection_camera", cam_data)
+        sc.collection.objects.link(self.camera)
+        sc.camera = self.camera
+        sc.world = bpy.data.worlds.new("xsection_world")
+        self._world_background = compat.world_background_node(sc.world)
+
+    def close(self) -> None:
+        self._clear_scene_objects()
+        self._own_tmp.cleanup()
+        BlenderRenderer._instance_alive = False
+
+    def __enter__(self) -> "BlenderRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- meshes ------------------------------------------------------------------------------------
+
+    def _mesh(self, path: Path, texture: Path | None, where: str) -> _CachedMesh:
+        key = f"{Path(path).resolve()}|{texture}"
+        cached = self._meshes.get(key)
+        if cached is not None:
+            cached.last_used = time.monotonic()
+            return cached
+        if len(self._meshes) >= MAX_CACHED_MESHES:
+            oldest = min(self._meshes, key=lambda k: self._meshes[k].last_used)
+            self._drop_mesh(oldest)
+        tm, image = _load_trimesh(path, where)
+        data = _blender_mesh(tm, Path(path).stem)
+        material = self._surface_material(Path(path).stem, texture, image)
+        data.materials.append(material)
+        data.use_fake_user = True
+        cached = _CachedMesh(data, material, _is_closed(tm), tm, time.monotonic())
+        self._meshes[key] = cached
+        return cached
+
+    def _drop_mesh(self, key: str) -> None:
+        cached = self._meshes.pop(key)
+        bpy.data.meshes.remove(cached.data)
+        tree_images = [n.image for n in cached.material.node_tree.nodes if getattr(n, "image", None)]
+        bpy.data.materials.remove(cached.material)
+        for img in tree_images:
+            if img.users == 0:
+                bpy.data.images.remove(img)
+
+    def _surface_material(self, name: str, texture: Path | None, image) -> object:
+        """Principled BSDF driven by the mesh's texture and per-object attributes (hue, value, tint, ...).
+
+        Per-view randomisation writes object custom properties, so one material per mesh serves every view.
+        """
+        mat = compat.new_node_material(f"xs_{name}")
+        nt = mat.node_tree
+        out = nt.nodes.new("ShaderNodeOutputMaterial")
+        bsdf = nt.nodes.new("ShaderNodeBsdfPrincipled")
+        nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
+
+        def attr(prop: str, output: str):
+            node = nt.nodes.new("ShaderNodeAttribute")
+            node.attribute_type = "OBJECT"
+            node.attribute_name = prop
+            return node.outputs[output]
+
+        img_node = None
+        if texture is not None:
+            img_node = nt.nodes.new("ShaderNodeTexImage")
+            img_node.image = bpy.data.images.load(str(texture), check_existing=True)
+        elif image is not None:
+            png = self.workdir / f"tex_{len(self._meshes)}_{name}.png"
+            image.save(png)
+            img_node = nt.nodes.new("ShaderNodeTexImage")
+            img_node.image = bpy.data.images.load(str(png))
+            img_node.image.pack()
+        hsv = nt.nodes.new("ShaderNodeHueSaturation")
+        hue = nt.nodes.new("ShaderNodeMath")
+        hue.operation = "ADD"
+        hue.inputs[1].default_value = 0.5
+        nt.links.new(attr("xs_hue_shift", "Fac"), hue.inputs[0])
+        nt.links.new(hue.outputs[0], hsv.inputs["Hue"])
+        nt.links.new(attr("xs_value_scale", "Fac"), hsv.inputs["Value"])
+        if img_node is not None:
+            nt.links.new(img_node.outputs["Color"], hsv.inputs["Color"])
+        tint = nt.nodes.new("ShaderNodeMix")
+        tint.data_type = "RGBA"
+        tint.blend_type = "MULTIPLY"
+        tint.inputs["Factor"].default_value = 1.0
+        nt.links.new(hsv.outputs["Color"], tint.inputs["A"])
+        nt.links.new(attr("xs_color", "Color"), tint.inputs["B"])
+        nt.links.new(tint.outputs["Result"], bsdf.inputs["Base Color"])
+        nt.links.new(attr("xs_roughness", "Fac"), bsdf.inputs["Roughness"])
+        nt.links.new(attr("xs_metallic", "Fac"), bsdf.inputs["Metallic"])
+        mat.use_fake_user = True
+        return mat
+
+    # -- scenes ------------------------------------------------------------------------------------
+
+    def _clear_scene_objects(self) -> None:
+        for obj in self._scene_objects:
+            data = obj.data
+            bpy.data.objects.remove(obj, do_unlink=True)
+            if isinstance(data, bpy.types.Light):
+                bpy.data.lights.remove(data)
+        self._scene_objects.clear()
+        # Orphans from the previous scene (lights, images loaded by a texture key) would otherwise pile up
+        # over long runs; cached meshes and materials carry a fake user and survive.
+        bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+
+    def build(self, scene: Scene) -> list[_CachedMesh]:
+        """Replace the session's scene by ``scene``; returns the cached mesh of each object."""
+        self._clear_scene_objects()
+        meshes = []
+        for i, spec in enumerate(scene.objects):
+            where = f"{scene.source}: field 'objects[{i}].mesh'"
+            cached = self._mesh(spec.mesh, spec.texture, where)
+            obj = bpy.data.objects.new(spec.name or f"object_{i}", cached.data)
+            obj.matrix_world = _mat(spec.world_from_object)
+            obj.pass_index = i + 1
+            m = spec.material
+            obj["xs_hue_shift"] = float(m.get("hue_shift", 0.0))
+            obj["xs_value_scale"] = float(m.get("value_scale", 1.0))
+            obj["xs_color"] = [float(c) for c in m.get("color", (1.0, 1.0, 1.0))] + [1.0]
+            obj["xs_roughness"] = float(m.get("roughness", 0.5))
+            obj["xs_metallic"] = float(m.get("metallic", 0.0))
+            self.scene.collection.objects.link(obj)
+            self._scene_objects.append(obj)
+            meshes.append(cached)
+        for i, light in enumerate(scene.lights):
+            data = bpy.data.lights.new(f"light_{i}", type=light.type.upper())
+            data.color = light.color
+            data.energy = light.intensity
+            if light.type in ("point", "spot"):
+                data.shadow_soft_size = light.radius
+            elif light.type == "area":
+                data.size = max(light.radius * 2, 1e-3)
+            obj = bpy.data.objects.new(f"light_{i}", data)
+            obj.location = [float(v) for v in light.position]
+            target = light.target if light.target is not None else np.zeros(3)
+            if light.type != "point":
+                obj.matrix_world = _mat(_look_from(np.asarray(light.position), np.asarray(target)))
+            compat.light_camera_invisible(obj)
+            self.scene.collection.objects.link(obj)
+            self._scene_objects.append(obj)
+        bg = self._world_background
+        bg.inputs["Color"].default_value = (*scene.render.world_color, 1.0)
+        bg.inputs["Strength"].default_value = scene.render.world_strength
+        self._set_camera(scene)
+        return meshes
+
+    def _set_camera(self, scene: Scene) -> None:
+        cam = scene.camera
+        params = blender_camera_params(cam.K, cam.width, cam.height)
+        data = self.camera.data
+        data.type = "PERSP"
+        data.sensor_fit = params["sensor_fit"]
+        data.sensor_width = params["sensor_width"]
+        data.lens = params["lens"]
+        data.shift_x = params["shift_x"]
+        data.shift_y = params["shift_y"]
+        data.clip_start = scene.clip_start
+        data.clip_end = scene.clip_end
+        r = self.scene.render
+        r.resolution_x, r.resolution_y = cam.width, cam.height
+        r.pixel_aspect_x, r.pixel_aspect_y = params["pixel_aspect_x"], params["pixel_aspect_y"]
+        self.camera.matrix_world = _mat(np.asarray(scene.world_from_camera) @ BLENDER_FROM_OPENCV)
+        crop = scene.render.crop or (0, 0, cam.width, cam.height)
+        x0, y0, x1, y1 = crop
+        full = crop == (0, 0, cam.width, cam.height)
+        r.use_border = not full
+        r.use_crop_to_border = not full
+        # Blender measures the border from the bottom-left in [0, 1]; the small offset keeps float
+        # rounding from moving an edge by a whole pixel.
+        eps = 1e-3
+        r.border_min_x, r.border_max_x = (x0 + eps) / cam.width, (x1 + eps) / cam.width
+        r.border_min_y, r.border_max_y = (cam.height - y1 + eps) / cam.height, (cam.height - y0 + eps) / cam.height
+
+    def _check_camera_outside(self, scene: Scene, meshes: list[_CachedMesh]) -> None:
+        cam_pos = np.asarray(scene.world_from_camera)[:3, 3]
+        for i, (spec, cached) in enumerate(zip(scene.objects, meshes)):
+            if not cached.watertight:
+                continue
+            local = np.linalg.inv(spec.world_from_object) @ np.append(cam_pos, 1.0)
+            if cached.trimesh.contains(local[None, :3])[0]:
+                raise SceneError(f"{scene.source}: field 'camera.world_from_camera': the camera is inside "
+                                 f"objects[{i}] ({spec.mesh}); depth and thickness are undefined there")
+
+    # -- rendering ---------------------------------------------------------------------------------
+
+    def render(self, scene: Scene, passes: tuple | None = None) -> RenderResult:
+        """Build ``scene`` and render ``passes`` (default ``scene.render.passes``) of its region."""
+        t0 = time.perf_counter()
+        passes = tuple(passes or scene.render.passes)
+        unknown = set(passes) - set(PASSES)
+        if unknown:
+            raise SceneError(f"{scene.source}: field 'render.passes': unknown {sorted(unknown)}; known {PASSES}")
+        meshes = self.build(scene)
+        self._check_camera_outside(scene, meshes)
+        cam = scene.camera
+        crop = tuple(int(v) for v in (scene.render.crop or (0, 0, cam.width, cam.height)))
+        result = RenderResult(crop=crop, full_size=(cam.width, cam.height))
+        result.stats["build_s"] = time.perf_counter() - t0
+        size = (crop[3] - crop[1], crop[2] - crop[0])
+        if "rgb" in passes:
+            t = time.perf_counter()
+            rgba = self._render_pass("rgb", scene, size)
+            result.rgb, result.alpha = _rgba_to_srgb8(rgba)
+            result.stats["rgb_s"] = time.perf_counter() - t
+        if {"depth", "instance", "thickness"} & set(passes):
+            t = time.perf_counter()
+            data = self._render_pass("data", scene, size)
+            self._decode_data(data, scene, meshes, passes, result)
+            result.stats["data_s"] = time.perf_counter() - t
+        result.stats["total_s"] = time.perf_counter() - t0
+        self.views_rendered += 1
+        return result
+
+    def _render_pass(self, kind: str, scene: Scene, size: tuple) -> np.ndarray:
+        sc, cyc = self.scene, self.scene.cycles
+        if kind == "rgb":
+            self.view_layer.material_override = None
+            cyc.samples = scene.render.samples
+            cyc.use_denoising = scene.render.denoise
+            cyc.filter_width = 1.5
+            cyc.max_bounces = 4
+        else:
+            self.view_layer.material_override = self.data_material
+            cyc.samples = 1
+            cyc.use_denoising = False
+            cyc.filter_width = DATA_FILTER_WIDTH_PX
+            cyc.max_bounces = 0
+        cyc.seed = scene.render.seed
+        path = self.workdir / f"{kind}.exr"
+        sc.render.filepath = str(path)
+        bpy.ops.render.render(write_still=True)
+        pixels = _read_exr_rgba(path)
+        if pixels.shape[:2] != size:
+            raise RuntimeError(f"Blender rendered {pixels.shape[1]}x{pixels.shape[0]} px for a "
+                               f"{size[1]}x{size[0]} region; render border rounding is off")
+        return pixels
+
+    def _decode_data(self, data: np.ndarray, scene: Scene, meshes, passes, result: RenderResult) -> None:
+        z_entry, z_exit, ids = data[..., 0], data[..., 1], np.rint(data[..., 2]).astype(np.int64)
+        entry_id = (ids % ID_STRIDE).astype(np.int32)
+        exit_id = (ids // ID_STRIDE).astype(np.int32)
+        hit = (z_entry > 0) & (entry_id > 0)
+        has_exit = hit & (z_exit > z_entry)
+        if "depth" in passes:
+            result.depth = np.where(hit, z_entry, 0.0).astype(np.float32)
+        if "instance" in passes:
+            result.instance = np.where(hit, entry_id, 0).astype(np.int32)
+        if "thickness" in passes:
+            result.thickness = np.where(has_exit, z_exit - z_entry, 0.0).astype(np.float32)
+        per_object = []
+        for i, (spec, cached) in enumerate(zip(scene.objects, meshes)):
+            own = hit & (entry_id == i + 1)
+            info = {"name": spec.name, "watertight": cached.watertight, "pixels": int(own.sum()),
+                    "pixels_without_exit": int((own & ~has_exit).sum()),
+                    "pixels_exit_other_object": int((own & has_exit & (exit_id != i + 1)).sum())}
+            per_object.append(info)
+            if not cached.watertight and "thickness" in passes:
+                result.warnings.append(f"objects[{i}] ({spec.mesh}): mesh is not watertight; thickness is "
+                                       f"undefined on it ({info['pixels_without_exit']} of {info['pixels']} "
+                                       f"visible pixels found no exit)")
+        result.stats["objects"] = per_object
+        result.stats["backface_first_px"] = int(((z_entry == 0) & (z_exit > 0)).sum())
+
+
+# -- helpers -----------------------------------------------------------------------------------------
+
+def _fast_tmp() -> str | None:
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+def _mat(T: np.ndarray):
+    from mathutils import Matrix
+
+    return Matrix(np.asarray(T, dtype=np.float64).tolist())
+
+
+def _look_from(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Blender object matrix whose -Z axis points from ``eye`` to ``target`` (lights)."""
+    from xsection.camera import look_at
+
+    return look_at(eye, target) @ BLENDER_FROM_OPENCV
+
+
+def _load_trimesh(path: Path, where: str):
+    """(mesh, texture image or None) read with trimesh: the same vertices the ray-cast oracle sees."""
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for unreadable files
+        raise SceneError(f"{where}: cannot read mesh {path}: {exc}") from exc
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise SceneError(f"{where}: {path} holds no triangles")
+    image = None
+    visual = loaded.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None:
+        image = getattr(visual.material, "image", None) or getattr(visual.material, "baseColorTexture", None)
+    return loaded, image
+
+
+def _is_closed(tm: trimesh.Trimesh) -> bool:
+    # UV seams duplicate vertices in OBJ files; closedness is a property of positions only.
+    welded = tm.copy()
+    welded.merge_vertices(merge_tex=True, merge_norm=True)
+    return bool(welded.is_watertight)
+
+
+def _blender_mesh(tm: trimesh.Trimesh, name: str):
+    verts = np.asarray(tm.vertices, dtype=np.float32)
+    faces = np.asarray(tm.faces, dtype=np.int32)
+    mesh = bpy.data.meshes.new(name)
+    mesh.vertices.add(len(verts))
+    mesh.vertices.foreach_set("co", verts.ravel())
+    mesh.loops.add(faces.size)
+    mesh.loops.foreach_set("vertex_index", faces.ravel())
+    mesh.polygons.add(len(faces))
+    mesh.polygons.foreach_set("loop_start", np.arange(0, faces.size, 3, dtype=np.int32))
+    mesh.polygons.foreach_set("loop_total", np.full(len(faces), 3, dtype=np.int32))
+    visual = tm.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None and len(visual.uv) == len(verts):
+        uv_layer = mesh.uv_layers.new(name="UVMap")
+        uv_layer.data.foreach_set("uv", np.asarray(visual.uv, dtype=np.float32)[faces.ravel()].ravel())
+    mesh.update(calc_edges=True)
+    mesh.validate(verbose=False)
+    compat.smooth_by_angle(mesh, math.radians(35.0))
+    return mesh
+
+
+def _read_exr_rgba(path: Path) -> np.ndarray:
+    """(h, w, 4) float32 RGBA of the Combined pass, row 0 at the top."""
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        channels = f.parts[0].channels
+        return np.stack([channels[c].pixels for c in "RGBA"], axis=-1).astype(np.float32)
+
+
+def _rgba_to_srgb8(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Premultiplied linear RGBA -> (straight-alpha sRGB uint8 (h, w, 3), alpha float32 (h, w)).
+
+    The encoding is the Standard view transform's sRGB curve, applied here because EXR stays linear.
+    """
+    alpha = np.clip(rgba[..., 3], 0.0, 1.0)
+    straight = np.where(alpha[..., None] > 1e-6, rgba[..., :3] / np.maximum(alpha[..., None], 1e-6), 0.0)
+    lin = np.clip(straight, 0.0, 1.0)
+    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
+    return np.round(srgb * 255.0).astype(np.uint8), alpha.astype(np.float32)

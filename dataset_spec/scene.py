@@ -1,0 +1,171 @@
+"""Scene descriptions as plain data: the contract between scene writers and the renderer.
+
+The JSON keys (``camera.K``, ``camera.width``, ``camera.height``, ``camera.world_from_camera``,
+``objects[].mesh``, ``objects[].world_from_object``, ``lights``, ``render.samples``, ``render.seed``)
+are written by other tools: keep them exactly. ``scene.schema.json`` beside this file is the schema.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xsection.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
+
+SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
+PASSES = ("rgb", "depth", "instance", "thickness")
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
+
+
+class SceneError(ValueError):
+    """An invalid scene; the message names the file and the field."""
+
+
+@dataclass
+class ObjectSpec:
+    mesh: Path
+    world_from_object: np.ndarray  # (4, 4) float64
+    name: str = ""
+    texture: Path | None = None
+    material: dict = field(default_factory=dict)
+
+
+@dataclass
+class LightSpec:
+    position: np.ndarray  # (3,) float64, world metres
+    type: str = "point"
+    color: tuple = (1.0, 1.0, 1.0)
+    intensity: float = 100.0
+    radius: float = 0.05
+    target: np.ndarray | None = None
+
+
+@dataclass
+class RenderSettings:
+    samples: int = 16
+    seed: int = 0
+    denoise: bool = True
+    crop: tuple | None = None  # (x0, y0, x1, y1), pixel-corner coordinates
+    passes: tuple = PASSES
+    world_color: tuple = (0.05, 0.05, 0.05)
+    world_strength: float = 1.0
+
+
+@dataclass
+class Scene:
+    camera: PinholeCamera
+    world_from_camera: np.ndarray  # (4, 4) float64, OpenCV axes
+    objects: list[ObjectSpec]
+    lights: list[LightSpec] = field(default_factory=list)
+    render: RenderSettings = field(default_factory=RenderSettings)
+    clip_start: float = 0.01
+    clip_end: float = 100.0
+    source: str = "<scene>"
+
+    def to_dict(self) -> dict:
+        """The JSON-ready form (paths as strings, matrices as nested lists)."""
+        return {
+            "camera": {"K": self.camera.K.tolist(), "width": self.camera.width, "height": self.camera.height,
+                       "world_from_camera": np.asarray(self.world_from_camera).tolist(),
+                       "clip_start": self.clip_start, "clip_end": self.clip_end},
+            "objects": [{"mesh": str(o.mesh), "world_from_object": np.asarray(o.world_from_object).tolist(),
+                         "name": o.name, **({"texture": str(o.texture)} if o.texture else {}),
+                         **({"material": o.material} if o.material else {})} for o in self.objects],
+            "lights": [{"type": l.type, "position": np.asarray(l.position).tolist(), "color": list(l.color),
+                        "intensity": l.intensity, "radius": l.radius,
+                        **({"target": np.asarray(l.target).tolist()} if l.target is not None else {})}
+                       for l in self.lights],
+            "render": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.render).items()
+                       if v is not None},
+        }
+
+
+def _validator():
+    import jsonschema
+
+    schema = json.loads(SCHEMA_PATH.read_text())
+    return jsonschema.Draft202012Validator(schema)
+
+
+def _field_path(error) -> str:
+    parts = []
+    for p in error.absolute_path:
+        parts.append(f"[{p}]" if isinstance(p, int) else (("." if parts else "") + str(p)))
+    return "".join(parts) or "<root>"
+
+
+def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene>") -> Scene:
+    """Validate ``data`` against the schema and build a :class:`Scene`; relative paths resolve against ``base_dir``."""
+    errors = sorted(_validator().iter_errors(data), key=lambda e: list(e.absolute_path))
+    if errors:
+        e = errors[0]
+        raise SceneError(f"{source}: field '{_field_path(e)}': {e.message}")
+    base_dir = Path(base_dir)
+    cam = data["camera"]
+    try:
+        camera = PinholeCamera(np.array(cam["K"], dtype=np.float64), cam["width"], cam["height"])
+        check_intrinsics(camera.K, camera.width, camera.height, where=f"{source}: field 'camera'")
+        world_from_camera = check_pose(cam["world_from_camera"], f"{source}: field 'camera.world_from_camera'")
+    except CameraError as exc:
+        raise SceneError(str(exc) if str(exc).startswith(source) else f"{source}: field 'camera': {exc}") from exc
+    rot = world_from_camera[:3, :3]
+    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5):
+        raise SceneError(f"{source}: field 'camera.world_from_camera': rotation is not orthonormal")
+
+    objects = []
+    for i, o in enumerate(data["objects"]):
+        where = f"{source}: field 'objects[{i}]"
+        mesh = _resolve(base_dir, o["mesh"])
+        if mesh.suffix.lower() not in MESH_SUFFIXES:
+            raise SceneError(f"{where}.mesh': unsupported mesh format '{mesh.suffix}' ({mesh}); use OBJ/PLY/STL/GLB")
+        if not mesh.is_file():
+            raise SceneError(f"{where}.mesh': file not found: {mesh}")
+        try:
+            pose = check_pose(o["world_from_object"], f"{where}.world_from_object'")
+        except CameraError as exc:
+            raise SceneError(str(exc)) from exc
+        texture = _resolve(base_dir, o["texture"]) if o.get("texture") else None
+        if texture is not None and not texture.is_file():
+            raise SceneError(f"{where}.texture': file not found: {texture}")
+        objects.append(ObjectSpec(mesh, pose, o.get("name") or mesh.stem, texture, dict(o.get("material", {}))))
+
+    lights = [LightSpec(np.array(l["position"], float), l.get("type", "point"), tuple(l.get("color", (1, 1, 1))),
+                        float(l.get("intensity", 100.0)), float(l.get("radius", 0.05)),
+                        np.array(l["target"], float) if "target" in l else None) for l in data.get("lights", [])]
+    r = data.get("render", {})
+    render = RenderSettings(
+        samples=r.get("samples", 16), seed=r.get("seed", 0), denoise=r.get("denoise", True),
+        crop=tuple(r["crop"]) if "crop" in r else None, passes=tuple(r.get("passes", PASSES)),
+        world_color=tuple(r.get("world_color", (0.05, 0.05, 0.05))), world_strength=r.get("world_strength", 1.0))
+    if render.crop is not None:
+        x0, y0, x1, y1 = render.crop
+        if not (0 <= x0 < x1 <= camera.width and 0 <= y0 < y1 <= camera.height):
+            raise SceneError(f"{source}: field 'render.crop': {list(render.crop)} is not inside the "
+                             f"{camera.width}x{camera.height} frame with x0 < x1, y0 < y1")
+    clip_start, clip_end = cam.get("clip_start", 0.01), cam.get("clip_end", 100.0)
+    if clip_end <= clip_start:
+        raise SceneError(f"{source}: field 'camera.clip_end': must exceed clip_start")
+    return Scene(camera, world_from_camera, objects, lights, render, clip_start, clip_end, source)
+
+
+def load_scene(path: Path | str) -> Scene:
+    """Read and validate a scene JSON file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read scene file ({exc.strerror})") from exc
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SceneError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from exc
+    return scene_from_dict(data, path.parent, str(path))
+
+
+def _resolve(base_dir: Path, p: str) -> Path:
+    path = Path(p).expanduser()
+    return path if path.is_absolute() else (base_dir / path)

@@ -1,0 +1,221 @@
+"""The shard layout (spec version 1): one definition used by the writer, the validator and every reader.
+
+A dataset is a folder::
+
+    DIR/
+      manifest.json          # written last; lists complete shards only
+      shards/shard-00000.h5  # N samples each, written to a temporary name and renamed when complete
+      previews/ ...          # optional
+
+Every shard holds the datasets in :data:`FIELDS` with a leading sample axis ``N``, chunked one sample
+per chunk and LZF-compressed (LZF decompresses about 3x faster than gzip, which keeps data loading off
+the critical path of training), plus the file attributes in :data:`FILE_ATTRS`. ``SPEC.md`` beside this
+file is the human-readable version of the same tables.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+SPEC_VERSION = 1
+SHARD_DIR = "shards"
+MANIFEST = "manifest.json"
+SPLITS = ("train", "val")
+
+
+@dataclass(frozen=True)
+class Field:
+    """One per-sample dataset: ``shape`` is the per-sample shape, with ``"H"``/``"W"`` for the crop size."""
+
+    name: str
+    dtype: str
+    shape: tuple
+    unit: str
+    doc: str
+    low: float | None = None
+    high: float | None = None
+    image: bool = False
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("rgb", "uint8", ("H", "W", 3), "sRGB", "composited colour crop, straight alpha already applied", image=True),
+    Field("depth", "float32", ("H", "W"), "m", "composited planar depth crop, 0 = missing", 0.0, 100.0, image=True),
+    Field("mask", "uint8", ("H", "W"), "bool", "silhouette of the object (1) in the crop", 0, 1, image=True),
+    Field("thickness", "float32", ("H", "W"), "m", "cross-sectional thickness z_exit - z_entry, 0 off the object", 0.0, 10.0, image=True),
+    Field("object_id", "int32", (), "", "index of the object in the manifest's object list", 0),
+    Field("crop_box", "float64", (4,), "px", "x0, y0, x1, y1 of the crop in full-frame pixel-corner coordinates (frame = [0, 0, W, H])"),
+    Field("K", "float64", (3, 3), "px", "full-frame intrinsics (OpenCV, pixel centres at integers)"),
+    Field("image_size", "int32", (2,), "px", "full-frame width, height"),
+    Field("world_from_camera", "float64", (4, 4), "m", "camera pose, OpenCV axes"),
+    Field("world_from_object", "float64", (4, 4), "m", "object pose"),
+    Field("background_id", "int32", (), "", "index of the background frame in its source (-1 = none)", -1),
+    Field("seed", "int64", (), "", "per-sample seed of the plan", 0),
+    Field("sample_index", "int64", (), "", "global index of the sample in the dataset", 0),
+    Field("split", "uint8", (), "", "0 = train, 1 = val", 0, 1),
+    Field("visible_px", "int32", (), "px", "object pixels in the full frame before cropping", 0),
+    Field("sequence", "int32", (), "", "source video (real data), -1 for synthetic", -1),
+    Field("frame", "int32", (), "", "source frame (real data), -1 for synthetic", -1),
+    Field("align_median_m", "float32", (), "m", "median |rendered - real depth| on label pixels (real data), NaN for synthetic"),
+    Field("align_p90_m", "float32", (), "m", "90th percentile of the same, NaN for synthetic"),
+    Field("params", "json", (), "", "per-sample parameters as JSON: lights, materials, background, ..."),
+)
+FIELD_BY_NAME = {f.name: f for f in FIELDS}
+
+FILE_ATTRS = {
+    "spec_version": "int, SPEC_VERSION",
+    "source": "'synthetic' or 'real'",
+    "config_hash": "sha256 of the canonical JSON of the config",
+    "tool_version": "xsection version",
+    "blender_version": "bpy.app.version_string of the renderer",
+    "shard_index": "int",
+    "crop_width": "int",
+    "crop_height": "int",
+    "object_names": "JSON list of object names; object_id indexes it",
+}
+
+
+class SpecError(ValueError):
+    """A shard, manifest or sample that does not follow the spec; the message names file and field."""
+
+
+def field_shape(field: Field, crop_width: int, crop_height: int) -> tuple[int, ...]:
+    return tuple(crop_height if s == "H" else crop_width if s == "W" else s for s in field.shape)
+
+
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.h5"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def config_hash(config: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def check_sample(sample: Mapping[str, Any], crop_width: int, crop_height: int, where: str = "sample") -> None:
+    """Raise :class:`SpecError` if ``sample`` lacks a field or has a wrong shape, dtype kind or range."""
+    for f in FIELDS:
+        if f.name not in sample:
+            raise SpecError(f"{where}: missing field '{f.name}'")
+        if f.dtype == "json":
+            continue
+        value = np.asarray(sample[f.name])
+        want = field_shape(f, crop_width, crop_height)
+        if value.shape != want:
+            raise SpecError(f"{where}: field '{f.name}' has shape {value.shape}, spec says {want}")
+        if value.dtype.kind == "f" and f.name not in ("align_median_m", "align_p90_m") and not np.all(np.isfinite(value)):
+            raise SpecError(f"{where}: field '{f.name}' contains NaN or infinity")
+
+
+def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str, Any],
+                crop_width: int, crop_height: int) -> str:
+    """Write ``samples`` to ``path`` atomically (temporary name, fsync, rename); return its sha256."""
+    import h5py
+
+    path = Path(path)
+    for i, s in enumerate(samples):
+        check_sample(s, crop_width, crop_height, where=f"{path.name}: sample {i}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    n = len(samples)
+    try:
+        with h5py.File(tmp, "w") as h5:
+            for key, value in attrs.items():
+                h5.attrs[key] = value
+            h5.attrs["spec_version"] = SPEC_VERSION
+            h5.attrs["crop_width"] = crop_width
+            h5.attrs["crop_height"] = crop_height
+            h5.attrs["num_samples"] = n
+            for f in FIELDS:
+                if f.dtype == "json":
+                    data = [json.dumps(s[f.name], sort_keys=True) for s in samples]
+                    h5.create_dataset(f.name, data=np.array(data, dtype=object), dtype=h5py.string_dtype())
+                    continue
+                shape = field_shape(f, crop_width, crop_height)
+                data = np.stack([np.asarray(s[f.name], dtype=f.dtype) for s in samples]) if n else np.zeros((0, *shape), f.dtype)
+                kwargs = {"chunks": (1, *shape), "compression": "lzf"} if f.image and n else {}
+                h5.create_dataset(f.name, data=data, **kwargs)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        digest = sha256_file(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return digest
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def read_manifest(root: Path) -> dict:
+    """Load and check ``root/manifest.json``; errors name the file and the field."""
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        raise SpecError(f"{path}: no manifest (is this a dataset folder, and did its run finish?)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise SpecError(f"{path}: invalid JSON ({exc})") from exc
+    for key in ("spec_version", "shards", "object_names", "crop_width", "crop_height"):
+        if key not in manifest:
+            raise SpecError(f"{path}: missing field '{key}'")
+    if manifest["spec_version"] != SPEC_VERSION:
+        raise SpecError(f"{path}: spec_version {manifest['spec_version']}, this reader understands {SPEC_VERSION}")
+    for i, entry in enumerate(manifest["shards"]):
+        for key in ("file", "num_samples", "sha256", "splits"):
+            if key not in entry:
+                raise SpecError(f"{path}: shards[{i}] missing field '{key}'")
+    return manifest
+
+
+def shard_paths(root: Path, manifest: dict | None = None) -> list[Path]:
+    manifest = manifest or read_manifest(root)
+    return [Path(root) / SHARD_DIR / e["file"] for e in manifest["shards"]]
+
+
+def sample_locations(root: Path, split: str | None = None) -> list[tuple[Path, int]]:
+    """(shard path, row) for every sample of ``split`` (None = all), in manifest order.
+
+    Reads only the small ``split`` dataset of each shard, so it is cheap for large datasets.
+    """
+    import h5py
+
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
+    out: list[tuple[Path, int]] = []
+    for path in shard_paths(root):
+        with h5py.File(path, "r") as h5:
+            splits = h5["split"][()]
+        rows = range(len(splits)) if split is None else np.flatnonzero(splits == SPLITS.index(split))
+        out.extend((path, int(r)) for r in rows)
+    return out
+
+
+def read_sample(h5, row: int, fields: Iterable[str] | None = None) -> dict:
+    """One sample as a dict of numpy arrays (``params`` decoded from JSON) from an open h5py file."""
+    out = {}
+    for name in fields or FIELD_BY_NAME:
+        value = h5[name][row]
+        if FIELD_BY_NAME[name].dtype == "json":
+            out[name] = json.loads(value.decode() if isinstance(value, bytes) else value)
+        else:
+            out[name] = np.asarray(value)
+    return out

@@ -1,0 +1,9 @@
+"""Shader descriptions instantiated by the render core (see README.md in this folder)."""
+
+from pathlib import Path
+
+SHADER_DIR = Path(__file__).resolve().parent
+THICKNESS_GRAPH = SHADER_DIR / "thickness_nodes.json"
+
+# Object indices are packed as front + ID_STRIDE * exit in one float channel (exact below 2**24).
+ID_STRIDE = 1024

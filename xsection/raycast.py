@@ -1,0 +1,65 @@
+"""A CPU ray-cast reference renderer (trimesh): the independent oracle for depth, instance and thickness.
+
+It follows the same definitions as the render core, computed a different way: along each pixel ray the
+entry is the nearest hit of any mesh, the exit is the first back-facing hit after it, and thickness is
+``z_exit - z_entry`` (planar). It is slow (rtree queries), so it suits tests, fixtures and small regions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from xsection.camera import pixel_rays
+
+
+@dataclass
+class RaycastResult:
+    """(h, w) arrays of the region: ``depth`` float32 m, ``instance`` int32, ``thickness`` float32 m."""
+
+    depth: np.ndarray
+    instance: np.ndarray
+    thickness: np.ndarray
+
+
+def raycast(meshes_world: list[trimesh.Trimesh], K: np.ndarray, width: int, height: int,
+            world_from_camera: np.ndarray, crop: tuple | None = None) -> RaycastResult:
+    """Ray-cast pixel centres of ``crop`` (x0, y0, x1, y1; default the whole frame) against world-frame meshes."""
+    x0, y0, x1, y1 = crop or (0, 0, width, height)
+    dirs_cam = pixel_rays(K, width, height)[y0:y1, x0:x1].reshape(-1, 3)
+    R, origin = world_from_camera[:3, :3], world_from_camera[:3, 3]
+    dirs = dirs_cam @ R.T
+    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    n = len(unit)
+    hits_z, hits_back, hits_id, hits_ray = [], [], [], []
+    for idx, mesh in enumerate(meshes_world):
+        loc, ray, tri = mesh.ray.intersects_location(np.repeat(origin[None], n, 0), unit, multiple_hits=True)
+        if len(ray) == 0:
+            continue
+        z = (loc - origin) @ R[:, 2]  # planar depth: projection on the optical axis
+        back = np.einsum("ij,ij->i", mesh.face_normals[tri], unit[ray]) > 0
+        hits_z.append(z)
+        hits_back.append(back)
+        hits_id.append(np.full(len(ray), idx + 1))
+        hits_ray.append(ray)
+    depth = np.zeros(n, np.float32)
+    instance = np.zeros(n, np.int32)
+    thickness = np.zeros(n, np.float32)
+    if hits_z:
+        z, back, ids, ray = (np.concatenate(a) for a in (hits_z, hits_back, hits_id, hits_ray))
+        order = np.lexsort((z, ray))
+        z, back, ids, ray = z[order], back[order], ids[order], ray[order]
+        starts = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]])
+        ends = np.r_[starts[1:], len(ray)]
+        for s, e in zip(starts, ends):
+            r = ray[s]
+            if back[s]:
+                continue  # first hit is a back face: camera inside or open mesh; no visible front surface
+            depth[r], instance[r] = z[s], ids[s]
+            later = np.flatnonzero(back[s + 1:e] & (z[s + 1:e] > z[s] + 1e-9))
+            if len(later):
+                thickness[r] = z[s + 1 + later[0]] - z[s]
+    shape = (y1 - y0, x1 - x0)
+    return RaycastResult(depth.reshape(shape), instance.reshape(shape), thickness.reshape(shape))
