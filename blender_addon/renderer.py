@@ -14,8 +14,10 @@ are loaded once per session and reused; everything else a scene creates is remov
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -367,7 +369,8 @@ class BlenderRenderer:
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)
-        bpy.ops.render.render(write_still=True)
+        with _quiet_stdout():
+            bpy.ops.render.render(write_still=True)
         pixels = _read_exr_rgba(path)
         if pixels.shape[:2] != size:
             raise RuntimeError(f"Blender rendered {pixels.shape[1]}x{pixels.shape[0]} px for a "
@@ -402,6 +405,21 @@ class BlenderRenderer:
 
 
 # -- helpers -----------------------------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence Cycles' per-tile progress lines (written to fd 1 by C code) during a render call."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
 
 def _fast_tmp() -> str | None:
     return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None

@@ -113,8 +113,12 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
     except CameraError as exc:
         raise SceneError(str(exc) if str(exc).startswith(source) else f"{source}: field 'camera': {exc}") from exc
     rot = world_from_camera[:3, :3]
-    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-5):
-        raise SceneError(f"{source}: field 'camera.world_from_camera': rotation is not orthonormal")
+    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
+        raise SceneError(f"{source}: field 'camera.world_from_camera': rotation is not a proper rotation "
+                         f"(R^T R != I or det < 0)")
+    # Hand-written matrices carry a few digits; snap to the nearest rotation so Blender sees no shear.
+    u, _, vt = np.linalg.svd(rot)
+    world_from_camera[:3, :3] = u @ vt
 
     objects = []
     for i, o in enumerate(data["objects"]):

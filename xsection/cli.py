@@ -1,0 +1,127 @@
+"""The ``xsection`` command. Subcommands import their machinery lazily so ``--help`` stays fast."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+
+def _render_scene(args) -> int:
+    import numpy as np
+
+    from blender_addon.renderer import BlenderRenderer
+    from dataset_spec.scene import load_scene
+    from xsection.preview import render_previews
+
+    out = Path(args.out)
+    if out.suffix not in (".npz", ".h5"):
+        raise SystemExit(f"--out {out}: use a .npz or .h5 file name")
+    scene = load_scene(args.scene)
+    if args.samples:
+        scene.render.samples = args.samples
+    with BlenderRenderer(threads=args.threads) as renderer:
+        result = renderer.render(scene, passes=tuple(args.passes) if args.passes else None)
+    arrays = result.full_frame() if args.full_frame else result.arrays()
+    extra = {"K": scene.camera.K, "world_from_camera": np.asarray(scene.world_from_camera),
+             "crop": np.array(result.crop if not args.full_frame else (0, 0, *result.full_size))}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp" + out.suffix)
+    try:
+        if out.suffix == ".npz":
+            np.savez_compressed(tmp, **arrays, **extra)
+        else:
+            import h5py
+
+            with h5py.File(tmp, "w") as h5:
+                for k, v in {**arrays, **extra}.items():
+                    h5.create_dataset(k, data=v, compression="lzf" if v.ndim >= 2 and v.size > 64 else None)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"wrote {out} ({', '.join(sorted(arrays))}) in {result.stats['total_s']:.2f} s")
+    if args.previews:
+        for p in render_previews(arrays, Path(args.previews) / out.stem):
+            print(f"wrote {p}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="xsection",
+        description="Render RGB-D + cross-sectional thickness datasets with Blender, train the X-Section "
+                    "network on them and fuse thickness into TSDF volumes.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("render-scene", help="render one scene JSON to arrays (rgb, depth, instance, thickness)",
+                       description="Render a scene description (dataset_spec/scene.schema.json) with Cycles on "
+                                   "the CPU and write its arrays: rgb (H,W,3) uint8 straight alpha, alpha, "
+                                   "depth (H,W) float32 m planar z, instance (H,W) int32, thickness (H,W) "
+                                   "float32 m, plus K, world_from_camera and the rendered crop box.")
+    p.add_argument("scene", help="scene JSON file; relative mesh paths resolve against its folder")
+    p.add_argument("--out", required=True, help="output .npz or .h5 file (written atomically)")
+    p.add_argument("--previews", metavar="DIR", help="also write PNG previews (RGB, depth, thickness, instances)")
+    p.add_argument("--passes", nargs="+", choices=["rgb", "depth", "instance", "thickness"],
+                   help="passes to render (default: the scene's render.passes, or all)")
+    p.add_argument("--samples", type=int, help="override render.samples of the RGB pass")
+    p.add_argument("--full-frame", action="store_true", help="paste a cropped render into full-frame arrays")
+    p.add_argument("--threads", type=int, help="Cycles CPU threads (default: all cores)")
+    p.set_defaults(func=_render_scene)
+
+    for name, module in (("dataset", "pipelines.synthetic"), ("dataset-ycbv", "pipelines.ycbv_pipeline"),
+                         ("validate", "pipelines.validate"), ("preview", "pipelines.dataset_preview"),
+                         ("train", "xsection.trainer.cli:train"), ("eval", "xsection.trainer.cli:evaluate"),
+                         ("predict", "xsection.trainer.cli:predict"), ("fuse", "xsection.fusion.cli:fuse"),
+                         ("demo", "xsection.demo")):
+        _add_lazy(sub, name, module)
+    return parser
+
+
+_HELP = {
+    "dataset": "render a synthetic dataset (random views, NYU/procedural backgrounds, 4:3 crops, HDF5 shards)",
+    "dataset-ycbv": "render thickness aligned with YCB-Video frames into shards",
+    "validate": "check every shard of a dataset folder against the spec",
+    "preview": "write a contact sheet and statistics of a dataset",
+    "train": "train the X-Section network on shards",
+    "eval": "2-D evaluation (the paper's Table 1) of a checkpoint",
+    "predict": "predict full-frame thickness maps from frames and instance masks",
+    "fuse": "fuse depth (+ thickness) frames into a TSDF volume and evaluate",
+    "demo": "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report",
+}
+
+
+def _add_lazy(sub, name: str, target: str) -> None:
+    """Register a subcommand whose module defines ``add_arguments(parser)`` and ``run(args)``."""
+    import importlib
+
+    module_name, _, prefix = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError:
+        return  # that part is not installed (e.g. the [train] extra)
+    add = getattr(module, f"{prefix}_add_arguments" if prefix else "add_arguments", None)
+    run = getattr(module, f"{prefix}_run" if prefix else "run", None)
+    if add is None or run is None:
+        return
+    p = sub.add_parser(name, help=_HELP.get(name), description=(module.__doc__ or "").strip().split("\n\n")[0])
+    add(p)
+    p.set_defaults(func=run)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from dataset_spec.scene import SceneError
+    from dataset_spec.shards import SpecError
+
+    try:
+        return int(args.func(args) or 0)
+    except (SceneError, SpecError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
