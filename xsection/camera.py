@@ -146,7 +146,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 0.0, 1.0
     up = np.asarray(up, dtype=np.float64)
     if abs(np.dot(z, up / np.linalg.norm(up))) > 0.999:
         up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     T = np.eye(4)
