@@ -1,0 +1,319 @@
+"""Object model sources: the embedded procedural set, the YCB object-set layout, any folder of meshes.
+
+Every source returns a list of :class:`ObjectModel`, sorted by name. Mesh coordinates are meant as stored
+(metres, the file's own axes; z up for the embedded set): a reader that converts axes must be told not to
+(Blender's OBJ importer by default turns Y-up into Z-up, i.e. rotates every model 90 degrees about x;
+``bpy.ops.wm.obj_import(..., forward_axis='Y', up_axis='Z')`` keeps them). trimesh reads them as stored.
+
+Thickness is only defined for closed surfaces, so every model reports ``watertight``: every edge shared by
+exactly two faces, consistently wound, after merging vertices that only differ in UV or normal (textured
+OBJ files split vertices along UV seams; that is not a hole).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+import trimesh
+
+from pipelines import procedural
+
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+EMBEDDED_VERSION = "objects-v1"
+# ``002_master_chef_can``, and the lettered variants of the full set such as ``072-a_toy_airplane``.
+YCB_DIR_RE = re.compile(r"^\d{3}(-[a-z])?_\w+$")
+YCB_LAYOUTS = (("google_16k", "textured.obj", "texture_map.png"), ("tsdf", "textured.obj", "textured.png"))
+
+
+class ObjectSourceError(ValueError):
+    """An object source cannot be used; the message names the file, folder or spec field."""
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    """One object model on disk.
+
+    Attributes
+    ----------
+    name : str
+        Unique within its source (YCB: the folder name, e.g. ``002_master_chef_can``).
+    mesh_path : Path
+        OBJ, PLY, STL or GLB, metres.
+    texture_path : Path or None
+        Diffuse texture image, if one was found (an OBJ's MTL ``map_Kd``, or the YCB texture file).
+    watertight : bool
+        Closed and consistently wound (see the module docstring); thickness is undefined otherwise.
+    extent_m : (3,) tuple of float or None
+        Axis-aligned bounding-box size in metres.
+    source : str
+        ``"embedded"``, ``"ycb"`` or ``"folder"``.
+    """
+
+    name: str
+    mesh_path: Path
+    texture_path: Path | None
+    watertight: bool
+    extent_m: tuple[float, float, float] | None = None
+    source: str = "folder"
+
+
+# ------------------------------------------------------------------------------------------ reading
+
+
+def read_mesh(path: Path) -> trimesh.Trimesh:
+    """Load ``path`` as one triangle mesh (scenes such as GLB are concatenated); errors name the file."""
+    path = Path(path)
+    try:
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as e:  # trimesh raises many types (ValueError, KeyError, IndexError, ...)
+        raise ObjectSourceError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise ObjectSourceError(f"{path}: cannot read mesh (no triangles found)")
+    if not np.all(np.isfinite(loaded.vertices)):
+        raise ObjectSourceError(f"{path}: mesh has NaN or infinite vertex coordinates")
+    return loaded
+
+
+def is_closed_solid(mesh: trimesh.Trimesh) -> bool:
+    """True if ``mesh``'s geometry is watertight and consistently wound, ignoring UV/normal seams."""
+    geom = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
+    geom.merge_vertices(merge_tex=True, merge_norm=True)
+    return bool(geom.is_watertight and geom.is_winding_consistent)
+
+
+def _extent(mesh: trimesh.Trimesh) -> tuple[float, float, float]:
+    e = np.ptp(np.asarray(mesh.vertices), axis=0)
+    return (float(e[0]), float(e[1]), float(e[2]))
+
+
+def _mtl_texture(obj_path: Path) -> Path | None:
+    """The first ``map_Kd`` image of the MTL files an OBJ names, if it exists."""
+    try:
+        head = obj_path.read_text(errors="replace")
+    except OSError:
+        return None
+    for m in re.finditer(r"^\s*mtllib\s+(.+?)\s*$", head, re.MULTILINE):
+        mtl = obj_path.parent / m.group(1)
+        if not mtl.is_file():
+            continue
+        # map_Kd may carry options (``-s 1 1 1``) before the file name.
+        text = mtl.read_text(errors="replace")
+        for k in re.finditer(r"^\s*map_Kd\s+(?:-\S+\s+\S+\s+)*(.+?)\s*$", text, re.MULTILINE):
+            tex = mtl.parent / k.group(1)
+            if tex.is_file():
+                return tex
+    return None
+
+
+def _model(name: str, mesh_path: Path, texture_path: Path | None, source: str) -> ObjectModel:
+    mesh = read_mesh(mesh_path)
+    return ObjectModel(name, mesh_path, texture_path, is_closed_solid(mesh), _extent(mesh), source)
+
+
+def _filter(models: list[ObjectModel], names: Iterable[str] | None, where: str) -> list[ObjectModel]:
+    if names is None:
+        return models
+    names = list(names)
+    by_name = {m.name: m for m in models}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ObjectSourceError(f"{where}: no object named {missing} (available: {sorted(by_name)})")
+    return [by_name[n] for n in sorted(set(names))]
+
+
+def _require_dir(root: Path, what: str) -> Path:
+    root = Path(root).expanduser()
+    if not root.exists():
+        raise ObjectSourceError(f"{root}: {what} folder does not exist")
+    if not root.is_dir():
+        raise ObjectSourceError(f"{root}: {what} root is not a folder")
+    return root
+
+
+# ----------------------------------------------------------------------------------------- embedded
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/xsection/objects-v1`` (``~/.cache/...`` when unset)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "xsection" / EMBEDDED_VERSION
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """Write via a unique temporary name in the same folder, then rename (concurrent writers are safe)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a shared cache must be readable by other jobs
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _png_bytes(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ObjectSourceError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def write_embedded_object(mesh: procedural.ProceduralMesh, folder: Path) -> tuple[Path, Path]:
+    """Write ``<name>.png``, ``<name>.mtl`` and last ``<name>.obj`` into ``folder``; returns (obj, png).
+
+    The OBJ goes last, so an OBJ on disk means its texture and material are complete.
+    """
+    obj, mtl, png = (folder / f"{mesh.name}{s}" for s in (".obj", ".mtl", ".png"))
+    _atomic_write(png, _png_bytes(mesh.texture))
+    _atomic_write(mtl, procedural.mtl_text(mesh.name, png.name).encode())
+    _atomic_write(obj, procedural.obj_text(mesh, mesh.name).encode())
+    return obj, png
+
+
+def embedded_names() -> list[str]:
+    """Names of the embedded procedural objects, in their fixed order."""
+    return list(procedural.BUILDERS)
+
+
+def embedded_objects(cache_dir: Path | None = None, names: Iterable[str] | None = None) -> list[ObjectModel]:
+    """The embedded YCB-like set (11 procedural watertight objects), generated on first use.
+
+    Files are ``<cache_dir>/<name>.obj`` + ``.mtl`` + ``.png`` (default :func:`default_cache_dir`);
+    objects already complete there are not regenerated. Meshes are in metres, z up, origin at the
+    bounding-box centre, each a few thousand faces at most.
+    """
+    folder = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    wanted = list(procedural.BUILDERS) if names is None else list(names)
+    unknown = [n for n in wanted if n not in procedural.BUILDERS]
+    if unknown:
+        raise ObjectSourceError(f"objects.names: no embedded object named {unknown} (available: {embedded_names()})")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ObjectSourceError(f"{folder}: cannot create the embedded object cache ({e})") from e
+    models = []
+    for name in sorted(set(wanted)):
+        obj, png = folder / f"{name}.obj", folder / f"{name}.png"
+        # Building in memory is a few ms and gives the checked extent; only the files are cached.
+        mesh = procedural.BUILDERS[name]()
+        if not (obj.is_file() and png.is_file() and (folder / f"{name}.mtl").is_file()):
+            write_embedded_object(mesh, folder)
+        models.append(ObjectModel(name, obj, png, True, mesh.extent_m, "embedded"))
+    return models
+
+
+# ------------------------------------------------------------------------------------------- YCB
+
+
+def ycb_objects(root: Path, names: Iterable[str] | None = None) -> list[ObjectModel]:
+    """Objects in the YCB object-set layout under ``root``.
+
+    Per object folder ``<id>_<name>`` (e.g. ``002_master_chef_can``): ``google_16k/textured.obj`` with
+    ``google_16k/texture_map.png``, else ``tsdf/textured.obj`` with ``tsdf/textured.png``. Object folders
+    with neither are skipped with a warning; a root with no usable object is an error. Every mesh is read
+    (to check it loads and to report watertightness), so this takes a moment on the full set.
+    """
+    root = _require_dir(root, "YCB")
+    wanted = None if names is None else set(names)
+    models, skipped = [], []
+    for d in sorted(p for p in root.iterdir() if p.is_dir() and YCB_DIR_RE.match(p.name)):
+        if wanted is not None and d.name not in wanted:
+            continue
+        for sub, mesh_name, tex_name in YCB_LAYOUTS:
+            mesh_path = d / sub / mesh_name
+            if mesh_path.is_file():
+                tex = d / sub / tex_name
+                models.append(_model(d.name, mesh_path, tex if tex.is_file() else _mtl_texture(mesh_path), "ycb"))
+                break
+        else:
+            skipped.append(d.name)
+    if skipped:
+        warnings.warn(f"{root}: no google_16k/ or tsdf/ textured.obj in {skipped}; skipped", stacklevel=2)
+    if not models and wanted is None:
+        raise ObjectSourceError(
+            f"{root}: no YCB object found "
+            "(expected <id>_<name>/google_16k/textured.obj or <id>_<name>/tsdf/textured.obj)"
+        )
+    return _filter(models, names, str(root))
+
+
+# ----------------------------------------------------------------------------------------- folder
+
+
+def mesh_folder_objects(root: Path, names: Iterable[str] | None = None) -> list[ObjectModel]:
+    """Every OBJ/PLY/STL/GLB file under ``root`` (recursively), one object each.
+
+    The name is the path relative to ``root`` without its suffix (``mug`` for ``root/mug.obj``,
+    ``kitchen/mug`` for ``root/kitchen/mug.ply``). The texture is the OBJ's MTL ``map_Kd``, else an image
+    with the mesh's stem next to it (``mug.png``/``.jpg``), else none. Hidden files and folders are ignored.
+    """
+    root = _require_dir(root, "mesh")
+    paths = sorted(
+        p for p in root.rglob("*")
+        if p.is_file() and p.suffix.lower() in MESH_SUFFIXES
+        and not any(part.startswith(".") for part in p.relative_to(root).parts)
+    )
+    if not paths:
+        raise ObjectSourceError(f"{root}: no mesh file found (looked for {', '.join(MESH_SUFFIXES)})")
+    models, seen = [], {}
+    for p in paths:
+        name = p.relative_to(root).with_suffix("").as_posix()
+        if name in seen:
+            raise ObjectSourceError(f"{p}: same object name {name!r} as {seen[name]} (rename one of them)")
+        seen[name] = p
+        tex = _mtl_texture(p) if p.suffix.lower() == ".obj" else None
+        if tex is None:
+            tex = next((p.with_suffix(s) for s in IMAGE_SUFFIXES if p.with_suffix(s).is_file()), None)
+        models.append(_model(name, p, tex, "folder"))
+    return _filter(models, names, str(root))
+
+
+# --------------------------------------------------------------------------------------- dispatch
+
+
+def _looks_like_ycb(root: Path) -> bool:
+    return any(
+        d.is_dir() and YCB_DIR_RE.match(d.name) and any((d / sub / m).is_file() for sub, m, _ in YCB_LAYOUTS)
+        for d in root.iterdir()
+    )
+
+
+def load_object_source(spec: dict | str) -> list[ObjectModel]:
+    """Objects from a spec.
+
+    ``spec`` is a dict ``{"type": "embedded", "cache_dir": ...}``, ``{"type": "ycb", "root": ...}`` or
+    ``{"type": "folder", "root": ...}``, each with an optional ``"names"`` list; or a string: ``"embedded"``,
+    or a folder path (YCB layout detected, else any mesh folder).
+    """
+    if isinstance(spec, (str, os.PathLike)):
+        if str(spec) == "embedded":
+            return embedded_objects()
+        root = _require_dir(Path(spec), "object")
+        return ycb_objects(root) if _looks_like_ycb(root) else mesh_folder_objects(root)
+    if not isinstance(spec, dict):
+        raise ObjectSourceError(f"objects: expected a mapping or a string, got {type(spec).__name__}")
+    known = {"embedded": {"cache_dir"}, "ycb": {"root"}, "folder": {"root"}}
+    kind = spec.get("type")
+    if kind not in known:
+        raise ObjectSourceError(f"objects.type: expected one of {sorted(known)}, got {kind!r}")
+    extra = set(spec) - known[kind] - {"type", "names"}
+    if extra:
+        raise ObjectSourceError(f"objects: unknown field(s) {sorted(extra)} for type {kind!r}")
+    names = spec.get("names")
+    if names is not None and (isinstance(names, str) or not all(isinstance(n, str) for n in names)):
+        raise ObjectSourceError(f"objects.names: expected a list of names, got {names!r}")
+    if kind == "embedded":
+        return embedded_objects(spec.get("cache_dir"), names)
+    if "root" not in spec:
+        raise ObjectSourceError(f"objects.root: required for type {kind!r}")
+    return (ycb_objects if kind == "ycb" else mesh_folder_objects)(Path(spec["root"]), names)
