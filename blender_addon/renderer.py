@@ -95,6 +95,22 @@ class BlenderRenderer:
     """
 
     _instance_alive = False
+    _shared: "BlenderRenderer | None" = None
+
+    @classmethod
+    def shared(cls, threads: int | None = None) -> "BlenderRenderer":
+        """The process's session, created on first use (pipelines and tests share one warm session)."""
+        if cls._shared is None or not cls._instance_alive:
+            cls._shared = cls(threads=threads)
+        elif threads and threads != cls._shared.threads:
+            cls._shared.set_threads(threads)
+        return cls._shared
+
+    def set_threads(self, threads: int | None) -> None:
+        self.threads = threads
+        self.scene.render.threads_mode = "FIXED" if threads else "AUTO"
+        if threads:
+            self.scene.render.threads = threads
 
     def __init__(self, threads: int | None = None, workdir: Path | None = None):
         if BlenderRenderer._instance_alive:
@@ -117,9 +133,7 @@ class BlenderRenderer:
         self.scene = sc
         sc.render.engine = "CYCLES"
         sc.cycles.device = "CPU"
-        if self.threads:
-            sc.render.threads_mode = "FIXED"
-            sc.render.threads = self.threads
+        self.set_threads(self.threads)
         sc.render.resolution_percentage = 100
         sc.render.film_transparent = True
         sc.cycles.sample_clamp_direct = 0.0
@@ -144,9 +158,13 @@ class BlenderRenderer:
         self._world_background = compat.world_background_node(sc.world)
 
     def close(self) -> None:
+        if not BlenderRenderer._instance_alive:
+            return
         self._clear_scene_objects()
         self._own_tmp.cleanup()
         BlenderRenderer._instance_alive = False
+        if BlenderRenderer._shared is self:
+            BlenderRenderer._shared = None
 
     def __enter__(self) -> "BlenderRenderer":
         return self

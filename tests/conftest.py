@@ -7,6 +7,6 @@ import pytest
 def renderer():
     from blender_addon.renderer import BlenderRenderer
 
-    r = BlenderRenderer()
+    r = BlenderRenderer.shared()
     yield r
     r.close()

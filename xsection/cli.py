@@ -71,8 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="Cycles CPU threads (default: all cores)")
     p.set_defaults(func=_render_scene)
 
-    for name, module in (("dataset", "pipelines.synthetic"), ("dataset-ycbv", "pipelines.ycbv_pipeline"),
-                         ("validate", "pipelines.validate"), ("preview", "pipelines.dataset_preview"),
+    for name, module in (("dataset", "pipelines.synthetic:cli"), ("dataset-ycbv", "pipelines.ycbv_pipeline:cli"),
+                         ("validate", "pipelines.validate:cli"), ("preview", "pipelines.dataset_preview:cli"),
                          ("train", "xsection.trainer.cli:train"), ("eval", "xsection.trainer.cli:evaluate"),
                          ("predict", "xsection.trainer.cli:predict"), ("fuse", "xsection.fusion.cli:fuse"),
                          ("demo", "xsection.demo")):
@@ -100,8 +100,12 @@ def _add_lazy(sub, name: str, target: str) -> None:
     module_name, _, prefix = target.partition(":")
     try:
         module = importlib.import_module(module_name)
-    except ImportError:
-        return  # that part is not installed (e.g. the [train] extra)
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.split(".")[0] in ("torch", "torchvision", "open3d"):
+            return  # an optional extra (e.g. [train]) is not installed
+        if exc.name == module_name:
+            return
+        raise
     add = getattr(module, f"{prefix}_add_arguments" if prefix else "add_arguments", None)
     run = getattr(module, f"{prefix}_run" if prefix else "run", None)
     if add is None or run is None:

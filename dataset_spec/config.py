@@ -1,0 +1,113 @@
+"""Synthetic dataset configuration: defaults, loading (YAML or JSON) and validation against the schema."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from xsection.camera import NYU_K, YCBV_K_0000_0059, scale_intrinsics
+
+SCHEMA_PATH = Path(__file__).with_name("config.schema.json")
+
+DEFAULTS: dict[str, Any] = {
+    "name": "xsection-synthetic",
+    "seed": 0,
+    "objects": {"type": "embedded"},
+    "views_per_object": 2000,  # the paper: 2000 views per object
+    "image": {"width": 640, "height": 480, "intrinsics": "nyu"},
+    "camera": {"distance_m": [0.35, 1.1], "elevation_deg": [-20.0, 80.0], "roll_deg": [-20.0, 20.0],
+               "center_jitter": 0.35},
+    "object_pose": {"random_rotation": True, "scale": [1.0, 1.0]},
+    # The paper's domain randomisation: random number of lights, intensity, colour and position.
+    "lights": {"count": [1, 4], "intensity_w": [10.0, 150.0], "distance_m": [0.6, 2.5], "saturation": [0.0, 0.6],
+               "types": ["point", "area", "spot"], "world_strength": [0.05, 0.6]},
+    "material": {"hue_shift": [-0.5, 0.5], "value_scale": [0.5, 1.5], "roughness": [0.2, 1.0], "metallic": [0.0, 0.3]},
+    "background": {"type": "procedural", "count": 64, "holes": True},
+    "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
+    "crop": {"width": 128, "height": 96, "margin": 1.0},
+    "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None},
+    "samples_per_shard": 64,
+    "validation_fraction": 0.1,
+    "min_visible_px": 64,
+}
+
+
+class ConfigError(ValueError):
+    """An invalid configuration; the message names the file and the field."""
+
+
+def merge(base: dict, override: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in override.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("objects", "background") else copy.deepcopy(v)
+    return out
+
+
+def validate(data: Any, source: str = "<config>") -> None:
+    import jsonschema
+
+    schema = json.loads(SCHEMA_PATH.read_text())
+    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(data), key=lambda e: list(e.absolute_path))
+    if errors:
+        e = errors[0]
+        path = ".".join(str(p) for p in e.absolute_path) or "<root>"
+        raise ConfigError(f"{source}: field '{path}': {e.message}")
+
+
+def load_config(path: Path | str | None = None, overrides: dict | None = None) -> dict:
+    """The full configuration: DEFAULTS, then the file's keys (YAML or JSON), then ``overrides``."""
+    data: dict = {}
+    source = "<defaults>"
+    if path is not None:
+        path = Path(path)
+        source = str(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from exc
+        try:
+            if path.suffix in (".yaml", ".yml"):
+                import yaml
+
+                data = yaml.safe_load(text) or {}
+            else:
+                data = json.loads(text)
+        except Exception as exc:
+            raise ConfigError(f"{path}: cannot parse config: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: top level must be a mapping of fields")
+        validate(data, source)
+        base = path.parent
+        for section, key in (("objects", "root"), ("objects", "cache_dir"), ("background", "path"), ("background", "root")):
+            if isinstance(data.get(section), dict) and key in data[section]:
+                p = Path(data[section][key]).expanduser()
+                data[section][key] = str(p if p.is_absolute() else base / p)
+    config = merge(DEFAULTS, data)
+    if overrides:
+        config = merge(config, overrides)
+    validate(config, source)
+    for name in ("distance_m", "elevation_deg", "roll_deg"):
+        lo, hi = config["camera"][name]
+        if lo > hi:
+            raise ConfigError(f"{source}: field 'camera.{name}': low {lo} exceeds high {hi}")
+    if config["lights"]["count"][0] > config["lights"]["count"][1]:
+        raise ConfigError(f"{source}: field 'lights.count': low exceeds high")
+    return config
+
+
+def intrinsics(config: dict) -> np.ndarray:
+    """(3, 3) float64 full-frame K of the configured image size (named cameras scaled from 640x480)."""
+    image = config["image"]
+    w, h, spec = image["width"], image["height"], image["intrinsics"]
+    if isinstance(spec, str):
+        K = np.array(NYU_K if spec == "nyu" else YCBV_K_0000_0059)
+        if (w, h) != (640, 480):
+            if abs(w / 640 - h / 480) > 1e-9:
+                raise ConfigError(f"field 'image': a named camera needs a 4:3 image, got {w}x{h}")
+            K = scale_intrinsics(K, w / 640)
+        return K
+    return np.array(spec, dtype=np.float64)

@@ -1,0 +1,65 @@
+"""Compositing a rendered object over a real (or procedural) RGB-D background frame.
+
+- RGB: alpha-over with the renderer's straight alpha, ``out = a * obj + (1 - a) * bg`` in sRGB values, which is
+  how an RGBA PNG would be composited by any image tool.
+- Depth: the object must sit in front of the background. Where the background under the object's 4:3
+  crop box is nearer than ``object's far side + min_gap_m``, the **whole background depth is shifted back**
+  by the difference (a constant offset keeps the background's own shape); then object pixels take the
+  object's depth (hard silhouette edges, no blending of depth). Missing background depth stays 0.
+- Silhouette and thickness are the renderer's, untouched.
+- Optional sensor-like corruption of the composited depth: noise growing with z^2 and holes along the
+  object's silhouette edge.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+
+def fit_background(rgb: np.ndarray, depth_m: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Resize a background frame to the render size (bilinear RGB, nearest depth so holes stay holes)."""
+    if rgb.shape[:2] != (height, width):
+        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
+        depth_m = cv2.resize(depth_m, (width, height), interpolation=cv2.INTER_NEAREST)
+    return rgb, depth_m.astype(np.float32)
+
+
+def composite(obj_rgb: np.ndarray, alpha: np.ndarray, obj_depth: np.ndarray, silhouette: np.ndarray,
+              bg_rgb: np.ndarray, bg_depth: np.ndarray, region=None, min_gap_m: float = 0.05
+              ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Composite full-frame arrays; returns (rgb (H,W,3) uint8, depth (H,W) float32 m, background shift in m).
+
+    ``region`` (x0, y0, x1, y1) limits the check for a nearer background to where the crop will be taken.
+    """
+    a = alpha[..., None].astype(np.float32)
+    rgb = np.clip(a * obj_rgb.astype(np.float32) + (1 - a) * bg_rgb.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+    shift = 0.0
+    if silhouette.any():
+        far = float(obj_depth[silhouette].max())
+        h, w = bg_depth.shape
+        x0, y0, x1, y1 = region or (0, 0, w, h)
+        x0, y0 = max(0, int(np.floor(x0))), max(0, int(np.floor(y0)))
+        x1, y1 = min(w, int(np.ceil(x1))), min(h, int(np.ceil(y1)))
+        under = bg_depth[y0:y1, x0:x1]
+        valid = under[under > 0]
+        if valid.size:
+            shift = max(0.0, far + min_gap_m - float(valid.min()))
+    depth = np.where(bg_depth > 0, bg_depth + shift, 0.0).astype(np.float32)
+    depth[silhouette] = obj_depth[silhouette]
+    return rgb, depth, shift
+
+
+def corrupt_depth(depth: np.ndarray, silhouette: np.ndarray, rng: np.random.Generator,
+                  noise_at_1m: float = 0.0, hole_fraction: float = 0.0) -> np.ndarray:
+    """Kinect-like corruption: N(0, noise_at_1m * z^2) noise and holes on a fraction of silhouette-edge pixels."""
+    out = depth.copy()
+    valid = out > 0
+    if noise_at_1m > 0:
+        out[valid] += (rng.normal(size=valid.sum()) * noise_at_1m * out[valid] ** 2).astype(np.float32)
+    if hole_fraction > 0:
+        edge = silhouette & ~ndimage.binary_erosion(silhouette, iterations=2)
+        drop = edge & (rng.random(out.shape) < hole_fraction)
+        out[ndimage.binary_dilation(drop, iterations=1) & silhouette] = 0.0
+    return np.maximum(out, 0.0)

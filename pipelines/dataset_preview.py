@@ -1,0 +1,110 @@
+"""A dataset at a glance: a contact sheet of random samples and summary statistics."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from dataset_spec import shards as spec
+from xsection import preview
+
+
+def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | None = None) -> list[Path]:
+    """``previews/contact_sheet.png`` (RGB | depth | silhouette | thickness per row), ``stats.json`` and a
+    thickness histogram PNG; returns the written paths."""
+    import cv2
+    import h5py
+
+    root = Path(root)
+    out_dir = Path(out_dir) if out_dir else root / "previews"
+    manifest = spec.read_manifest(root)
+    locations = spec.sample_locations(root)
+    if not locations:
+        raise spec.SpecError(f"{root}: the dataset has no samples")
+    rng = np.random.default_rng(seed)
+    pick = sorted(rng.choice(len(locations), size=min(count, len(locations)), replace=False))
+    names = manifest["object_names"]
+    rows = []
+    handles: dict = {}
+    try:
+        for i in pick:
+            path, row = locations[i]
+            h5 = handles.setdefault(path, h5py.File(path, "r"))
+            s = spec.read_sample(h5, row, ["rgb", "depth", "mask", "thickness", "object_id", "split"])
+            valid = s["depth"][s["depth"] > 0]
+            lo, hi = (np.percentile(valid, 2), np.percentile(valid, 98)) if valid.size else (0, 1)
+            tiles = [s["rgb"], preview.colorize(s["depth"], lo, hi), preview.mask_image(s["mask"]),
+                     preview.colorize(s["thickness"], 0.0, max(float(s["thickness"].max()), 1e-3))]
+            tiles = [cv2.resize(t, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for t in tiles]
+            tiles[0] = preview.label(tiles[0], f"{names[int(s['object_id'])]} ({spec.SPLITS[int(s['split'])]})")
+            tiles[3] = preview.label(tiles[3], f"max {1000 * s['thickness'].max():.0f} mm")
+            rows.append(preview.hstack(tiles))
+        stats = _stats(root, names)
+    finally:
+        for h in handles.values():
+            h.close()
+    sheet = out_dir / "contact_sheet.png"
+    preview.write_png(sheet, preview.vstack(rows))
+    hist = out_dir / "thickness_histogram.png"
+    preview.write_png(hist, _histogram_image(np.array(stats.pop("_hist")), stats["thickness_histogram_edges_mm"]))
+    stats_path = out_dir / "stats.json"
+    spec.write_json_atomic(stats_path, stats)
+    return [sheet, hist, stats_path]
+
+
+def _stats(root: Path, names: list[str]) -> dict:
+    import h5py
+
+    per_object: Counter = Counter()
+    splits: Counter = Counter()
+    edges = np.linspace(0, 300, 31)  # mm
+    hist = np.zeros(len(edges) - 1, np.int64)
+    t_sum, t_n = 0.0, 0
+    for path in spec.shard_paths(root):
+        with h5py.File(path, "r") as h5:
+            ids = h5["object_id"][()]
+            per_object.update(names[int(i)] for i in ids)
+            splits.update(spec.SPLITS[int(s)] for s in h5["split"][()])
+            for r in range(len(ids)):
+                t = h5["thickness"][r]
+                m = h5["mask"][r] > 0
+                v = t[m & (t > 0)] * 1000
+                hist += np.histogram(np.clip(v, 0, edges[-1] - 1e-6), edges)[0]
+                t_sum += float(v.sum())
+                t_n += v.size
+    return {"samples_per_object": dict(per_object), "samples_per_split": dict(splits),
+            "mean_thickness_mm": t_sum / max(t_n, 1), "object_pixels": t_n,
+            "thickness_histogram_edges_mm": edges.tolist(), "thickness_histogram": hist.tolist(), "_hist": hist.tolist()}
+
+
+def _histogram_image(hist: np.ndarray, edges: list, width: int = 480, height: int = 200) -> np.ndarray:
+    import cv2
+
+    img = np.full((height, width, 3), 255, np.uint8)
+    top = max(int(hist.max()), 1)
+    bw = (width - 40) / len(hist)
+    for i, h in enumerate(hist):
+        x0 = int(30 + i * bw)
+        y = int((height - 30) * (1 - h / top)) + 10
+        cv2.rectangle(img, (x0, y), (int(x0 + bw) - 1, height - 20), (70, 110, 200), -1)
+    cv2.putText(img, f"object-pixel thickness, 0-{edges[-1]:.0f} mm (peak {top} px)", (30, height - 5),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return img
+
+
+def cli_add_arguments(p) -> None:
+    p.add_argument("dataset", help="dataset folder (with manifest.json)")
+    p.add_argument("--count", type=int, default=12, help="samples on the contact sheet (default 12)")
+    p.add_argument("--seed", type=int, default=0, help="which random samples (default 0)")
+    p.add_argument("--out", help="output folder (default DATASET/previews)")
+
+
+def cli_run(args) -> int:
+    for path in write_preview(Path(args.dataset), args.count, args.seed, Path(args.out) if args.out else None):
+        print(f"wrote {path}")
+    stats = json.loads((Path(args.out) if args.out else Path(args.dataset) / "previews").joinpath("stats.json").read_text())
+    print(f"samples per split: {stats['samples_per_split']}; mean object thickness {stats['mean_thickness_mm']:.1f} mm")
+    return 0

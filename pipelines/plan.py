@@ -1,0 +1,130 @@
+"""The sample plan: every sample's parameters as a pure function of (config, sample index).
+
+No Blender and no file access here, so any shard can be planned, rendered and checked alone, on any
+machine. Randomness comes from ``numpy.random.default_rng([seed, stream, index])``: a sample's draws do not
+depend on how many samples came before it or which worker renders it.
+"""
+
+from __future__ import annotations
+
+import colorsys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xsection.camera import look_at
+
+STREAM_SAMPLE, STREAM_SPLIT = 1, 2
+
+
+@dataclass
+class SamplePlan:
+    index: int
+    object_id: int
+    view: int
+    seed: int
+    split: str
+    world_from_object: np.ndarray  # (4, 4) float64; the object's bounding-box centre at the origin
+    world_from_camera: np.ndarray  # (4, 4) float64, OpenCV axes
+    lights: list = field(default_factory=list)  # scene-JSON light dicts
+    material: dict = field(default_factory=dict)
+    world_strength: float = 0.3
+    background_id: int = -1
+    render_seed: int = 0
+
+    def params(self) -> dict:
+        """JSON-ready record stored with the sample."""
+        return {"lights": self.lights, "material": self.material, "world_strength": self.world_strength,
+                "view": self.view, "render_seed": self.render_seed}
+
+
+def num_samples(config: dict, num_objects: int) -> int:
+    return num_objects * config["views_per_object"]
+
+
+def num_shards(config: dict, num_objects: int) -> int:
+    n = num_samples(config, num_objects)
+    return (n + config["samples_per_shard"] - 1) // config["samples_per_shard"]
+
+
+def shard_indices(config: dict, num_objects: int, shard: int) -> range:
+    per = config["samples_per_shard"]
+    return range(shard * per, min((shard + 1) * per, num_samples(config, num_objects)))
+
+
+def is_validation(config: dict, object_id: int, view: int) -> bool:
+    """Exactly ``round(fraction * views)`` views of each object are validation views (split by view)."""
+    views = config["views_per_object"]
+    n_val = int(round(config["validation_fraction"] * views))
+    order = np.random.default_rng([config["seed"], STREAM_SPLIT, object_id]).permutation(views)
+    return bool(np.flatnonzero(order == view)[0] < n_val)
+
+
+def _uniform(rng, lo_hi) -> float:
+    lo, hi = lo_hi
+    return float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+
+
+def _random_rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int, K: np.ndarray,
+                attempt: int = 0) -> SamplePlan:
+    """Parameters of sample ``index``: object, poses, lights, material, background, split and seeds.
+
+    ``attempt`` > 0 draws a fresh view for the same sample (used when a view shows too little of the object).
+    """
+    views = config["views_per_object"]
+    object_id, view = divmod(index, views)
+    if object_id >= num_objects:
+        raise IndexError(f"sample {index} is past the last one ({num_objects * views - 1})")
+    rng = np.random.default_rng([config["seed"], STREAM_SAMPLE, index] + ([attempt] if attempt else []))
+    seed = int(rng.integers(0, 2**31 - 1))
+
+    pose_cfg, cam_cfg = config["object_pose"], config["camera"]
+    world_from_object = np.eye(4)
+    if pose_cfg["random_rotation"]:
+        world_from_object[:3, :3] = _random_rotation(rng)
+    scale = _uniform(rng, pose_cfg["scale"])
+    world_from_object[:3, :3] *= scale
+
+    # Camera on a sphere around the object; the look-at point is moved so the object lands off-centre.
+    distance = _uniform(rng, cam_cfg["distance_m"])
+    azimuth = rng.uniform(0, 2 * np.pi)
+    elevation = np.radians(_uniform(rng, cam_cfg["elevation_deg"]))
+    eye = distance * np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    world_from_camera = look_at(eye, np.zeros(3))
+    roll = np.radians(_uniform(rng, cam_cfg["roll_deg"]))
+    c, s = np.cos(roll), np.sin(roll)
+    world_from_camera[:3, :3] = world_from_camera[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    jitter = cam_cfg["center_jitter"] * rng.uniform(-1, 1, size=2)
+    # Shift the camera sideways so the object's centre projects at (cx, cy) + jitter * half-frame.
+    w, h = config["image"]["width"], config["image"]["height"]
+    du, dv = jitter * np.array([w / 2, h / 2])
+    offset_cam = np.array([-du / K[0, 0], -dv / K[1, 1], 0.0]) * distance
+    world_from_camera[:3, 3] += world_from_camera[:3, :3] @ offset_cam
+
+    light_cfg = config["lights"]
+    lights = []
+    for _ in range(int(rng.integers(light_cfg["count"][0], light_cfg["count"][1] + 1))):
+        d = _uniform(rng, light_cfg["distance_m"])
+        direction = rng.normal(size=3)
+        direction[2] = abs(direction[2]) + 0.2  # mostly from above, like rooms
+        direction /= np.linalg.norm(direction)
+        hue, sat = rng.uniform(), _uniform(rng, light_cfg["saturation"])
+        lights.append({"type": str(rng.choice(light_cfg["types"])), "position": (d * direction).tolist(),
+                       "target": [0.0, 0.0, 0.0], "color": list(colorsys.hsv_to_rgb(hue, sat, 1.0)),
+                       "intensity": _uniform(rng, light_cfg["intensity_w"]) * d * d, "radius": 0.1})
+    mat_cfg = config["material"]
+    material = {"hue_shift": _uniform(rng, mat_cfg["hue_shift"]), "value_scale": _uniform(rng, mat_cfg["value_scale"]),
+                "roughness": _uniform(rng, mat_cfg["roughness"]), "metallic": _uniform(rng, mat_cfg["metallic"])}
+    background_id = int(rng.integers(0, num_backgrounds)) if num_backgrounds > 0 else -1
+    split = "val" if is_validation(config, object_id, view) else "train"
+    return SamplePlan(index, object_id, view, seed, split, world_from_object, world_from_camera, lights, material,
+                      _uniform(rng, light_cfg["world_strength"]), background_id, int(rng.integers(0, 2**16)))

@@ -1,0 +1,138 @@
+"""Check a dataset folder against the shard spec: manifest, checksums, shapes, dtypes, value ranges, NaNs."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dataset_spec import shards as spec
+
+
+@dataclass
+class Report:
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    shards: int = 0
+    samples: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+def validate_dataset(root: Path, checksums: bool = True) -> Report:
+    """Every problem is reported as ``<file>: <field>: <what>``; nothing stops at the first one."""
+    import h5py
+
+    root = Path(root)
+    report = Report()
+    try:
+        manifest = spec.read_manifest(root)
+    except spec.SpecError as exc:
+        report.problems.append(str(exc))
+        return report
+    cw, ch = manifest["crop_width"], manifest["crop_height"]
+    n_objects = len(manifest["object_names"])
+    listed = set()
+    for entry in manifest["shards"]:
+        path = root / spec.SHARD_DIR / entry["file"]
+        listed.add(path.name)
+        where = str(path)
+        if not path.exists():
+            report.problems.append(f"{where}: listed in the manifest but missing")
+            continue
+        if checksums and spec.sha256_file(path) != entry["sha256"]:
+            report.problems.append(f"{where}: sha256 differs from the manifest (file changed or corrupt)")
+            continue
+        try:
+            h5 = h5py.File(path, "r")
+        except OSError as exc:
+            report.problems.append(f"{where}: not a readable HDF5 file ({exc})")
+            continue
+        with h5:
+            report.shards += 1
+            n = int(h5.attrs.get("num_samples", -1))
+            if n != entry["num_samples"]:
+                report.problems.append(f"{where}: attribute num_samples={n}, manifest says {entry['num_samples']}")
+            if h5.attrs.get("spec_version") != spec.SPEC_VERSION:
+                report.problems.append(f"{where}: attribute spec_version={h5.attrs.get('spec_version')}")
+            for name in spec.FILE_ATTRS:
+                if name not in h5.attrs:
+                    report.problems.append(f"{where}: missing file attribute '{name}'")
+            report.samples += max(n, 0)
+            for f in spec.FIELDS:
+                _check_field(h5, f, n, cw, ch, n_objects, where, report)
+            if "split" in h5:
+                splits = h5["split"][()]
+                counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
+                if counts != entry["splits"]:
+                    report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
+    extra = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.h5") if p.name not in listed)
+    if extra:
+        report.warnings.append(f"{root / spec.SHARD_DIR}: shards not in the manifest (rerun to finish): {extra}")
+    stale = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.tmp-*"))
+    if stale:
+        report.warnings.append(f"{root / spec.SHARD_DIR}: temporary files of an interrupted run: {stale}")
+    if not manifest.get("complete", True):
+        report.warnings.append(f"{root / spec.MANIFEST}: dataset incomplete "
+                               f"({manifest['num_samples']} of {manifest.get('planned_samples')} samples)")
+    return report
+
+
+def _check_field(h5, f: spec.Field, n: int, cw: int, ch: int, n_objects: int, where: str, report: Report) -> None:
+    if f.name not in h5:
+        report.problems.append(f"{where}: missing dataset '{f.name}'")
+        return
+    ds = h5[f.name]
+    if f.dtype == "json":
+        if ds.shape != (n,):
+            report.problems.append(f"{where}: '{f.name}' has shape {ds.shape}, expected ({n},)")
+        return
+    want = (n, *spec.field_shape(f, cw, ch))
+    if ds.shape != want:
+        report.problems.append(f"{where}: '{f.name}' has shape {ds.shape}, spec says {want}")
+        return
+    if ds.dtype != np.dtype(f.dtype):
+        report.problems.append(f"{where}: '{f.name}' has dtype {ds.dtype}, spec says {f.dtype}")
+        return
+    data = ds[()]
+    if data.dtype.kind == "f":
+        bad = ~np.isfinite(data)
+        if f.name in ("align_median_m", "align_p90_m"):
+            bad = np.isinf(data)
+        if bad.any():
+            rows = np.unique(np.nonzero(bad)[0])[:5].tolist()
+            report.problems.append(f"{where}: '{f.name}' has NaN/inf in samples {rows}")
+            return
+    if f.low is not None and data.size and data.min() < f.low:
+        rows = np.unique(np.nonzero(data < f.low)[0])[:5].tolist()
+        report.problems.append(f"{where}: '{f.name}' below {f.low} in samples {rows} (min {data.min()})")
+    if f.high is not None and data.size and data.max() > f.high:
+        rows = np.unique(np.nonzero(data > f.high)[0])[:5].tolist()
+        report.problems.append(f"{where}: '{f.name}' above {f.high} in samples {rows} (max {data.max()})")
+    if f.name == "object_id" and data.size and data.max() >= n_objects:
+        report.problems.append(f"{where}: 'object_id' {data.max()} but the manifest lists {n_objects} objects")
+    if f.name == "thickness" and "mask" in h5:
+        mask = h5["mask"][()] > 0
+        outside = (data > 0) & ~mask
+        if outside.mean() > 0.05:
+            report.warnings.append(f"{where}: 'thickness' non-zero on {100 * outside.mean():.1f}% of pixels outside "
+                                   f"the mask (bilinear edges expected, not this many)")
+
+
+def cli_add_arguments(p) -> None:
+    p.add_argument("dataset", help="dataset folder (with manifest.json)")
+    p.add_argument("--no-checksums", action="store_true", help="skip sha256 checks (faster on big datasets)")
+
+
+def cli_run(args) -> int:
+    report = validate_dataset(Path(args.dataset), checksums=not args.no_checksums)
+    for w in report.warnings:
+        print(f"warning: {w}")
+    for p in report.problems:
+        print(f"problem: {p}")
+    status = "OK" if report.ok else f"INVALID ({len(report.problems)} problems)"
+    print(f"{args.dataset}: {status}: {report.shards} shards, {report.samples} samples checked")
+    return 0 if report.ok else 1

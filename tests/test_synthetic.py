@@ -1,0 +1,221 @@
+"""The synthetic dataset pipeline end to end with real Blender renders and real HDF5 shards."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import yaml
+
+from dataset_spec import shards as spec
+from dataset_spec.config import ConfigError, load_config
+from pipelines import synthetic
+from pipelines.crop import crop_and_resize
+from pipelines.validate import validate_dataset
+
+pytestmark = pytest.mark.blender
+
+SMALL = {
+    "objects": {"type": "embedded", "names": ["tomato_soup_can", "cracker_box", "bowl"]},
+    "views_per_object": 4,
+    "samples_per_shard": 4,
+    "image": {"width": 320, "height": 240, "intrinsics": "nyu"},
+    "background": {"type": "procedural", "count": 6},
+    "render": {"samples": 2, "denoise": False},
+    "camera": {"distance_m": [0.3, 0.6]},
+    "validation_fraction": 0.25,
+}
+
+
+def write_config(tmp_path: Path, **changes) -> Path:
+    cfg = json.loads(json.dumps(SMALL))
+    cfg.update(changes)
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+def xsection(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "xsection.cli", *args], capture_output=True, text=True, **kw)
+
+
+def read_all(root: Path) -> dict:
+    out = {}
+    for path in spec.shard_paths(root):
+        with h5py.File(path, "r") as h5:
+            out[path.name] = {f.name: h5[f.name][()] for f in spec.FIELDS}
+    return out
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory, renderer):
+    root = tmp_path_factory.mktemp("ds")
+    config = load_config(write_config(root))
+    report = synthetic.run(config, root / "data", progress=False)
+    return root / "data", config, report
+
+
+def test_small_dataset_passes_validate(small_dataset):
+    root, config, report = small_dataset
+    assert report["complete"] and report["num_samples"] == 12
+    result = validate_dataset(root)
+    assert result.ok, result.problems
+    assert result.samples == 12 and result.shards == 3
+    manifest = spec.read_manifest(root)
+    assert sum(e["splits"]["val"] for e in manifest["shards"]) == 3  # 25% of 4 views x 3 objects
+    with h5py.File(spec.shard_paths(root)[0], "r") as h5:
+        assert h5["rgb"].shape == (4, 96, 128, 3) and h5["rgb"].dtype == np.uint8
+        assert h5["rgb"].chunks == (1, 96, 128, 3) and h5["rgb"].compression == "lzf"
+        assert h5.attrs["source"] == "synthetic" and h5.attrs["config_hash"] == manifest["config_hash"]
+        mask, thick = h5["mask"][()], h5["thickness"][()]
+    assert np.all(thick[mask == 1].mean() > 0.005)
+    assert mask.mean() > 0.2  # the 4:3 box is tight around the object
+
+
+def test_composited_depth_is_in_front_of_the_background(small_dataset, renderer):
+    root, config, _ = small_dataset
+    ds = synthetic.SyntheticDataset(config)
+    for index in (0, 5, 9):
+        s = synthetic.render_sample(ds, renderer, index)
+        m = s["mask"] == 1
+        edge_free = m & np.roll(m, 1, 0) & np.roll(m, -1, 0) & np.roll(m, 1, 1) & np.roll(m, -1, 1)
+        from scipy import ndimage
+
+        # Bilinear resizing blends depth across the silhouette edge (as the paper's crops do): judge the
+        # background away from it.
+        bg = ~ndimage.binary_dilation(m, iterations=2) & (s["depth"] > 0)
+        obj_far = s["depth"][edge_free].max()
+        assert s["depth"][bg].min() >= obj_far + config["compose"]["min_gap_m"] - 1e-3
+        assert s["params"]["background"] is not None
+
+
+def test_crops_match_full_frame_renders_at_the_stored_box(small_dataset, renderer):
+    """Crop-region rendering gives the same crops as rendering the full frame and cropping afterwards."""
+    root, config, _ = small_dataset
+    full_cfg = json.loads(json.dumps(config))
+    full_cfg["render"]["region"] = "full"
+    ds_crop, ds_full = synthetic.SyntheticDataset(config), synthetic.SyntheticDataset(full_cfg)
+    for index in (2, 7):
+        a = synthetic.render_sample(ds_crop, renderer, index)
+        b = synthetic.render_sample(ds_full, renderer, index)
+        np.testing.assert_array_equal(a["crop_box"], b["crop_box"])
+        np.testing.assert_array_equal(a["mask"], b["mask"])
+        np.testing.assert_allclose(a["depth"], b["depth"], atol=1e-5)
+        np.testing.assert_allclose(a["thickness"], b["thickness"], atol=1e-5)
+        assert np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).mean() < 2.0
+        # And the stored box reproduces the crop from a full-frame render of the same scene.
+        p = ds_full.plan(index, a["params"]["attempt"])
+        full = renderer.render(ds_full.scene(p)).full_frame()
+        np.testing.assert_allclose(crop_and_resize(full["thickness"], a["crop_box"], (128, 96)), a["thickness"], atol=1e-5)
+
+
+def test_plan_is_a_pure_function_of_config_and_index(small_dataset):
+    _, config, _ = small_dataset
+    ds = synthetic.SyntheticDataset(config)
+    a = [ds.plan(i) for i in (7, 3, 11)]
+    b = [ds.plan(i) for i in (11, 3, 7)][::-1]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.world_from_camera, y.world_from_camera)
+        assert x.lights == y.lights and x.material == y.material and x.background_id == y.background_id
+    other = synthetic.SyntheticDataset({**config, "seed": 1})
+    assert not np.allclose(other.plan(7).world_from_camera, a[0].world_from_camera)
+
+
+def test_shard_alone_equals_shard_of_full_run_and_rerun_skips(small_dataset, tmp_path):
+    root, _, _ = small_dataset
+    cfg = write_config(tmp_path)
+    r = xsection("dataset", "--config", str(cfg), "--out", str(tmp_path / "one"), "--shards", "1", "--quiet")
+    assert r.returncode == 0, r.stderr
+    alone = read_all(tmp_path / "one")
+    assert list(alone) == ["shard-00001.h5"]
+    full = read_all(root)["shard-00001.h5"]
+    for name, value in alone["shard-00001.h5"].items():
+        if value.dtype.kind == "f":
+            np.testing.assert_array_equal(np.nan_to_num(value), np.nan_to_num(full[name]), err_msg=name)
+        else:
+            np.testing.assert_array_equal(value, full[name], err_msg=name)
+    assert not spec.read_manifest(tmp_path / "one")["complete"]
+    before = (tmp_path / "one" / "shards" / "shard-00001.h5").stat().st_mtime_ns
+    r = xsection("dataset", "--config", str(cfg), "--out", str(tmp_path / "one"), "--shards", "1", "--quiet")
+    assert r.returncode == 0 and "rendered 0" in r.stdout
+    assert (tmp_path / "one" / "shards" / "shard-00001.h5").stat().st_mtime_ns == before
+
+
+def test_killed_run_leaves_no_final_file_and_rerun_completes(tmp_path):
+    cfg = write_config(tmp_path, samples_per_shard=12, views_per_object=8)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "xsection.cli", "dataset", "--config", str(cfg), "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # Wait until the first shard is complete and the second one is being rendered, then SIGKILL.
+    deadline = time.time() + 240
+    first = out / "shards" / "shard-00000.h5"
+    while not first.exists() and time.time() < deadline:
+        time.sleep(0.2)
+    assert first.exists(), "first shard never finished"
+    time.sleep(0.5)  # well inside the ~2 s the 12 samples of the second shard take
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    finals = sorted(p.name for p in (out / "shards").glob("*.h5"))
+    assert "shard-00001.h5" not in finals
+    assert not (out / "manifest.json").exists()
+    r = xsection("dataset", "--config", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    result = validate_dataset(out)
+    assert result.ok and result.samples == 24, result.problems
+    assert not list((out / "shards").glob("*.tmp-*"))
+
+
+def test_validate_reports_corruption_with_file_and_field(small_dataset, tmp_path):
+    import shutil
+
+    root, _, _ = small_dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    shard = spec.shard_paths(copy)[1]
+    with h5py.File(shard, "a") as h5:
+        t = h5["thickness"][()]
+        t[2, 10, 10] = np.nan
+        h5["thickness"][...] = t
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["shards"][1]["sha256"] = spec.sha256_file(shard)  # consistent checksum: the content check must catch it
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    report = validate_dataset(copy)
+    assert not report.ok
+    assert any(str(shard) in p and "'thickness'" in p and "NaN" in p and "[2]" in p for p in report.problems)
+    shard.write_bytes(shard.read_bytes()[:100])
+    report = validate_dataset(copy)
+    assert any(str(shard) in p and "sha256" in p for p in report.problems)
+    r = xsection("validate", str(copy))
+    assert r.returncode == 1 and "INVALID" in r.stdout
+
+
+def test_bad_configs_fail_clearly_and_write_nothing(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("views_per_object: -3\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: field 'views_per_object'"):
+        load_config(bad)
+    bad.write_text("camera: {distance_m: [1.0, 0.5]}\n")
+    with pytest.raises(ConfigError, match=r"camera.distance_m"):
+        load_config(bad)
+    bad.write_text("lights: {colour: 3}\n")
+    with pytest.raises(ConfigError, match=r"field 'lights'.*colour"):
+        load_config(bad)
+    bad.write_text("objects: {type: folder, root: nowhere}\n")
+    out = tmp_path / "out"
+    r = xsection("dataset", "--config", str(bad), "--out", str(out), "--quiet")
+    assert r.returncode == 2 and "nowhere" in r.stderr
+    assert not out.exists() or not any(out.rglob("*.h5"))
+    corrupt = tmp_path / "corrupt.mat"
+    corrupt.write_bytes(b"MATLAB 5.0 MAT-file, but not really")
+    bad.write_text(f"background: {{type: nyu, path: {corrupt}}}\n")
+    r = xsection("dataset", "--config", str(bad), "--out", str(out), "--quiet")
+    assert r.returncode == 2 and "corrupt.mat" in r.stderr
+    assert not out.exists() or not any(out.rglob("*.h5"))
