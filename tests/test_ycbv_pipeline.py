@@ -1,0 +1,123 @@
+"""YCB-Video-aligned pipeline on a fixture in the exact real layout whose depth was rendered by Blender."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import scipy.io
+
+from dataset_spec import shards as spec
+from pipelines.crop import crop_and_resize
+from pipelines.validate import validate_dataset
+from pipelines.ycbv import YCBVideo, YCBVideoError
+from pipelines.ycbv_fixture import write_fixture
+from pipelines.ycbv_pipeline import YCBVConfig, YCBVPipeline, blender_depth_fn
+
+pytestmark = pytest.mark.blender
+
+WRONG = (60, 2)
+
+
+@pytest.fixture(scope="module")
+def fixture_root(tmp_path_factory, renderer):
+    root = tmp_path_factory.mktemp("ycbv")
+    info = write_fixture(root, videos=(1, 60), frames_per_video=3, depth_fn=blender_depth_fn,
+                         wrong_pose_frames={WRONG: {"object": 0, "translation_m": (0.03, 0.0, 0.0)}})
+    return root, info
+
+
+@pytest.fixture(scope="module")
+def dataset(fixture_root, tmp_path_factory):
+    root, _ = fixture_root
+    out = tmp_path_factory.mktemp("ycbv-out") / "ds"
+    pipeline = YCBVPipeline(root, YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100))
+    report = pipeline.run(out, progress=False)
+    return out, report, pipeline
+
+
+def load(out):
+    rows = []
+    for path in spec.shard_paths(out):
+        with h5py.File(path, "r") as h5:
+            for r in range(int(h5.attrs["num_samples"])):
+                rows.append(spec.read_sample(h5, r))
+    return rows
+
+
+def test_shards_pass_validate_and_carry_real_metadata(dataset):
+    out, report, pipeline = dataset
+    result = validate_dataset(out)
+    assert result.ok, result.problems
+    assert report["complete"] and report["frames_rendered"] == 6
+    manifest = spec.read_manifest(out)
+    assert manifest["source"] == "real" and manifest["object_names"] == YCBVideo(pipeline.data.root).classes
+    rows = load(out)
+    assert {int(r["sequence"]) for r in rows} == {1, 60}
+    assert all(r["frame"] >= 1 for r in rows)
+    with h5py.File(spec.shard_paths(out)[0], "r") as h5:
+        assert h5.attrs["source"] == "real"
+
+
+def test_alignment_is_submillimetre_and_flags_the_wrong_pose(dataset, fixture_root):
+    out, _, _ = dataset
+    _, info = fixture_root
+    wrong_class = info["wrong_pose_frames"][WRONG]["class_name"]
+    rows = load(out)
+    names = spec.read_manifest(out)["object_names"]
+    is_bad = [(int(r["sequence"]), int(r["frame"])) == WRONG and names[int(r["object_id"])] == wrong_class for r in rows]
+    good = [r for r, b in zip(rows, is_bad) if not b]
+    bad = [r for r, b in zip(rows, is_bad) if b]
+    assert len(bad) == 1
+    assert max(float(r["align_median_m"]) for r in good) < 1e-3
+    assert float(bad[0]["align_median_m"]) > 5e-3
+
+
+def test_alignment_threshold_filters_the_wrong_pose(fixture_root, tmp_path):
+    root, _ = fixture_root
+    pipeline = YCBVPipeline(root, YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100,
+                                             max_align_median_m=0.005))
+    report = pipeline.run(tmp_path / "filtered", progress=False)
+    assert report["stats"]["objects_rejected_alignment"] == 1
+
+
+def test_crops_are_pixel_aligned_with_the_label_mask(dataset, fixture_root):
+    out, _, pipeline = dataset
+    data = pipeline.data
+    for r in load(out)[:6]:
+        frame = data.read_frame(int(r["sequence"]), int(r["frame"]))
+        cls = int(r["object_id"]) + 1
+        expected = crop_and_resize(frame.label == cls, r["crop_box"], (128, 96), "mask")
+        np.testing.assert_array_equal(r["mask"], expected)
+        np.testing.assert_array_equal(r["rgb"], crop_and_resize(frame.rgb, r["crop_box"], (128, 96), "linear"))
+        # Rendered thickness lives on the object: almost all of it inside the real silhouette.
+        t = r["thickness"] > 0
+        assert (t & (r["mask"] == 1)).sum() >= 0.9 * t.sum()
+        assert r["thickness"][r["mask"] == 1].mean() > 0.01
+
+
+def test_bad_inputs_name_the_file(fixture_root, tmp_path, renderer):
+    import shutil
+
+    root, _ = fixture_root
+    broken = tmp_path / "broken"
+    shutil.copytree(root, broken)
+    data = YCBVideo(broken)
+    cls = data.read_frame(1, 1).objects[0].class_name
+    (broken / "models" / cls / "textured.obj").unlink()
+    pipeline = YCBVPipeline(broken, YCBVConfig(frames_per_video=1, videos=[1]))
+    with pytest.raises(YCBVideoError, match=f"{cls}"):
+        pipeline.run(tmp_path / "o1", progress=False)
+    assert not list((tmp_path / "o1").rglob("*.h5"))
+    meta = broken / "data" / "0060" / "000001-meta.mat"
+    m = scipy.io.loadmat(meta)
+    m["intrinsic_matrix"] = np.eye(4)
+    scipy.io.savemat(meta, {k: v for k, v in m.items() if not k.startswith("__")})
+    with pytest.raises(YCBVideoError, match=r"000001-meta.mat.*intrinsic_matrix"):
+        YCBVPipeline(broken, YCBVConfig(frames_per_video=3, videos=[60])).run(tmp_path / "o2", progress=False)
+    import cv2
+
+    depth = broken / "data" / "0060" / "000002-depth.png"
+    cv2.imwrite(str(depth), np.zeros((240, 320), np.uint16))
+    with pytest.raises(YCBVideoError, match=r"000002-depth.png"):
+        data.read_frame(60, 2)
