@@ -62,6 +62,20 @@ class SyntheticDataset:
         self.config_hash = spec.config_hash(_hashed_config(config))
         self.crop_size = (config["crop"]["width"], config["crop"]["height"])
         self._meshes: dict[int, tuple] = {}
+        self._fitted_backgrounds: dict[int, tuple] = {}
+
+    def background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
+        """(rgb (H, W, 3) uint8, depth (H, W) float32 m, id) of a background fitted to the render size.
+
+        Kept in a small cache: procedural frames cost tens of ms to ray-cast and NYU frames a file read.
+        """
+        if background_id not in self._fitted_backgrounds:
+            if len(self._fitted_backgrounds) >= 64:
+                self._fitted_backgrounds.pop(next(iter(self._fitted_backgrounds)))
+            bg = self.backgrounds.get(background_id)
+            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height)
+            self._fitted_backgrounds[background_id] = (rgb, depth, bg.id)
+        return self._fitted_backgrounds[background_id]
 
     @property
     def num_samples(self) -> int:
@@ -141,11 +155,11 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     t = time.perf_counter()
     box = crop.crop_box_4x3(silhouette, ds.config["crop"]["margin"])
     if ds.backgrounds is not None:
-        bg = ds.backgrounds.get(p.background_id)
-        bg_rgb, bg_depth = compose.fit_background(bg.rgb, bg.depth_m, ds.width, ds.height)
+        bg_rgb, bg_depth, bg_id = ds.background(p.background_id)
     else:
         bg_rgb = np.zeros((ds.height, ds.width, 3), np.uint8)
         bg_depth = np.zeros((ds.height, ds.width), np.float32)
+        bg_id = None
     c = ds.config["compose"]
     rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], silhouette, bg_rgb, bg_depth,
                                           region=box, min_gap_m=c["min_gap_m"])
@@ -166,7 +180,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         "seed": p.seed, "sample_index": index, "split": SPLIT_CODE[p.split], "visible_px": int(silhouette.sum()),
         "sequence": -1, "frame": -1, "align_median_m": np.float32("nan"), "align_p90_m": np.float32("nan"),
         "params": {**p.params(), "attempt": attempt, "background_shift_m": shift,
-                   "background": ds.backgrounds.get(p.background_id).id if ds.backgrounds is not None else None,
+                   "background": bg_id,
                    "render_region": list(result.crop)},
     }
     timings["crop"] += time.perf_counter() - t
