@@ -219,3 +219,47 @@ def read_sample(h5, row: int, fields: Iterable[str] | None = None) -> dict:
         else:
             out[name] = np.asarray(value)
     return out
+
+
+def markdown() -> str:
+    """``SPEC.md``: the human-readable form of this module's tables."""
+    lines = [f"# Shard spec, version {SPEC_VERSION}", "",
+             "Machine-readable source: `shards.py` in this folder (`FIELDS`, `FILE_ATTRS`); the writer (`write_shard`), the",
+             "validator (`xsection validate`) and every reader (the trainer's `ShardDataset`, `xsection preview`) use it.",
+             "This page is generated from it (`python -m dataset_spec.shards --markdown`).", "",
+             "## Folder", "", "```",
+             "DIR/manifest.json            written last; lists complete shards with sha256, sample and split counts",
+             "DIR/shards/shard-00000.h5    N samples; written as shard-00000.h5.tmp-<pid>, renamed when complete",
+             "DIR/previews/                contact_sheet.png, thickness_histogram.png, stats.json (xsection preview)", "```", "",
+             "Manifest fields: `spec_version`, `source` (`synthetic` | `real`), `config`, `config_hash`, `object_names`",
+             "(`object_id` indexes it), `crop_width`, `crop_height`, `planned_shards`, `complete`, `num_samples`,",
+             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}}`.", "",
+             "## Datasets (leading axis N = samples in the shard)", "",
+             "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
+             "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]
+    for f in FIELDS:
+        shape = "(" + ", ".join(str(s) for s in f.shape) + ("," if len(f.shape) == 1 else "") + ")"
+        rng = "" if f.low is None and f.high is None else f"[{'' if f.low is None else f.low}, {'' if f.high is None else f.high}]"
+        dtype = "UTF-8 string (JSON)" if f.dtype == "json" else f.dtype
+        lines.append(f"| `{f.name}` | {dtype} | {shape} | {f.unit} | {rng} | {f.doc} |")
+    lines += ["", "## File attributes", "", "| name | meaning |", "|---|---|"]
+    lines += [f"| `{k}` | {v} |" for k, v in FILE_ATTRS.items()]
+    lines += ["| `num_samples`, `crop_width`, `crop_height` | written by `write_shard` |", "",
+              "## Conventions", "",
+              "- `crop_box` is in full-frame pixel-corner coordinates; crop pixel centre `(a, b)` maps to full-frame centre",
+              "  `u = x0 + (a + 0.5) (x1 - x0) / W - 0.5` (`pipelines/crop.py`). Boxes may leave the frame (zero padding).",
+              "- `rgb`, `depth` and `thickness` crops are bilinear resamples (the paper's); depth interpolates over valid",
+              "  pixels only, so holes stay 0 and never blend into fake near depths. `mask` is bilinear coverage >= 0.5.",
+              "- Synthetic depth is composited: the background is shifted back so the object sits in front of it.",
+              "- Real (YCB-Video) crops keep the sensor's holes (0) for test-time inpainting; `align_*` give the agreement",
+              "  of the rendered model depth with the real depth for that object.", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] == ["--markdown"]:
+        sys.stdout.write(markdown())
+    else:
+        sys.exit("usage: python -m dataset_spec.shards --markdown > dataset_spec/SPEC.md")

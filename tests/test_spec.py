@@ -1,0 +1,67 @@
+"""The shard spec: its document matches the code, the writer enforces it, the crop geometry is exact."""
+
+import numpy as np
+import pytest
+
+from dataset_spec import shards as spec
+from pipelines import crop
+
+
+def test_spec_md_is_generated_from_the_code():
+    from pathlib import Path
+
+    doc = (Path(spec.__file__).with_name("SPEC.md")).read_text()
+    assert doc == spec.markdown(), "dataset_spec/SPEC.md is stale: python -m dataset_spec.shards --markdown > dataset_spec/SPEC.md"
+
+
+def _sample(**changes):
+    s = {f.name: np.zeros(spec.field_shape(f, 8, 6), f.dtype if f.dtype != "json" else None) if f.dtype != "json" else {}
+         for f in spec.FIELDS}
+    s.update(changes)
+    return s
+
+
+def test_writer_rejects_wrong_shapes_and_nans_and_leaves_nothing(tmp_path):
+    path = tmp_path / "s.h5"
+    with pytest.raises(spec.SpecError, match=r"s.h5: sample 0: field 'depth' has shape \(5, 8\)"):
+        spec.write_shard(path, [_sample(depth=np.zeros((5, 8), np.float32))], {}, 8, 6)
+    with pytest.raises(spec.SpecError, match=r"field 'thickness' contains NaN"):
+        spec.write_shard(path, [_sample(thickness=np.full((6, 8), np.nan, np.float32))], {}, 8, 6)
+    assert not list(tmp_path.iterdir())
+    digest = spec.write_shard(path, [_sample(), _sample()], {"source": "synthetic"}, 8, 6)
+    assert digest == spec.sha256_file(path) and [p.name for p in tmp_path.iterdir()] == ["s.h5"]
+
+
+def test_crop_box_is_4x3_and_crop_paste_round_trips():
+    mask = np.zeros((60, 80), bool)
+    mask[10:30, 20:70] = True  # 50 x 20 px
+    box = crop.crop_box_4x3(mask)
+    x0, y0, x1, y1 = box
+    assert (x1 - x0) / (y1 - y0) == pytest.approx(4 / 3)
+    assert (x0, x1) == (20, 70) and (y0 + y1) / 2 == 20
+    # Exact integer scale: cropping then pasting back returns the same pixels.
+    img = np.random.default_rng(0).random((60, 80)).astype(np.float32)
+    box2 = (16.0, 8.0, 48.0, 32.0)  # 32 x 24 -> 32 x 24 crop (identity scale)
+    c = crop.crop_and_resize(img, box2, (32, 24))
+    np.testing.assert_array_equal(c, img[8:32, 16:48])
+    back = crop.paste_back(c, box2, (80, 60))
+    np.testing.assert_array_equal(back[8:32, 16:48], img[8:32, 16:48])
+    assert back[:8].max() == 0 and back[:, :16].max() == 0
+
+
+def test_crop_intrinsics_project_consistently():
+    K = np.array([[500.0, 0, 320], [0, 510.0, 240], [0, 0, 1]])
+    box = (100.0, 50.0, 300.0, 200.0)
+    Kc = crop.crop_intrinsics(K, box, (128, 96))
+    p = np.array([0.05, -0.02, 0.8])
+    u, v = K[0, 0] * p[0] / p[2] + K[0, 2], K[1, 1] * p[1] / p[2] + K[1, 2]
+    a, b = Kc[0, 0] * p[0] / p[2] + Kc[0, 2], Kc[1, 1] * p[1] / p[2] + Kc[1, 2]
+    M = crop.crop_to_frame_matrix(box, (128, 96))
+    np.testing.assert_allclose(M @ [a, b, 1], [u, v])
+
+
+def test_depth_resize_never_invents_near_depths_at_holes():
+    d = np.full((40, 40), 2.0, np.float32)
+    d[:, 20:] = 0  # half the frame missing
+    c = crop.crop_and_resize(d, (0.0, 0.0, 40.0, 40.0), (13, 13), "depth")
+    assert set(np.unique(c)) <= {0.0, 2.0}
