@@ -1,0 +1,142 @@
+"""Tabletop sequences for fusion experiments: embedded objects on a table, a camera orbit, ground truth per frame.
+
+Each frame is rendered with the render core (RGB, depth, instance ids, thickness) and stored as
+``frames/<i:06d>.npz`` (keys ``rgb``, ``depth``, ``depth_clean``, ``instance``, ``thickness``, ``K``,
+``world_from_camera``); ``sequence.json`` lists the objects with their meshes and poses (for the solid
+ground-truth voxelisation) and which instance id is the table (``table_instance``), so fusion can be restricted
+to the objects as in the paper's evaluation. Optional Kinect-like depth noise and holes go into ``depth``;
+``depth_clean`` keeps the exact render.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from dataset_spec.shards import write_json_atomic
+from xsection.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
+
+from .compose import corrupt_depth
+
+SLOTS = ((-0.12, -0.06), (0.10, -0.08), (0.0, 0.10), (-0.16, 0.12), (0.17, 0.08), (0.02, -0.18))
+
+
+@dataclass
+class TabletopConfig:
+    objects: tuple = ("master_chef_can", "cracker_box", "bowl", "mustard_bottle")
+    frames: int = 50  # the paper fuses the first 50 frames of each sequence
+    width: int = 640
+    height: int = 480
+    radius_m: float = 0.75
+    height_m: float = 0.45
+    arc_deg: float = 180.0
+    samples: int = 8
+    seed: int = 0
+    depth_noise_m: float = 0.0
+    hole_fraction: float = 0.0
+    render_rgb: bool = True
+
+
+def _table_mesh(folder: Path) -> Path:
+    import trimesh
+
+    path = folder / "table.ply"
+    if not path.exists():
+        trimesh.creation.box(extents=(1.2, 0.9, 0.04)).export(path)
+    return path
+
+
+def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], dict]:
+    """The per-frame scenes and the sequence description (objects, poses, table id)."""
+    from .objects import embedded_objects
+
+    models = {m.name: m for m in embedded_objects()}
+    missing = [n for n in config.objects if n not in models]
+    if missing:
+        raise ValueError(f"tabletop objects {missing} are not embedded objects; choose from {sorted(models)}")
+    if len(config.objects) > len(SLOTS):
+        raise ValueError(f"at most {len(SLOTS)} objects fit on the table")
+    rng = np.random.default_rng(config.seed)
+    objects, described = [], []
+    for name, (x, y) in zip(config.objects, SLOTS):
+        m = models[name]
+        yaw = rng.uniform(0, 2 * np.pi)
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]]
+        T[:3, 3] = (x, y, m.extent_m[2] / 2 + 1e-4)
+        objects.append(ObjectSpec(m.mesh_path, T, name, m.texture_path,
+                                  {"roughness": 0.6, "value_scale": 1.0}))
+        described.append({"name": name, "mesh": str(m.mesh_path), "world_from_object": T.tolist(),
+                          "instance": len(objects)})
+    table_T = np.eye(4)
+    table_T[2, 3] = -0.02
+    objects.append(ObjectSpec(_table_mesh(folder), table_T, "table", None, {"color": (0.55, 0.45, 0.35), "roughness": 0.8}))
+    K = scale_intrinsics(np.array(YCBV_K_0000_0059), config.width / 640)
+    camera = PinholeCamera(K, config.width, config.height)
+    lights = [LightSpec(np.array([0.6, -0.5, 1.2]), "point", (1.0, 0.97, 0.9), 120.0, 0.2),
+              LightSpec(np.array([-0.7, 0.4, 1.0]), "point", (0.9, 0.95, 1.0), 60.0, 0.2)]
+    scenes = []
+    start = rng.uniform(0, 2 * np.pi)
+    for i in range(config.frames):
+        a = start + np.radians(config.arc_deg) * i / max(config.frames - 1, 1)
+        eye = [config.radius_m * np.cos(a), config.radius_m * np.sin(a), config.height_m]
+        passes = ("rgb", "depth", "instance", "thickness") if config.render_rgb else ("depth", "instance", "thickness")
+        scenes.append(Scene(camera, look_at(eye, [0.0, 0.0, 0.05]), objects, lights,
+                            RenderSettings(samples=config.samples, seed=config.seed + i, denoise=True, passes=passes),
+                            source=f"tabletop frame {i}"))
+    description = {"config": asdict(config), "K": K.tolist(), "width": config.width, "height": config.height,
+                   "objects": described, "table_instance": len(objects),
+                   "table": {"mesh": str(_table_mesh(folder)), "world_from_object": table_T.tolist()}}
+    return scenes, description
+
+
+def render_sequence(config: TabletopConfig, out: Path, progress: bool = True) -> Path:
+    """Render every frame into ``out`` (skipping frames already there); returns ``out``."""
+    from tqdm import tqdm
+
+    from blender_addon.renderer import BlenderRenderer
+
+    out = Path(out)
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    scenes, description = sequence_scenes(config, out)
+    renderer = BlenderRenderer.shared()
+    for i, scene in enumerate(tqdm(scenes, unit="frame", disable=not progress, file=sys.stderr, desc="tabletop")):
+        path = out / "frames" / f"{i:06d}.npz"
+        if path.exists():
+            continue
+        r = renderer.render(scene)
+        depth = r.depth
+        if config.depth_noise_m > 0 or config.hole_fraction > 0:
+            depth = corrupt_depth(depth, r.instance > 0, np.random.default_rng([config.seed, i]),
+                                  config.depth_noise_m, config.hole_fraction)
+        arrays = {"depth": depth, "depth_clean": r.depth, "instance": r.instance, "thickness": r.thickness,
+                  "K": scene.camera.K, "world_from_camera": scene.world_from_camera}
+        if r.rgb is not None:
+            arrays["rgb"] = r.rgb
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(path)
+    write_json_atomic(out / "sequence.json", description)
+    return out
+
+
+def load_frames(folder: Path, limit: int | None = None):
+    """Yield dicts of arrays for the frames of a rendered sequence, in order."""
+    paths = sorted((Path(folder) / "frames").glob("[0-9]*.npz"))[:limit]
+    if not paths:
+        raise FileNotFoundError(f"{folder}/frames: no frames (render the sequence first)")
+    for p in paths:
+        with np.load(p) as z:
+            yield {k: z[k] for k in z.files}
+
+
+def load_description(folder: Path) -> dict:
+    path = Path(folder) / "sequence.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing (render the sequence first)")
+    return json.loads(path.read_text())
