@@ -297,6 +297,57 @@ def run(config: dict, out: Path, shards: list[int] | None = None, workers: int =
             "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
 
 
+def run_on_slurm(config: dict, out: Path, shards: list[int] | None = None, tasks: int = 4,
+                 partition: str | None = None, cpus_per_task: int | None = None, timeout_min: int = 240,
+                 mem_gb: float | None = None) -> dict:
+    """Render the shards as a SLURM array job (one Blender session per task), wait, then write the manifest.
+
+    Task ``i`` renders shards ``i, i + tasks, ...``; each shard is atomic, so a failed or preempted task is
+    simply resubmitted by running the same command again (complete shards are skipped). Job logs go to
+    ``out/slurm/``.
+    """
+    import submitit
+
+    out = Path(out)
+    ds = SyntheticDataset(config)
+    shard_list = list(range(ds.num_shards)) if shards is None else list(shards)
+    pending = [k for k in shard_list if not shard_is_complete(out / spec.SHARD_DIR / spec.shard_name(k), ds, k)]
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    timings: dict = defaultdict(float)
+    if pending:
+        tasks = max(1, min(tasks, len(pending)))
+        chunks = [pending[i::tasks] for i in range(tasks)]
+        executor = submitit.AutoExecutor(folder=out / "slurm", cluster="slurm")
+        params = {"slurm_array_parallelism": tasks, "timeout_min": timeout_min, "name": f"xsection-{config['name']}"}
+        if partition:
+            params["slurm_partition"] = partition
+        if cpus_per_task:
+            params["cpus_per_task"] = cpus_per_task
+        if mem_gb:
+            params["mem_gb"] = mem_gb
+        executor.update_parameters(**params)
+        cfg = {**config, "render": {**config["render"], "threads": config["render"]["threads"] or cpus_per_task}}
+        jobs = executor.map_array(render_shards, [cfg] * tasks, [out] * tasks, chunks, [False] * tasks)
+        print(f"submitted SLURM array job {jobs[0].job_id.split('_')[0]} ({tasks} tasks, {len(pending)} shards); "
+              f"logs in {out / 'slurm'}", file=sys.stderr)
+        failures = []
+        for job in jobs:
+            try:
+                for k, v in job.result().items():
+                    timings[k] += v
+            except Exception as exc:  # submitit re-raises the task's exception with its log path
+                failures.append(f"task {job.job_id}: {exc}")
+        if failures:
+            write_manifest(out, ds)
+            raise RuntimeError("SLURM tasks failed (complete shards are kept; rerun to finish):\n" + "\n".join(failures))
+    wall = time.perf_counter() - t0
+    manifest = write_manifest(out, ds)
+    n = timings.get("samples", 0)
+    return {"out": str(out), "samples_rendered": int(n), "wall_s": wall, "crops_per_s": n / wall if n else 0.0,
+            "timings_s": dict(timings), "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
+
+
 def cli_add_arguments(p) -> None:
     p.add_argument("--config", help="YAML or JSON config (dataset_spec/config.schema.json); "
                                     "default: the embedded default objects and backgrounds")
@@ -309,6 +360,13 @@ def cli_add_arguments(p) -> None:
     p.add_argument("--workers", type=int, default=1, help="parallel Blender processes (default 1)")
     p.add_argument("--preview", action="store_true", help="write previews/contact_sheet.png and stats afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    slurm = p.add_argument_group("cluster (SLURM, through submitit)")
+    slurm.add_argument("--slurm", action="store_true", help="render as a SLURM array job and wait for it")
+    slurm.add_argument("--slurm-tasks", type=int, default=4, help="array tasks (default 4)")
+    slurm.add_argument("--slurm-partition", help="partition (default: the cluster's default)")
+    slurm.add_argument("--slurm-cpus", type=int, help="CPUs per task (also Cycles' thread count)")
+    slurm.add_argument("--slurm-timeout-min", type=int, default=240, help="time limit per task in minutes")
+    slurm.add_argument("--slurm-mem-gb", type=float, help="memory per task")
 
 
 def config_from_args(args) -> dict:
@@ -324,7 +382,11 @@ def config_from_args(args) -> dict:
 
 def cli_run(args) -> int:
     config = config_from_args(args)
-    report = run(config, Path(args.out), args.shards, args.workers, progress=not args.quiet)
+    if args.slurm:
+        report = run_on_slurm(config, Path(args.out), args.shards, args.slurm_tasks, args.slurm_partition,
+                              args.slurm_cpus, args.slurm_timeout_min, args.slurm_mem_gb)
+    else:
+        report = run(config, Path(args.out), args.shards, args.workers, progress=not args.quiet)
     t = report["timings_s"]
     stages = {k: v for k, v in t.items() if k not in ("samples", "skipped_shards")}
     busy = sum(stages.values()) or 1.0
