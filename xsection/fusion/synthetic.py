@@ -1,0 +1,157 @@
+"""Analytic depth and thickness of spheres, boxes and planes (test scenes and benchmarks, no renderer needed).
+
+Every ray is the pixel-centre ray of :func:`xsection.camera.pixel_rays`, scaled so that its z is 1: the ray
+parameter ``s`` of a hit *is* the planar depth of that hit, and a thickness is a difference of two such
+parameters, i.e. ``z_exit - z_entry`` along the same pixel ray, exactly the project's thickness convention.
+
+Only hits in front of the camera count (``s > 0``); a camera inside a primitive does not see it. The thickness of
+a pixel is that of the primitive it sees first (the first exit of the same object; later surfaces are ignored by
+design). Planes are surfaces without an interior: their pixels get depth and thickness 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from xsection.camera import check_intrinsics, check_pose, look_at, pixel_rays
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A solid sphere: ``center`` (3,) metres in the world frame, ``radius`` metres."""
+
+    center: tuple
+    radius: float
+
+
+@dataclass(frozen=True)
+class Box:
+    """A solid box: ``half_extents`` (3,) metres along its own axes, placed by ``world_from_box`` (4, 4)."""
+
+    half_extents: tuple
+    world_from_box: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+@dataclass(frozen=True)
+class Plane:
+    """An infinite plane through ``point`` (3,) with normal ``normal`` (3,), world frame; a surface, no interior."""
+
+    point: tuple
+    normal: tuple
+
+
+@dataclass
+class Frame:
+    """One synthetic RGB-D-T frame.
+
+    - ``depth``: (H, W) float32 planar depth in metres, 0 where the ray hits nothing.
+    - ``thickness``: (H, W) float32 metres, ``z_exit - z_entry`` of the first primitive hit, 0 on planes and
+      background.
+    - ``instance``: (H, W) int32, 1-based index of the primitive hit in the order spheres, boxes, planes; 0 = none.
+    - ``K`` (3, 3) float64 and ``world_from_camera`` (4, 4) float64 as passed in.
+    """
+
+    depth: np.ndarray
+    thickness: np.ndarray
+    instance: np.ndarray
+    K: np.ndarray
+    world_from_camera: np.ndarray
+
+
+def _sphere_hits(o, d, sphere):
+    """Ray parameters (entry, exit) of rays ``o + s d`` through a sphere; NaN where missed. o (3,), d (N, 3)."""
+    c = np.asarray(sphere.center, dtype=np.float64) - o
+    a = np.einsum("ij,ij->i", d, d)
+    b = d @ c
+    disc = b * b - a * (c @ c - float(sphere.radius) ** 2)
+    with np.errstate(invalid="ignore"):
+        root = np.sqrt(disc)
+    s0, s1 = (b - root) / a, (b + root) / a
+    miss = ~(disc > 0)
+    s0[miss] = np.nan
+    s1[miss] = np.nan
+    return s0, s1
+
+
+def _box_hits(o, d, box):
+    """Slab-method ray parameters (entry, exit) through an oriented box; NaN where missed."""
+    T = check_pose(box.world_from_box, "Box.world_from_box")
+    Ti = np.linalg.inv(T)
+    ob = Ti[:3, :3] @ o + Ti[:3, 3]
+    db = d @ Ti[:3, :3].T
+    h = np.asarray(box.half_extents, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0 = (-h - ob) / db
+        t1 = (h - ob) / db
+    lo = np.nanmax(np.minimum(t0, t1), axis=1)
+    hi = np.nanmin(np.maximum(t0, t1), axis=1)
+    miss = ~(hi > lo)
+    lo[miss] = np.nan
+    hi[miss] = np.nan
+    return lo, hi
+
+
+def _plane_hits(o, d, plane):
+    n = np.asarray(plane.normal, dtype=np.float64)
+    p = np.asarray(plane.point, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = ((p - o) @ n) / (d @ n)
+    s[~np.isfinite(s)] = np.nan
+    return s, s
+
+
+def render(K, width, height, world_from_camera, spheres=(), boxes=(), planes=()) -> Frame:
+    """Render analytic depth / thickness / instance images of the given primitives.
+
+    ``K`` (3, 3) pixels, ``width``/``height`` pixels, ``world_from_camera`` (4, 4) metres (OpenCV axes).
+    Returns a :class:`Frame`.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    check_intrinsics(K, width, height, where="render")
+    T = check_pose(world_from_camera, "world_from_camera")
+    rays = pixel_rays(K, width, height).reshape(-1, 3)
+    o = T[:3, 3]
+    d = rays @ T[:3, :3].T  # world-frame directions, still parameterised by camera-frame z
+    n = d.shape[0]
+    best = np.full(n, np.inf)
+    thick = np.zeros(n)
+    inst = np.zeros(n, dtype=np.int32)
+    prims = [(_sphere_hits, s, True) for s in spheres] + [(_box_hits, b, True) for b in boxes]
+    prims += [(_plane_hits, p, False) for p in planes]
+    for index, (hit, prim, solid) in enumerate(prims, start=1):
+        s0, s1 = hit(o, d, prim)
+        ok = (s0 > 0) & (s0 < best)
+        best[ok] = s0[ok]
+        thick[ok] = (s1 - s0)[ok] if solid else 0.0
+        inst[ok] = index
+    depth = np.where(np.isfinite(best), best, 0.0)
+    return Frame(
+        depth=depth.reshape(height, width).astype(np.float32),
+        thickness=thick.reshape(height, width).astype(np.float32),
+        instance=inst.reshape(height, width),
+        K=K,
+        world_from_camera=T,
+    )
+
+
+def orbit_poses(target, radius, n, elevation_deg=30.0, up=(0.0, 0.0, 1.0), start_deg=0.0) -> list[np.ndarray]:
+    """``n`` (4, 4) ``world_from_camera`` poses on a circle of ``radius`` metres around ``target``, looking at it.
+
+    The circle lies ``elevation_deg`` above the plane through ``target`` normal to ``up`` (world z by default).
+    """
+    target = np.asarray(target, dtype=np.float64)
+    up = np.asarray(up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    el = np.deg2rad(elevation_deg)
+    poses = []
+    for i in range(n):
+        az = np.deg2rad(start_deg) + 2.0 * np.pi * i / n
+        eye = target + radius * (np.cos(el) * (np.cos(az) * e1 + np.sin(az) * e2) + np.sin(el) * up)
+        poses.append(look_at(eye, target, up))
+    return poses
