@@ -140,3 +140,28 @@ def load_description(folder: Path) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"{path}: missing (render the sequence first)")
     return json.loads(path.read_text())
+
+
+def cli_add_arguments(p) -> None:
+    d = TabletopConfig()
+    p.add_argument("--out", required=True, help="sequence folder (frames/*.npz, sequence.json)")
+    p.add_argument("--objects", nargs="+", default=list(d.objects), help=f"embedded objects (default {' '.join(d.objects)})")
+    p.add_argument("--frames", type=int, default=d.frames, help=f"frames on the orbit (default {d.frames})")
+    p.add_argument("--width", type=int, default=d.width)
+    p.add_argument("--height", type=int, default=d.height)
+    p.add_argument("--arc-deg", type=float, default=d.arc_deg, help="orbit arc in degrees")
+    p.add_argument("--samples", type=int, default=d.samples, help="RGB samples per pixel")
+    p.add_argument("--no-rgb", action="store_true", help="data passes only (faster)")
+    p.add_argument("--depth-noise", type=float, default=0.0, help="depth noise std at 1 m (metres)")
+    p.add_argument("--holes", type=float, default=0.0, help="fraction of silhouette-edge pixels that lose depth")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+
+
+def cli_run(args) -> int:
+    cfg = TabletopConfig(tuple(args.objects), args.frames, args.width, args.height, arc_deg=args.arc_deg,
+                         samples=args.samples, seed=args.seed, depth_noise_m=args.depth_noise,
+                         hole_fraction=args.holes, render_rgb=not args.no_rgb)
+    out = render_sequence(cfg, Path(args.out), progress=not args.quiet)
+    print(f"wrote {out}: {args.frames} frames and sequence.json")
+    return 0

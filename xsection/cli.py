@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module in (("dataset", "pipelines.synthetic:cli"), ("dataset-ycbv", "pipelines.ycbv_pipeline:cli"),
                          ("validate", "pipelines.validate:cli"), ("preview", "pipelines.dataset_preview:cli"),
                          ("train", "xsection.trainer.cli:train"), ("eval", "xsection.trainer.cli:evaluate"),
-                         ("predict", "xsection.trainer.cli:predict"), ("fuse", "xsection.fusion.cli:fuse"),
+                         ("predict", "xsection.trainer.cli:predict"), ("fuse", "xsection.fusion.sequence:fuse"), ("tabletop", "pipelines.tabletop:cli"),
                          ("demo", "xsection.demo")):
         _add_lazy(sub, name, module)
     return parser
@@ -88,7 +88,8 @@ _HELP = {
     "train": "train the X-Section network on shards",
     "eval": "2-D evaluation (the paper's Table 1) of a checkpoint",
     "predict": "predict full-frame thickness maps from frames and instance masks",
-    "fuse": "fuse depth (+ thickness) frames into a TSDF volume and evaluate",
+    "fuse": "fuse a tabletop sequence with DF, GT and predicted thickness; the paper's Table 3 and Figure 8",
+    "tabletop": "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)",
     "demo": "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report",
 }
 

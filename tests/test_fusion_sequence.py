@@ -1,0 +1,28 @@
+"""Fusion on tabletop sequences rendered by Blender: thickness fusion against depth-only fusion (the paper's pattern)."""
+
+import json
+
+import pytest
+
+from pipelines.tabletop import TabletopConfig, render_sequence
+from xsection.fusion.sequence import evaluate_sequence
+
+pytestmark = pytest.mark.blender
+
+
+@pytest.mark.parametrize("noise", [False, True], ids=["clean", "noise+holes"])
+def test_gt_thickness_doubles_iou_and_recall_of_df(renderer, tmp_path, noise):
+    cfg = TabletopConfig(frames=12, width=320, height=240, render_rgb=False, arc_deg=150,
+                         depth_noise_m=0.002 if noise else 0.0, hole_fraction=0.3 if noise else 0.0)
+    seq = render_sequence(cfg, tmp_path / "seq", progress=False)
+    result = evaluate_sequence(seq, tmp_path / "report", frames=12, progress=False)
+    df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
+    assert ours["iou"] >= 2 * df["iou"], result["table"]
+    assert ours["recall"] >= 2 * df["recall"], result["table"]
+    assert ours["precision"] >= df["precision"] - 0.05, result["table"]
+    assert ours["iou"] > 0.5
+    written = {p.name for p in (tmp_path / "report").iterdir()}
+    assert {"report.md", "metrics_gt_thickness.csv", "curves_gt_thickness.png", "summary.json"} <= written
+    assert any(n.startswith("mesh_") and n.endswith(".ply") for n in written)
+    rows = json.loads((tmp_path / "report" / "metrics_gt_thickness.json").read_text())
+    assert "occupancy_rule" in json.dumps(rows)

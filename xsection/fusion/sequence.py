@@ -1,0 +1,130 @@
+"""Fuse a rendered tabletop sequence (``pipelines.tabletop``) with three thickness sources and compare them.
+
+- **DF**: depth only (the baseline);
+- **Ours (GT thickness)**: the rendered ground-truth thickness, the upper bound of the method;
+- **Ours (predicted)**: thickness maps predicted by the trainer (``xsection predict``), if given.
+
+As in the paper's evaluation only the objects are fused (depth masked by their instance ids, the table left
+out), and the ground truth is the solid voxelisation of the object meshes at their poses on the TSDF grid.
+Outputs: ``report.md`` (the paper's Table 3 layout, one column per method), ``metrics.csv``/``.json`` per
+frame, ``curves.png`` (the paper's Figure 8: metric against frames fused) and the final meshes as PLY.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from xsection.fusion.groundtruth import voxelize_meshes
+from xsection.fusion.metrics import FusionEvaluator, occupancy_metrics
+from xsection.fusion.volume import VoxelGrid
+
+
+def sequence_grid(description: dict, voxel_size: float, margin_m: float = 0.03) -> tuple[VoxelGrid, list, list]:
+    """A grid around the union of the objects' bounding boxes; returns (grid, meshes, poses)."""
+    import trimesh
+
+    meshes, poses, corners = [], [], []
+    for o in description["objects"]:
+        m = trimesh.load(o["mesh"], force="mesh")
+        m.merge_vertices(merge_tex=True, merge_norm=True)  # OBJ UV seams split vertices; solidity is geometric
+        T = np.array(o["world_from_object"])
+        meshes.append(m)
+        poses.append(T)
+        c = trimesh.bounds.corners(m.bounds)
+        corners.append(c @ T[:3, :3].T + T[:3, 3])
+    pts = np.concatenate(corners)
+    return VoxelGrid.from_bounds(pts.min(0) - margin_m, pts.max(0) + margin_m, voxel_size), meshes, poses
+
+
+def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path | None = None, frames: int = 50,
+                      voxel_size: float = 0.004, truncation_voxels: float = 2.0, rule: str = "paper",
+                      progress: bool = True) -> dict:
+    """Run the comparison and write the report; returns ``{"table": {method: {iou, precision, recall}}, ...}``."""
+    import sys
+
+    from tqdm import tqdm
+
+    from pipelines.tabletop import load_description, load_frames
+    from xsection.preview import write_png
+
+    sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    description = load_description(sequence_dir)
+    grid, meshes, poses = sequence_grid(description, voxel_size)
+    gt = voxelize_meshes(meshes, grid, poses, names=[o["name"] for o in description["objects"]])
+    tau = truncation_voxels * voxel_size
+    object_ids = [o["instance"] for o in description["objects"]]
+    with_gt = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01)
+    with_pred = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01) if predictions_dir else None
+    frame_list = list(load_frames(sequence_dir, frames))
+    for i, f in enumerate(tqdm(frame_list, unit="frame", desc="fusing", disable=not progress, file=sys.stderr)):
+        mask = np.isin(f["instance"], object_ids)
+        thickness = np.where(mask, f["thickness"], 0.0).astype(np.float32)
+        with_gt.add_frame(f["depth"], f["K"], f["world_from_camera"], thickness, mask=mask, frame_id=i)
+        if with_pred is not None:
+            pred_path = Path(predictions_dir) / f"{i:06d}.npz"
+            if not pred_path.exists():
+                raise FileNotFoundError(f"{pred_path}: no prediction for frame {i} (run xsection predict on the sequence)")
+            with np.load(pred_path) as z:
+                pred = np.where(mask, z["thickness"], 0.0).astype(np.float32)
+            with_pred.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i)
+
+    methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}
+    if with_pred is not None:
+        methods["Ours (predicted)"] = (with_pred, "ours")
+    table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
+    final = {name: occupancy_metrics(getattr(ev, key).occupancy(rule), gt).__dict__ for name, (ev, key) in methods.items()}
+    settings = with_gt.settings
+    rows = ["| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
+    for metric in ("iou", "precision", "recall"):
+        rows.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
+                                        *(f"{table[m][metric]:.3f}" for m in methods)]) + " |")
+    report = [f"# Fusion of {sequence_dir.name}: {len(frame_list)} frames", "",
+              "Mean over the frames fused so far, after each frame (the paper's Table 3 averages the first 50 frames).", "",
+              *rows, "", "After the last frame:", "",
+              "| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
+    for metric in ("iou", "precision", "recall"):
+        report.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
+                                          *(f"{final[m][metric]:.3f}" for m in methods)]) + " |")
+    report += ["", f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
+               f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
+               f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
+               f"- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
+    (out_dir / "report.md").write_text("\n".join(report))
+    with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
+    with_gt.to_json(out_dir / "metrics_gt_thickness.json")
+    with_gt.plot(out_dir / "curves_gt_thickness.png", title="DF vs Ours (GT thickness)")
+    if with_pred is not None:
+        with_pred.to_csv(out_dir / "metrics_predicted.csv")
+        with_pred.plot(out_dir / "curves_predicted.png", title="DF vs Ours (predicted thickness)")
+    for name, (ev, key) in methods.items():
+        vol = getattr(ev, key)
+        try:
+            vol.extract_mesh().export(out_dir / f"mesh_{name.split(' ')[0].lower()}_{key}{'_pred' if 'predicted' in name else ''}.ply")
+        except ValueError:
+            pass  # nothing observed: no surface to extract
+    result = {"table": table, "final": final, "settings": settings, "frames": len(frame_list)}
+    (out_dir / "summary.json").write_text(json.dumps(result, indent=2, default=float))
+    return result
+
+
+def fuse_add_arguments(p) -> None:
+    p.add_argument("--sequence", required=True, help="a rendered tabletop sequence (xsection tabletop)")
+    p.add_argument("--predictions", help="folder of predicted thickness maps <frame>.npz (xsection predict)")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--frames", type=int, default=50, help="first N frames (default 50, as the paper)")
+    p.add_argument("--voxel-size", type=float, default=0.004, help="metres (default 0.004)")
+    p.add_argument("--truncation-voxels", type=float, default=2.0, help="tau in voxels (default 2)")
+    p.add_argument("--rule", choices=["paper", "inside"], default="paper",
+                   help="occupancy: 'paper' = observed and tsdf < tau (normalised < 1), 'inside' = tsdf < 0")
+    p.add_argument("--quiet", action="store_true")
+
+
+def fuse_run(args) -> int:
+    result = evaluate_sequence(Path(args.sequence), Path(args.out), Path(args.predictions) if args.predictions else None,
+                               args.frames, args.voxel_size, args.truncation_voxels, args.rule, progress=not args.quiet)
+    print((Path(args.out) / "report.md").read_text())
+    return 0 if result["frames"] else 1
