@@ -1,0 +1,203 @@
+"""argparse front ends of ``xsection train | eval | predict``.
+
+Each subcommand is a ``<name>_add_arguments(parser)`` + ``<name>_run(args)`` pair (``train``, ``evaluate``,
+``predict``), as ``xsection.cli`` looks them up; ``COMMANDS`` lists them as ``(help, add_arguments, run)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+
+# -- train ----------------------------------------------------------------------------------------------------
+def train_add_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags of ``xsection train``; every flag left out keeps the config file's value, else the paper default."""
+    from .train import TrainConfig
+
+    d = TrainConfig()
+    p.description = ("Train the X-Section thickness network on shard datasets (train split; validation on the val "
+                     "split after every epoch). Writes last.pt, best.pt (lowest val loss), metrics.csv, curves.png "
+                     "and config.json to --out. Paper defaults: 40 epochs, Adam lr 1e-5, batch 50, ImageNet "
+                     "encoder. Fine-tune on real data with --init-from RUN/best.pt --data YCBV_DIR --epochs 10.")
+    p.add_argument("--config", metavar="FILE", help="YAML or JSON file with TrainConfig fields (e.g. data, epochs, lr); "
+                   "flags given on the command line override it")
+    p.add_argument("--data", nargs="+", metavar="DIR", help="dataset folder(s) with manifest.json; several are concatenated "
+                   "(e.g. synthetic + YCB-Video-aligned)")
+    p.add_argument("--val-data", nargs="+", metavar="DIR", help="folder(s) whose 'val' split validates (default: --data)")
+    p.add_argument("--out", metavar="DIR", help=f"run folder (default {d.out})")
+    p.add_argument("--backbone", choices=("resnet18", "resnet34", "resnet50", "resnet101"),
+                   help="ResNet encoder (default resnet50, or the --init-from checkpoint's)")
+    p.add_argument("--inputs", choices=("ds", "rgbd"), help="ds = depth + silhouette, rgbd = RGB + depth "
+                   "(default ds, or the --init-from checkpoint's)")
+    p.add_argument("--decoder-channels", nargs=5, type=int, metavar="C", help="five decoder widths (default width/4 halving)")
+    p.add_argument("--pretrained", metavar="imagenet|none|PATH",
+                   help="encoder init: 'imagenet' uses torchvision weights only if already in the torch hub cache "
+                        "(never downloads; warns and starts random otherwise), a path loads a torchvision ResNet "
+                        f"state dict, 'none' is random (default {d.pretrained})")
+    p.add_argument("--init-from", metavar="CKPT", help="start from this checkpoint's weights (fine-tuning; fresh optimiser)")
+    p.add_argument("--epochs", type=int, help=f"epochs (default {d.epochs})")
+    p.add_argument("--lr", type=float, help=f"Adam learning rate (default {d.lr:g})")
+    p.add_argument("--batch-size", type=int, help=f"crops per batch (default {d.batch_size})")
+    p.add_argument("--weight-decay", type=float, help=f"Adam weight decay (default {d.weight_decay:g})")
+    p.add_argument("--steps-per-epoch", type=int, metavar="N", help="cap batches per epoch (quick runs)")
+    p.add_argument("--max-steps", type=int, metavar="N", help="stop after N optimiser steps in total; --resume continues")
+    p.add_argument("--val-batches", type=int, metavar="N", help="cap validation batches per epoch")
+    p.add_argument("--read-block", type=int, metavar="K", help="shuffle blocks of K consecutive samples instead of "
+                   "single samples: fewer, larger HDF5 reads (default 1 = fully random)")
+    p.add_argument("--workers", dest="num_workers", type=int, metavar="N", help=f"DataLoader workers (default {d.num_workers})")
+    p.add_argument("--seed", type=int, help=f"seed of torch/numpy/random, batch order and workers (default {d.seed})")
+    p.add_argument("--device", help="auto (CUDA if available), cpu, cuda, cuda:N (default auto)")
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default: torch's choice); on a CPU "
+                   "shared with other jobs 1 can be much faster than all cores, whose threads then spin-wait")
+    p.add_argument("--no-amp", dest="amp", action="store_const", const=False, help="disable mixed precision on CUDA")
+    p.add_argument("--imagenet-norm", action="store_const", const=True, help="ImageNet-normalise RGB (rgbd input)")
+    p.add_argument("--no-progress", dest="progress", action="store_const", const=False, help="no tqdm bars")
+    p.add_argument("--resume", action="store_true", help="continue --out/last.pt (same run, same batches); "
+                   "--epochs/--max-steps may be raised")
+    p.add_argument("--overwrite", action="store_true", help="start a new run even if --out has one")
+
+
+def train_config_from_args(args: argparse.Namespace):
+    """Merge dataclass defaults < ``--config`` file < explicit flags into a :class:`TrainConfig`."""
+    from .train import TrainConfig, load_config_file
+
+    values = load_config_file(args.config) if getattr(args, "config", None) else {}
+    for f in dataclasses.fields(TrainConfig):
+        v = getattr(args, f.name, None)
+        if v is not None:
+            values[f.name] = v
+    return TrainConfig.from_dict(values)
+
+
+def train_run(args: argparse.Namespace) -> int:
+    from .train import train
+
+    config = train_config_from_args(args)
+    if not config.data and not args.resume:
+        raise SystemExit("xsection train: give --data DIR (or 'data' in --config)")
+    summary = train(config, resume=args.resume, overwrite=args.overwrite)
+    print(json.dumps({k: v for k, v in summary.items() if k != "val"}, indent=2, default=str))
+    return 0
+
+
+# -- eval -----------------------------------------------------------------------------------------------------
+def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ("2-D evaluation of a checkpoint in the layout of the paper's Table 1 (absolute / squared "
+                     "relative difference, RMSE linear and log, pooled over all object pixels with GT > 0) against "
+                     "the mean-thickness baseline. Prints the table and writes JSON and a PNG sample grid.")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="trainer checkpoint (best.pt or last.pt)")
+    p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="dataset folder(s) to evaluate")
+    p.add_argument("--split", default="val", choices=("train", "val"), help="split to evaluate (default val)")
+    p.add_argument("--no-inpaint", dest="inpaint", action="store_false",
+                   help="do not Telea-inpaint depth holes first (inpainting is the paper's test-time step)")
+    p.add_argument("--baseline", type=float, metavar="M", help="baseline thickness in metres (default: the train-split "
+                   "object mean stored in the checkpoint)")
+    p.add_argument("--baseline-data", nargs="+", metavar="DIR", help="compute the baseline from these folders' train split")
+    p.add_argument("--batch-size", type=int, default=50, help="crops per batch (default 50)")
+    p.add_argument("--workers", type=int, default=2, help="DataLoader workers (default 2)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N (default auto)")
+    p.add_argument("--max-batches", type=int, metavar="N", help="evaluate only the first N batches")
+    p.add_argument("--out-json", metavar="FILE", help="result JSON (default CKPT_DIR/eval-<split>.json)")
+    p.add_argument("--out-png", metavar="FILE", help="sample grid PNG (default CKPT_DIR/eval-<split>.png)")
+    p.add_argument("--samples", type=int, default=6, help="rows in the sample grid (default 6; 0 = no PNG)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bars")
+
+
+def evaluate_run(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_checkpoint
+
+    base = Path(args.checkpoint).parent
+    out_json = args.out_json or base / f"eval-{args.split}.json"
+    out_png = None if args.samples == 0 else (args.out_png or base / f"eval-{args.split}.png")
+    res = evaluate_checkpoint(args.checkpoint, args.data, split=args.split, inpaint=args.inpaint,
+                              batch_size=args.batch_size, num_workers=args.workers, device=args.device,
+                              baseline=args.baseline, baseline_data=args.baseline_data, out_json=out_json,
+                              out_png=out_png, num_samples=args.samples, max_batches=args.max_batches,
+                              progress=args.progress)
+    print(res["table"])
+    print(f"wrote {out_json}" + (f" and {out_png}" if out_png else ""))
+    return 0
+
+
+# -- predict --------------------------------------------------------------------------------------------------
+def predict_add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ("Predict full-frame thickness maps. Each input frame is an .npz in the render-scene output format "
+                     "(rgb (H,W,3) uint8, depth (H,W) float32 m, instance (H,W) int with 0 = background, K (3,3)); "
+                     "every instance is cropped to a 4:3 box, predicted and pasted back inside its mask (nearer "
+                     "objects win overlaps). Writes OUT/<frame>.npz with thickness (H,W) float32 m, instance "
+                     "(H,W) int32 (the id whose prediction each pixel holds), ids, boxes and K.")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="trainer checkpoint")
+    p.add_argument("--frames", required=True, nargs="+", metavar="PATH", help="frame .npz files and/or folders of them")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--ids", nargs="+", type=int, metavar="ID", help="only these instance ids (default all)")
+    p.add_argument("--margin", type=float, metavar="F", help="crop box growth factor (default: the training data's, "
+                   "stored in the checkpoint; 1.0 if absent)")
+    p.add_argument("--min-pixels", type=int, default=20, help="skip instances smaller than this (default 20)")
+    p.add_argument("--no-inpaint", dest="inpaint", action="store_false", help="do not Telea-inpaint depth holes first")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N (default auto)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bar")
+
+
+def _frame_files(paths) -> list[Path]:
+    files = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            files.extend(sorted(p.glob("*.npz")))
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise SystemExit(f"xsection predict: {p}: no such file or folder")
+    if not files:
+        raise SystemExit(f"xsection predict: no .npz frames in {list(map(str, paths))}")
+    return files
+
+
+def predict_run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .checkpoint import load_model
+    from .predict import load_frame, masks_from_instance, predict_frame, save_prediction
+    from .train import pick_device
+
+    device = pick_device(args.device)
+    model, ckpt = load_model(args.checkpoint, device)
+    norm = bool(ckpt["config"].get("imagenet_norm", False))
+    margin = args.margin if args.margin is not None else float(ckpt.get("crop_margin", 1.0))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    files = _frame_files(args.frames)
+    for f in tqdm(files, desc="predict", disable=not args.progress):
+        frame = load_frame(f)
+        pred = predict_frame(model, frame.get("rgb"), frame["depth"], masks_from_instance(frame["instance"], args.ids),
+                             inpaint=args.inpaint, min_pixels=args.min_pixels, device=device, imagenet_norm=norm,
+                             margin=margin)
+        save_prediction(out / f"{f.stem}.npz", pred, frame.get("K"))
+    print(f"wrote {len(files)} thickness map(s) to {out}")
+    return 0
+
+
+COMMANDS = {
+    "train": ("train the X-Section network on shard datasets", train_add_arguments, train_run),
+    "eval": ("2-D metrics of a checkpoint (paper Table 1 layout)", evaluate_add_arguments, evaluate_run),
+    "predict": ("full-frame thickness maps from RGB-D frames + instance masks", predict_add_arguments, predict_run),
+}
+
+
+def main(argv=None) -> int:
+    """Stand-alone entry (``python -m xsection.trainer.cli train ...``) until the main CLI wires these in."""
+    parser = argparse.ArgumentParser(prog="xsection-trainer")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (help_text, add, run) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_text)
+        add(sp)
+        sp.set_defaults(_run=run)
+    args = parser.parse_args(argv)
+    return args._run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

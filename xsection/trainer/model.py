@@ -1,0 +1,138 @@
+"""The X-Section network: input blend -> ResNet encoder -> 5 upsampling blocks -> thickness.
+
+Paper, "Thickness Network Architecture": a first convolution blends the stacked input (depth + silhouette, or RGB +
+depth) into the 3-channel image an ImageNet ResNet expects; the ResNet without its pooling and classifier reduces a
+96x128 crop 32x to a 3x4 code (2048 channels for ResNet-50/101, 512 for ResNet-18/34); five blocks of
+``bilinear upsample x2 -> conv3x3 -> conv3x3`` with ReLU bring it back to 96x128; the very last convolution is
+linear. There are no skip connections between encoder and decoder.
+
+The paper does not give the decoder widths. The default halves the channels from ``width / 4`` each block
+(ResNet-50: 512, 256, 128, 64, 32): starting at the full 2048 would make the decoder ~7 GFLOP per crop, seven times
+the encoder, for no stated reason. Pass ``decoder_channels`` to change it.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .preprocess import num_channels
+
+BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
+_WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights",
+            "resnet50": "ResNet50_Weights", "resnet101": "ResNet101_Weights"}
+
+
+def default_decoder_channels(width: int) -> tuple[int, ...]:
+    """Five decoder widths, halving from ``width / 4`` (2048 -> 512..32, 512 -> 128..8 floored at 16)."""
+    return tuple(max(width // 4 >> i, 16) for i in range(5))
+
+
+class UpBlock(nn.Module):
+    """Bilinear upsample x2 -> conv3x3 -> ReLU -> conv3x3 -> ReLU (the last ReLU dropped if ``linear_out``)."""
+
+    def __init__(self, c_in: int, c_out: int, c_last: int | None = None, linear_out: bool = False):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, padding=1)
+        self.conv2 = nn.Conv2d(c_out, c_last or c_out, 3, padding=1)
+        self.linear_out = linear_out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        x = F.relu(self.conv1(x), inplace=True)
+        x = self.conv2(x)
+        return x if self.linear_out else F.relu(x, inplace=True)
+
+
+def _cached_imagenet_file(backbone: str) -> Path | None:
+    """The torchvision ImageNet weights file for ``backbone`` if it is already in the torch hub cache."""
+    import torchvision.models as tvm
+
+    enum = getattr(tvm, _WEIGHTS[backbone])
+    hub = Path(torch.hub.get_dir()) / "checkpoints"
+    for member in ("IMAGENET1K_V1", "IMAGENET1K_V2"):
+        if hasattr(enum, member):
+            path = hub / os.path.basename(getattr(enum, member).url)
+            if path.is_file():
+                return path
+    return None
+
+
+def _load_encoder_weights(resnet: nn.Module, backbone: str, pretrained: str | os.PathLike | None) -> str:
+    """Load ImageNet weights into ``resnet`` without ever downloading; return where they came from."""
+    if pretrained is None or str(pretrained).lower() in ("none", "random", ""):
+        return "random"
+    path = _cached_imagenet_file(backbone) if str(pretrained) == "imagenet" else Path(pretrained)
+    if path is None or not path.is_file():
+        what = f"no {backbone} ImageNet weights in {torch.hub.get_dir()}/checkpoints" if str(pretrained) == "imagenet" \
+            else f"pretrained weights file {pretrained} not found"
+        warnings.warn(f"XSectionNet: {what}; the encoder starts from random initialisation "
+                      f"(weights are never downloaded; put a torchvision .pth there or pass a file path)", stacklevel=3)
+        return "random"
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and "state_dict" in state:
+        state = state["state_dict"]
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    missing, unexpected = resnet.load_state_dict(state, strict=False)
+    missing = [k for k in missing if not k.startswith("fc.")]  # the classifier is dropped anyway
+    if missing or unexpected:
+        raise ValueError(f"{path}: not a torchvision {backbone} state dict "
+                         f"(missing {sorted(missing)[:4]}, unexpected {sorted(unexpected)[:4]})")
+    return str(path)
+
+
+class XSectionNet(nn.Module):
+    """Cross-sectional thickness from one object crop.
+
+    Parameters
+    ----------
+    backbone : ``"resnet18" | "resnet34" | "resnet50" | "resnet101"``
+    inputs : ``"ds"`` (depth + silhouette, 2 channels) or ``"rgbd"`` (RGB + depth, 4 channels)
+    pretrained : None or ``"none"`` (random), ``"imagenet"`` (torchvision weights, only if already in the torch hub cache), or a
+        path to a torchvision ResNet state dict; random initialisation with a warning when not available
+    decoder_channels : five decoder widths; default :func:`default_decoder_channels`
+
+    ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, H and W multiples of 32
+    (96 x 128 by default; the code is (N, width, H/32, W/32)).
+    """
+
+    def __init__(self, backbone: str = "resnet50", inputs: str = "ds", pretrained: str | os.PathLike | None = None,
+                 decoder_channels: tuple[int, ...] | None = None):
+        super().__init__()
+        import torchvision.models as tvm
+
+        if backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {sorted(BACKBONES)}, got {backbone!r}")
+        self.backbone, self.inputs = backbone, inputs
+        self.width = BACKBONES[backbone]
+        self.decoder_channels = tuple(decoder_channels or default_decoder_channels(self.width))
+        if len(self.decoder_channels) != 5:
+            raise ValueError(f"decoder_channels needs 5 widths, got {self.decoder_channels}")
+
+        self.blend = nn.Conv2d(num_channels(inputs), 3, 3, padding=1)
+        resnet = getattr(tvm, backbone)(weights=None)
+        self.weights_source = _load_encoder_weights(resnet, backbone, pretrained)
+        self.encoder = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool,
+                                     resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4)
+        chans = (self.width, *self.decoder_channels)
+        blocks = [UpBlock(chans[i], chans[i + 1]) for i in range(4)]
+        blocks.append(UpBlock(chans[4], chans[5], c_last=1, linear_out=True))
+        self.decoder = nn.Sequential(*blocks)
+
+    def config(self) -> dict:
+        """Constructor arguments that rebuild this architecture (weights aside)."""
+        return {"backbone": self.backbone, "inputs": self.inputs, "decoder_channels": list(self.decoder_channels)}
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) -> (N, width, H/32, W/32) code."""
+        return self.encoder(self.blend(x))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[-2] % 32 or x.shape[-1] % 32:
+            raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. 96x128)")
+        return self.decoder(self.encode(x))

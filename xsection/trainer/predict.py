@@ -1,0 +1,224 @@
+"""Full-frame thickness prediction: per-object 4:3 crops -> network -> pasted back into one (H, W) map.
+
+For each object: its mask's bounding box is expanded to 4:3 with the dataset pipeline's own crop functions
+(``pipelines.crop``, the same margin as the training data: stored in the checkpoint), RGB, depth and mask are
+cropped and resized to 128x96 exactly as the shards were made (RGB bilinear, depth hole-aware, mask by coverage), preprocessed with the training
+code path, and the predicted crop is mapped back with the inverse of the crop transform, restricted to the object's
+mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
+the full frame before cropping (``inpaint=True``): inpainting after a bilinear resize would start from values
+already blended with the zeros of the holes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping
+
+import cv2
+import numpy as np
+import torch
+
+from .preprocess import inpaint_depth, preprocess
+
+# The dataset pipeline's own crop, so prediction crops exactly as the training data was cropped.
+from pipelines.crop import crop_and_resize, crop_box_4x3
+
+CROP_SIZE = (128, 96)  # (width, height)
+
+
+def crop_from_frame(box, size: tuple[int, int] = CROP_SIZE) -> np.ndarray:
+    """(2, 3) affine taking frame pixel-centre coordinates ``(u, v)`` to crop pixel-centre coordinates ``(j, i)``.
+
+    ``box`` is ``(x0, y0, x1, y1)`` in pixel-corner coordinates, mapped linearly onto the crop's ``[0, w] x [0, h]``
+    (the shard convention), so ``j = (u + 0.5 - x0) / sx - 0.5`` with ``sx = (x1 - x0) / w``.
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    sx, sy = (x1 - x0) / size[0], (y1 - y0) / size[1]
+    return np.array([[1 / sx, 0, (0.5 - x0) / sx - 0.5], [0, 1 / sy, (0.5 - y0) / sy - 0.5]], dtype=np.float64)
+
+
+def paste_crop(crop_map: np.ndarray, box, frame_shape: tuple[int, int], crop_mask: np.ndarray | None = None
+               ) -> tuple[np.ndarray, tuple[slice, slice]]:
+    """Resample a crop-space map back onto the frame pixels its box covers (bilinear, the inverse of the crop).
+
+    Parameters
+    ----------
+    crop_map : (h, w) float32 values in crop space (e.g. predicted thickness, metres)
+    box : (x0, y0, x1, y1) pixel-corner crop box in the frame
+    frame_shape : (H, W) of the frame
+    crop_mask : optional (h, w) silhouette in crop space; interpolation then uses only its pixels, so background
+        predictions never bleed into the object's border (falls back to the nearest crop pixel where none is near)
+
+    Returns
+    -------
+    values : (Hw, Ww) float32 for the frame window ``window``; frame pixels whose centre lies outside the box are NaN
+    window : (rows, cols) slices of the frame that ``values`` covers (empty if the box misses the frame)
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    H, W = frame_shape
+    ua, ub = max(int(math.floor(x0)), 0), min(int(math.ceil(x1)), W)
+    va, vb = max(int(math.floor(y0)), 0), min(int(math.ceil(y1)), H)
+    window = (slice(va, max(vb, va)), slice(ua, max(ub, ua)))
+    if ub <= ua or vb <= va:
+        return np.zeros((0, 0), np.float32), window
+    h, w = crop_map.shape
+    M = crop_from_frame(box, (w, h))
+    M[:, 2] += M[:, :2] @ np.array([ua, va], dtype=np.float64)  # window pixel (0, 0) is frame pixel (ua, va)
+    size = (ub - ua, vb - va)
+
+    def warp(img, interp):
+        return cv2.warpAffine(np.ascontiguousarray(img, dtype=np.float32), M, size,
+                              flags=interp | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+    values = warp(crop_map, cv2.INTER_LINEAR)
+    if crop_mask is not None:
+        cm = np.asarray(crop_mask, dtype=np.float32)
+        num, den = warp(crop_map * cm, cv2.INTER_LINEAR), warp(cm, cv2.INTER_LINEAR)
+        values = np.where(den > 1e-3, num / np.maximum(den, 1e-3), warp(crop_map, cv2.INTER_NEAREST))
+    uu = np.arange(ua, ub) + 0.5
+    vv = np.arange(va, vb) + 0.5
+    inside = ((vv >= y0) & (vv < y1))[:, None] & ((uu >= x0) & (uu < x1))[None, :]
+    return np.where(inside, values, np.nan).astype(np.float32), window
+
+
+@torch.no_grad()
+def predict_crops(model, depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = None, inpaint: bool = True,
+                  device: str | torch.device | None = None, batch_size: int = 50, imagenet_norm: bool = False
+                  ) -> np.ndarray:
+    """Network thickness for (N, h, w) crops (depth float32 m, mask uint8, rgb (N, h, w, 3) uint8).
+
+    Returns (N, h, w) float32 metres, clamped at 0.
+    """
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    model.eval()
+    out = []
+    for a in range(0, len(depth), batch_size):
+        sl = slice(a, a + batch_size)
+        x = preprocess(depth[sl], mask[sl], None if rgb is None else rgb[sl], inputs=model.inputs, inpaint=inpaint,
+                       imagenet_norm=imagenet_norm)
+        with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
+            p = model(torch.from_numpy(x).to(device))
+        out.append(p.float().clamp_min(0).cpu().numpy()[:, 0])
+    return np.concatenate(out) if out else np.zeros((0, *depth.shape[1:]), np.float32)
+
+
+@dataclass
+class FramePrediction:
+    """Per-frame result: ``thickness`` (H, W) float32 m (0 off objects), ``owner`` (H, W) int32 object id whose
+    prediction a pixel holds (0 none), ``boxes`` id -> crop box (pixel-corner), ``crops`` id -> (h, w) prediction."""
+
+    thickness: np.ndarray
+    owner: np.ndarray
+    boxes: dict = field(default_factory=dict)
+    crops: dict = field(default_factory=dict)
+
+
+def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mapping[int, np.ndarray] | None = None,
+                  boxes: Mapping[int, tuple] | None = None, inpaint: bool = True, crop_size: tuple[int, int] = CROP_SIZE,
+                  min_pixels: int = 20, device=None, imagenet_norm: bool = False, margin: float = 1.0
+                  ) -> FramePrediction:
+    """Thickness for every object of one RGB-D frame.
+
+    Parameters
+    ----------
+    model : :class:`XSectionNet` (eval mode)
+    rgb : (H, W, 3) uint8, needed for an ``rgbd`` model
+    depth : (H, W) float32 metres, 0 = missing
+    masks : id -> (H, W) bool instance masks (ids > 0)
+    boxes : id -> (x0, y0, x1, y1) pixel-corner boxes; used for the crop instead of the mask's own box; with no
+        ``masks`` the box itself serves as the silhouette (with a warning: the network was trained on silhouettes)
+    inpaint : Telea-inpaint depth holes on the full frame first
+    crop_size : (width, height) of the network input
+    min_pixels : objects with fewer mask pixels are skipped
+    margin : crop box growth factor of ``pipelines.crop.crop_box_4x3``; use the training data's
+        (``checkpoint["crop_margin"]``)
+
+    Returns
+    -------
+    :class:`FramePrediction`
+    """
+    depth = np.asarray(depth, dtype=np.float32)
+    H, W = depth.shape
+    if masks is None:
+        if not boxes:
+            raise ValueError("predict_frame: give instance masks or boxes")
+        warnings.warn("predict_frame: no masks given, using each box as the object's silhouette", stacklevel=2)
+        masks = {}
+        for i, (x0, y0, x1, y1) in boxes.items():
+            m = np.zeros((H, W), bool)
+            m[max(int(round(y0)), 0):int(round(y1)), max(int(round(x0)), 0):int(round(x1))] = True
+            masks[i] = m
+    filled = inpaint_depth(depth) if inpaint else depth
+    ids, crops_d, crops_m, crops_c, crop_boxes, keys = [], [], [], [], {}, []
+    for i, m in masks.items():
+        m = np.asarray(m, bool)
+        if m.shape != (H, W):
+            raise ValueError(f"predict_frame: mask {i} has shape {m.shape}, depth has {(H, W)}")
+        if m.sum() < min_pixels:
+            continue
+        box = crop_box_4x3(m if boxes is None or i not in boxes else tuple(float(v) for v in boxes[i]), margin)
+        crop_boxes[i] = tuple(float(v) for v in box)
+        ids.append(i)
+        crops_d.append(crop_and_resize(filled, box, crop_size, "depth"))
+        crops_m.append(crop_and_resize(m, box, crop_size, "mask"))
+        if rgb is not None:
+            crops_c.append(crop_and_resize(np.asarray(rgb, np.uint8), box, crop_size, "linear"))
+        valid = m & (filled > 0)
+        keys.append(float(np.median(filled[valid])) if valid.any() else math.inf)
+    thickness, owner = np.zeros((H, W), np.float32), np.zeros((H, W), np.int32)
+    if not ids:
+        return FramePrediction(thickness, owner)
+    if model.inputs == "rgbd" and rgb is None:
+        raise ValueError("predict_frame: an rgbd model needs rgb")
+    pred = predict_crops(model, np.stack(crops_d), np.stack(crops_m), np.stack(crops_c) if crops_c else None,
+                         inpaint=False, device=device, imagenet_norm=imagenet_norm)
+    # Far to near, so nearer objects overwrite farther ones where masks overlap.
+    for k in sorted(range(len(ids)), key=lambda k: -keys[k]):
+        i = ids[k]
+        values, (rs, cs) = paste_crop(pred[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
+        sel = np.asarray(masks[i], bool)[rs, cs] & np.isfinite(values)
+        thickness[rs, cs][sel] = np.maximum(values[sel], 0)
+        owner[rs, cs][sel] = i
+    return FramePrediction(thickness, owner, crop_boxes, {i: pred[k] for k, i in enumerate(ids)})
+
+
+
+def load_frame(path: str | os.PathLike) -> dict:
+    """A frame ``.npz`` in the render-scene output format: ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m,
+    ``instance`` (H, W) int (0 = background), ``K`` (3, 3). Only ``depth`` and ``instance`` are required here."""
+    path = Path(path)
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    for key in ("depth", "instance"):
+        if key not in data:
+            raise ValueError(f"{path}: missing field '{key}' (have {sorted(data)})")
+    if data["depth"].ndim != 2 or data["instance"].shape != data["depth"].shape:
+        raise ValueError(f"{path}: field 'instance' {data['instance'].shape} must match 'depth' {data['depth'].shape} (H, W)")
+    if "rgb" in data and data["rgb"].shape != (*data["depth"].shape, 3):
+        raise ValueError(f"{path}: field 'rgb' has shape {data['rgb'].shape}, expected {(*data['depth'].shape, 3)}")
+    return data
+
+
+def masks_from_instance(instance: np.ndarray, ids=None) -> dict[int, np.ndarray]:
+    """id -> (H, W) bool for each nonzero id of an instance image (or only ``ids``)."""
+    present = [int(i) for i in np.unique(instance) if i != 0]
+    return {i: instance == i for i in present if ids is None or i in ids}
+
+
+def save_prediction(path: str | os.PathLike, pred: FramePrediction, K: np.ndarray | None = None) -> None:
+    """Write ``thickness`` (H, W) float32 m, ``instance`` (H, W) int32 (owner), ``ids`` (M,) int32,
+    ``boxes`` (M, 4) float64 and ``K`` (3, 3) (if known) to an ``.npz``, atomically."""
+    path = Path(path)
+    ids = np.array(sorted(pred.boxes), np.int32)
+    arrays = {"thickness": pred.thickness, "instance": pred.owner, "ids": ids,
+              "boxes": np.array([pred.boxes[i] for i in ids], np.float64).reshape(-1, 4)}
+    if K is not None:
+        arrays["K"] = np.asarray(K, np.float64)
+    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    os.replace(tmp, path)

@@ -1,0 +1,111 @@
+"""Analytic ellipsoid crops written as a real shard dataset: for tests, benchmarks and smoke runs.
+
+Each sample is one randomly posed ellipsoid in front of a tilted background plane, seen by a pinhole camera at
+crop resolution. Per pixel ray ``s * d`` (``d_z = 1``, so ``s`` is planar depth) the two roots of the ellipsoid
+quadric give entry and exit: depth = entry (where hit, else the plane), thickness = exit - entry, mask = hit.
+This is exactly the paper's thickness (first surface to first exit, projected on the optical axis).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from dataset_spec import shards as spec
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def ellipsoid_crop(rng: np.random.Generator, width: int = 128, height: int = 96, focal: float = 300.0,
+                   hole_fraction: float = 0.0) -> dict:
+    """One analytic crop.
+
+    Returns
+    -------
+    dict with ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m, ``mask`` (H, W) uint8,
+    ``thickness`` (H, W) float32 m, ``K`` (3, 3) float64 crop intrinsics, ``R`` (3, 3), ``centre`` (3,) m,
+    ``axes`` (3,) m.
+    """
+    K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    d = np.stack([(u - K[0, 2]) / focal, (v - K[1, 2]) / focal, np.ones_like(u)], axis=-1)
+    z = rng.uniform(0.6, 1.1)
+    centre = np.array([rng.uniform(-0.05, 0.05) * z, rng.uniform(-0.04, 0.04) * z, z])
+    axes = rng.uniform(0.03, 0.11, size=3)
+    R = _random_rotation(rng)
+    a = (d @ R) / axes                      # ray direction in the unit-sphere frame
+    b = (-centre @ R) / axes                # camera origin in the same frame
+    qa, qb, qc = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum() - 1.0
+    disc = qb * qb - qa * qc
+    hit = disc > 0
+    root = np.sqrt(np.maximum(disc, 0))
+    entry, exit_ = (-qb - root) / qa, (-qb + root) / qa
+
+    plane_z = rng.uniform(1.3, 2.2)
+    slope = rng.uniform(-0.3, 0.3, size=2)
+    background = plane_z + slope[0] * d[..., 0] * plane_z + slope[1] * d[..., 1] * plane_z
+    depth = np.where(hit, entry, background).astype(np.float32)
+    thickness = np.where(hit, exit_ - entry, 0.0).astype(np.float32)
+    if hole_fraction > 0:
+        depth[rng.random(depth.shape) < hole_fraction] = 0.0
+
+    # Lambert-like darkening with distance behind the nearest point, so RGB carries some shape cue.
+    zmin = entry[hit].min() if hit.any() else 0.0
+    shade = np.clip(1.0 - (np.where(hit, entry, zmin) - zmin) / 0.15, 0.3, 1.0)[..., None]
+    colour = rng.uniform(40, 255, size=3)
+    bg = rng.uniform(30, 200, size=3) + rng.normal(0, 10, size=(height, width, 3))
+    rgb = np.where(hit[..., None], colour * shade, bg)
+    return {"rgb": np.clip(rgb, 0, 255).astype(np.uint8), "depth": depth, "mask": hit.astype(np.uint8),
+            "thickness": thickness, "K": K, "R": R, "centre": centre, "axes": axes}
+
+
+def _sample_record(crop: dict, index: int, seed: int, split: int, width: int, height: int) -> dict:
+    world_from_object = np.eye(4)
+    world_from_object[:3, :3], world_from_object[:3, 3] = crop["R"], crop["centre"]
+    return {
+        "rgb": crop["rgb"], "depth": crop["depth"], "mask": crop["mask"], "thickness": crop["thickness"],
+        "object_id": 0, "crop_box": np.array([0.0, 0.0, width, height]), "K": crop["K"],
+        "image_size": np.array([width, height], dtype=np.int32), "world_from_camera": np.eye(4),
+        "world_from_object": world_from_object, "background_id": -1, "seed": seed, "sample_index": index,
+        "split": split, "visible_px": int(crop["mask"].sum()), "sequence": -1, "frame": -1,
+        "align_median_m": np.float32(np.nan), "align_p90_m": np.float32(np.nan),
+        "params": {"toy": "ellipsoid", "axes": crop["axes"].tolist()},
+    }
+
+
+def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20, val_every: int = 10,
+                      seed: int = 0, width: int = 128, height: int = 96, hole_fraction: float = 0.0,
+                      split: str | None = None) -> Path:
+    """Write ``num_shards`` shards of ``per_shard`` ellipsoid crops plus the manifest; every ``val_every``-th
+    sample is in the val split (0: none), or all of them in ``split`` if given. Returns ``root``.
+
+    The crops depend only on ``seed`` and the sample index, so two folders written with the same seed and
+    different ``split`` hold the same crops (e.g. to measure overfitting on the training crops themselves)."""
+    root = Path(root)
+    entries = []
+    for s in range(num_shards):
+        records = []
+        for r in range(per_shard):
+            index = s * per_shard + r
+            sample_seed = seed * 1_000_003 + index
+            crop = ellipsoid_crop(np.random.default_rng(sample_seed), width, height, hole_fraction=hole_fraction)
+            in_val = split == "val" if split else bool(val_every) and index % val_every == val_every - 1
+            records.append(_sample_record(crop, index, sample_seed, int(in_val), width, height))
+        name = spec.shard_name(s)
+        attrs = {"source": "synthetic", "config_hash": spec.config_hash({"toy": seed}), "tool_version": "toy",
+                 "blender_version": "none (analytic)", "shard_index": s, "object_names": '["ellipsoid"]'}
+        digest = spec.write_shard(root / spec.SHARD_DIR / name, records, attrs, width, height)
+        n_val = sum(int(rec["split"]) for rec in records)
+        entries.append({"file": name, "num_samples": per_shard, "sha256": digest,
+                        "splits": {"train": per_shard - n_val, "val": n_val}})
+    manifest = {"spec_version": spec.SPEC_VERSION, "shards": entries, "object_names": ["ellipsoid"],
+                "crop_width": width, "crop_height": height, "source": "synthetic (analytic ellipsoids)"}
+    spec.write_json_atomic(root / spec.MANIFEST, manifest)
+    return root
