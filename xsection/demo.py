@@ -1,0 +1,127 @@
+"""The whole loop on the embedded default, end to end in minutes on a laptop-class CPU.
+
+1. render a small synthetic dataset (``configs/default.yaml``, fewer views);
+2. train the X-Section network briefly (ResNet-18, DS input) and evaluate it (the paper's Table 1);
+3. render a tabletop sequence (embedded objects on a table, a camera orbit);
+4. predict per-object thickness on every frame and compose full frames;
+5. fuse the sequence with DF, predicted and ground-truth thickness (the paper's Table 3 and Figure 8).
+
+Everything lands in ``OUT/`` with ``OUT/REPORT.md`` on top. Each step is skipped when its output exists, so
+an interrupted demo continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class DemoConfig:
+    views_per_object: int = 16
+    image_width: int = 640
+    image_height: int = 480
+    train_steps: int = 400
+    batch_size: int = 16
+    lr: float = 3e-4
+    frames: int = 50
+    threads: int | None = None
+    progress: bool = True
+
+
+def run_demo(out: Path, cfg: DemoConfig = DemoConfig()) -> dict:
+    import numpy as np
+    from tqdm import tqdm
+
+    from dataset_spec.config import load_config
+    from pipelines import synthetic
+    from pipelines.tabletop import TabletopConfig, load_description, load_frames, render_sequence
+    from xsection.fusion.sequence import evaluate_sequence
+    from xsection.trainer.checkpoint import load_model
+    from xsection.trainer.evaluate import evaluate_checkpoint
+    from xsection.trainer.predict import masks_from_instance, predict_frame, save_prediction
+    from xsection.trainer.train import TrainConfig, train
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    size = {"width": cfg.image_width, "height": cfg.image_height}
+
+    # 1. dataset
+    data = out / "dataset"
+    config = load_config(REPO / "configs" / "default.yaml",
+                         {"views_per_object": cfg.views_per_object, "image": size, "samples_per_shard": 32})
+    dataset_report = synthetic.run(config, data, progress=cfg.progress)
+
+    # 2. training and 2-D evaluation
+    run = out / "run"
+    if not (run / "last.pt").exists() or _steps_done(run) < cfg.train_steps:
+        tc = TrainConfig(data=[str(data)], out=str(run), backbone="resnet18", inputs="ds", pretrained=None,
+                         epochs=10**6, max_steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size,
+                         num_workers=0, threads=cfg.threads, progress=cfg.progress, seed=0)
+        train(tc, resume=(run / "last.pt").exists())
+    eval2d = evaluate_checkpoint(run / "last.pt", [data], split="val", num_workers=0, out_json=out / "eval_2d.json",
+                                 out_png=out / "eval_2d.png", progress=cfg.progress)
+
+    # 3. tabletop sequence
+    seq = render_sequence(TabletopConfig(frames=cfg.frames, width=cfg.image_width, height=cfg.image_height,
+                                         render_rgb=True, samples=8), out / "sequence", progress=cfg.progress)
+    object_ids = [o["instance"] for o in load_description(seq)["objects"]]
+
+    # 4. predictions on every frame (objects only: the table is not an object of the training set)
+    pred_dir = out / "predictions"
+    pred_dir.mkdir(exist_ok=True)
+    model, _ = load_model(run / "last.pt", "cpu")
+    frames = list(load_frames(seq, cfg.frames))
+    for i, f in enumerate(tqdm(frames, desc="predict", unit="frame", disable=not cfg.progress)):
+        path = pred_dir / f"{i:06d}.npz"
+        if not path.exists():
+            pred = predict_frame(model, f.get("rgb"), f["depth"], masks_from_instance(f["instance"], object_ids))
+            save_prediction(path, pred, f["K"])
+
+    # 5. fusion
+    fused = evaluate_sequence(seq, out / "fusion", pred_dir, frames=cfg.frames, progress=cfg.progress)
+    report = ["# X-Section demo", "",
+              f"Dataset: `{data}` ({dataset_report['num_samples']} crops, {config['views_per_object']} views of each "
+              f"embedded object, {cfg.image_width}x{cfg.image_height}); run: `{run}` (ResNet-18, DS input, "
+              f"{cfg.train_steps} steps of batch {cfg.batch_size}, random initialisation).", "",
+              "## 2-D evaluation (validation split; the paper's Table 1)", "", "```", eval2d["table"], "```", "",
+              "![predictions](eval_2d.png)", "", (out / "fusion" / "report.md").read_text().replace("# ", "## ", 1), "",
+              "![curves, predicted](fusion/curves_predicted.png)", "", "![curves, ground-truth thickness](fusion/curves_gt_thickness.png)", ""]
+    (out / "REPORT.md").write_text("\n".join(report))
+    summary = {"eval_2d": eval2d["columns"], "fusion": fused["table"], "report": str(out / "REPORT.md")}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def _steps_done(run: Path) -> int:
+    import torch
+
+    try:
+        return int(torch.load(run / "last.pt", map_location="cpu", weights_only=False).get("step", 0))
+    except Exception:
+        return 0
+
+
+def add_arguments(p) -> None:
+    d = DemoConfig()
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--views-per-object", type=int, default=d.views_per_object)
+    p.add_argument("--train-steps", type=int, default=d.train_steps)
+    p.add_argument("--frames", type=int, default=d.frames, help="tabletop frames to render and fuse (default 50)")
+    p.add_argument("--small", action="store_true", help="320x240 frames, fewer views and steps (about a minute)")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run(args) -> int:
+    cfg = DemoConfig(views_per_object=args.views_per_object, train_steps=args.train_steps, frames=args.frames,
+                     threads=args.threads, progress=not args.quiet)
+    if args.small:
+        cfg.image_width, cfg.image_height, cfg.views_per_object, cfg.train_steps = 320, 240, 6, 120
+        cfg.frames = min(cfg.frames, 16)
+    summary = run_demo(Path(args.out), cfg)
+    print(Path(summary["report"]).read_text())
+    return 0
