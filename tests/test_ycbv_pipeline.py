@@ -121,3 +121,16 @@ def test_bad_inputs_name_the_file(fixture_root, tmp_path, renderer):
     cv2.imwrite(str(depth), np.zeros((240, 320), np.uint16))
     with pytest.raises(YCBVideoError, match=r"000002-depth.png"):
         data.read_frame(60, 2)
+
+
+def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_path):
+    """The paper's multi-frame evaluation through the YCB-Video reader, on the authors' 256^3 grid convention."""
+    from xsection.fusion.sequence import evaluate_ycbv_video
+
+    root, _ = fixture_root
+    result = evaluate_ycbv_video(root, 1, tmp_path / "fuse", frames=3, progress=False)
+    df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
+    assert result["settings"]["grid_shape"] == [256, 256, 256]
+    assert ours["iou"] >= 2 * df["iou"] and ours["recall"] >= 2 * df["recall"], result["table"]
+    assert ours["precision"] >= df["precision"] - 0.05, result["table"]
+    assert (tmp_path / "fuse" / "report.md").exists() and (tmp_path / "fuse" / "curves_gt_thickness.png").exists()

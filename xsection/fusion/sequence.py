@@ -111,9 +111,96 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     return result
 
 
+def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path | None = None, frames: int = 50,
+                        truncation_voxels: float = 2.0, rule: str = "paper", progress: bool = True) -> dict:
+    """The paper's multi-frame evaluation on one YCB-Video video: its first ``frames`` frames fused with DF, with
+    thickness rendered from the ground-truth poses (upper bound) and, given a checkpoint, with predicted thickness.
+
+    Ground truth is the authors' convention: the objects at ``inverse(rotation_translation_matrix) @ pose`` of the
+    first frame, voxelised solid on the 256^3 grid over x, y in [-0.75, 0.75] m, z in [-0.3, 1.2] m. Depth is
+    masked by the label image (objects only), as in the paper's supplementary material.
+    """
+    import sys
+
+    from tqdm import tqdm
+
+    from blender_addon.renderer import BlenderRenderer
+    from dataset_spec.scene import ObjectSpec, RenderSettings, Scene
+    from pipelines.ycbv import YCBVideo
+    from xsection.camera import PinholeCamera
+    from xsection.fusion.groundtruth import ycbv_grid
+
+    data = YCBVideo(root)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    frame_ids = data.frames(video)[:frames]
+    if not frame_ids:
+        raise FileNotFoundError(f"{root}/data/{video:04d}: no frames")
+    grid = ycbv_grid()
+    first = data.read_frame(video, frame_ids[0])
+    meshes = []
+    for o in first.objects:
+        m = data.load_model(o.class_name)
+        m.merge_vertices(merge_tex=True, merge_norm=True)  # OBJ UV seams split vertices; solidity is geometric
+        meshes.append(m)
+    # The authors' convention: world_from_object = inverse(rotation_translation_matrix) @ pose.
+    gt = voxelize_meshes(meshes, grid, [first.world_from_object(i) for i in range(len(meshes))],
+                         names=[o.class_name for o in first.objects])
+    tau = truncation_voxels * grid.voxel_size
+    with_gt = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01)
+    with_pred = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01) if checkpoint else None
+    model = None
+    if checkpoint:
+        from xsection.trainer.checkpoint import load_model
+        from xsection.trainer.predict import masks_from_instance, predict_frame
+
+        model, _ = load_model(checkpoint, "cpu")
+    renderer = BlenderRenderer.shared()
+    for fid in tqdm(frame_ids, unit="frame", desc=f"fusing {video:04d}", disable=not progress, file=sys.stderr):
+        f = data.read_frame(video, fid)
+        h, w = f.label.shape
+        objects = [ObjectSpec(data.model_path(o.class_name), o.camera_from_object, o.class_name) for o in f.objects]
+        r = renderer.render(Scene(PinholeCamera(f.K, w, h), np.eye(4), objects, [],
+                                  RenderSettings(samples=1, denoise=False, passes=("instance", "thickness")),
+                                  source=str(data.frame_path(video, fid, "meta.mat"))))
+        mask = f.label > 0
+        thickness = np.where(mask, r.thickness, 0.0).astype(np.float32)
+        with_gt.add_frame(f.depth_m, f.K, f.world_from_camera, thickness, mask=mask, frame_id=fid)
+        if with_pred is not None:
+            pred = predict_frame(model, f.rgb, f.depth_m, masks_from_instance(f.label)).thickness
+            with_pred.add_frame(f.depth_m, f.K, f.world_from_camera, np.where(mask, pred, 0.0).astype(np.float32),
+                                mask=mask, frame_id=fid)
+    methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}
+    if with_pred is not None:
+        methods["Ours (predicted)"] = (with_pred, "ours")
+    table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
+    lines = [f"# YCB-Video {video:04d}: first {len(frame_ids)} frames", "",
+             "| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
+    for metric in ("iou", "precision", "recall"):
+        lines.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
+                                        *(f"{table[m][metric]:.3f}" for m in methods)]) + " |")
+    st = with_gt.settings
+    lines += ["", f"- mean over frames; occupancy: {st['occupancy_rule_text']}; voxels: {st['voxels']}",
+              f"- grid {st['grid_shape']} ({grid.voxel_size * 1000:.2f} mm) in the world frame inverse(rotation_translation_matrix); "
+              f"truncation {tau * 1000:.1f} mm; depth masked by the label image", ""]
+    (out_dir / "report.md").write_text("\n".join(lines))
+    with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
+    with_gt.plot(out_dir / "curves_gt_thickness.png", title=f"YCB-Video {video:04d}: DF vs Ours (GT thickness)")
+    if with_pred is not None:
+        with_pred.to_csv(out_dir / "metrics_predicted.csv")
+        with_pred.plot(out_dir / "curves_predicted.png", title=f"YCB-Video {video:04d}: DF vs Ours (predicted)")
+    result = {"table": table, "settings": st, "frames": len(frame_ids)}
+    (out_dir / "summary.json").write_text(json.dumps(result, indent=2, default=float))
+    return result
+
+
 def fuse_add_arguments(p) -> None:
-    p.add_argument("--sequence", required=True, help="a rendered tabletop sequence (xsection tabletop)")
-    p.add_argument("--predictions", help="folder of predicted thickness maps <frame>.npz (xsection predict)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sequence", help="a rendered tabletop sequence (xsection tabletop)")
+    src.add_argument("--ycbv", metavar="ROOT", help="a YCB-Video root; fuse --video's first --frames frames")
+    p.add_argument("--video", type=int, nargs="+", help="YCB-Video videos (default: the validation videos 48-59 found)")
+    p.add_argument("--checkpoint", help="with --ycbv: a trainer checkpoint for predicted thickness")
+    p.add_argument("--predictions", help="with --sequence: predicted thickness maps <frame>.npz (xsection predict)")
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--frames", type=int, default=50, help="first N frames (default 50, as the paper)")
     p.add_argument("--voxel-size", type=float, default=0.004, help="metres (default 0.004)")
@@ -124,6 +211,18 @@ def fuse_add_arguments(p) -> None:
 
 
 def fuse_run(args) -> int:
+    if args.ycbv:
+        from pipelines.ycbv import YCBVideo, is_validation_video
+
+        videos = args.video or [v for v in YCBVideo(args.ycbv).sequences() if is_validation_video(v)]
+        if not videos:
+            raise ValueError(f"{args.ycbv}: no validation videos (0048-0059) found; pass --video")
+        for v in videos:
+            evaluate_ycbv_video(Path(args.ycbv), v, Path(args.out) / f"{v:04d}",
+                                Path(args.checkpoint) if args.checkpoint else None, args.frames,
+                                args.truncation_voxels, args.rule, progress=not args.quiet)
+            print((Path(args.out) / f"{v:04d}" / "report.md").read_text())
+        return 0
     result = evaluate_sequence(Path(args.sequence), Path(args.out), Path(args.predictions) if args.predictions else None,
                                args.frames, args.voxel_size, args.truncation_voxels, args.rule, progress=not args.quiet)
     print((Path(args.out) / "report.md").read_text())
