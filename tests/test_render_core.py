@@ -300,3 +300,30 @@ def test_invalid_json_and_unreadable_mesh(renderer, meshes, tmp_path):
     scene_path.write_text(json.dumps(d))
     with pytest.raises(SceneError, match=r"objects\[0\]\.mesh'.*junk.obj"):
         renderer.render(load_scene(scene_path))
+
+
+def test_render_scene_command_writes_arrays_and_previews_or_nothing(meshes, tmp_path):
+    import subprocess
+    import sys
+
+    good = tmp_path / "scene.json"
+    good.write_text(json.dumps(scene_dict([(str(meshes / "sphere.ply"), pose(t=(0.0, 0.0, 0.05)))], crop=(40, 30, 120, 90))))
+    out = tmp_path / "out.h5"
+    r = subprocess.run([sys.executable, "-m", "xsection.cli", "render-scene", str(good), "--out", str(out),
+                        "--previews", str(tmp_path / "prev"), "--full-frame"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    import h5py
+
+    with h5py.File(out) as h5:
+        assert {"rgb", "depth", "instance", "thickness", "alpha", "K", "world_from_camera", "crop"} <= set(h5)
+        assert h5["depth"].shape == (H, W) and h5["rgb"].dtype == np.uint8
+        assert h5["instance"][()].max() == 1
+    assert {p.name for p in (tmp_path / "prev").iterdir()} == {f"out_{k}.png" for k in ("rgb", "depth", "thickness", "instance")}
+    bad = tmp_path / "bad.json"
+    d = scene_dict([(str(meshes / "sphere.ply"), pose(t=tuple(CAM[:3, 3])))])  # camera inside the sphere
+    bad.write_text(json.dumps(d))
+    out2 = tmp_path / "never.npz"
+    r = subprocess.run([sys.executable, "-m", "xsection.cli", "render-scene", str(bad), "--out", str(out2)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "camera is inside objects[0]" in r.stderr and "bad.json" in r.stderr
+    assert not out2.exists() and not list(tmp_path.glob("never*"))
