@@ -158,6 +158,18 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     return digest
 
 
+def manifest_entry(path: Path) -> dict:
+    """The manifest's record of one complete shard: file name, sample count, sha256 and split counts."""
+    import h5py
+
+    path = Path(path)
+    with h5py.File(path, "r") as h5:
+        splits = h5["split"][()]
+        n = int(h5.attrs["num_samples"])
+    return {"file": path.name, "num_samples": n, "sha256": sha256_file(path),
+            "splits": {name: int((splits == code).sum()) for code, name in enumerate(SPLITS)}}
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     path = Path(path)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")

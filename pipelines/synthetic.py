@@ -234,18 +234,8 @@ def render_shards(config: dict, out: Path, shard_list: list[int], progress: bool
 
 def write_manifest(out: Path, ds: SyntheticDataset) -> dict:
     """Manifest of every complete shard under ``out`` (sha256, sample and split counts)."""
-    import h5py
-
-    entries = []
-    for k in range(ds.num_shards):
-        path = Path(out) / spec.SHARD_DIR / spec.shard_name(k)
-        if not shard_is_complete(path, ds, k):
-            continue
-        with h5py.File(path, "r") as h5:
-            splits = h5["split"][()]
-            n = int(h5.attrs["num_samples"])
-        entries.append({"file": path.name, "num_samples": n, "sha256": spec.sha256_file(path),
-                        "splits": {name: int((splits == code).sum()) for name, code in SPLIT_CODE.items()}})
+    paths = [Path(out) / spec.SHARD_DIR / spec.shard_name(k) for k in range(ds.num_shards)]
+    entries = [spec.manifest_entry(p) for k, p in enumerate(paths) if shard_is_complete(p, ds, k)]
     manifest = {
         "spec_version": spec.SPEC_VERSION, "source": "synthetic", "name": ds.config["name"],
         "config": ds.config, "config_hash": ds.config_hash, "tool_version": __version__,

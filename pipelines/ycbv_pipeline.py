@@ -182,12 +182,9 @@ class YCBVPipeline:
             path = out / spec.SHARD_DIR / spec.shard_name(k)
             if not self.shard_complete(path, k):
                 continue
+            entries.append(spec.manifest_entry(path))
             with h5py.File(path, "r") as h5:
-                splits = h5["split"][()]
                 align.extend(h5["align_median_m"][()].tolist())
-                n = int(h5.attrs["num_samples"])
-            entries.append({"file": path.name, "num_samples": n, "sha256": spec.sha256_file(path),
-                            "splits": {s: int((splits == c).sum()) for s, c in SPLIT_CODE.items()}})
         a = np.array([v for v in align if np.isfinite(v)])
         manifest = {
             "spec_version": spec.SPEC_VERSION, "source": "real", "name": "ycb-video-aligned",

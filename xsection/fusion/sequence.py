@@ -22,6 +22,15 @@ from xsection.fusion.metrics import FusionEvaluator, occupancy_metrics
 from xsection.fusion.volume import VoxelGrid
 
 
+def metrics_table(values: dict) -> list[str]:
+    """Markdown rows in the paper's Table 3 layout: one column per method, rows IoU / Precision / Recall."""
+    methods = list(values)
+    rows = ["| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
+    for metric, label in (("iou", "IoU"), ("precision", "Precision"), ("recall", "Recall")):
+        rows.append("| " + " | ".join([label, *(f"{values[m][metric]:.3f}" for m in methods)]) + " |")
+    return rows
+
+
 def sequence_grid(description: dict, voxel_size: float, margin_m: float = 0.03) -> tuple[VoxelGrid, list, list]:
     """A grid around the union of the objects' bounding boxes; returns (grid, meshes, poses)."""
     import trimesh
@@ -78,21 +87,13 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
     final = {name: occupancy_metrics(getattr(ev, key).occupancy(rule), gt).__dict__ for name, (ev, key) in methods.items()}
     settings = with_gt.settings
-    rows = ["| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
-    for metric in ("iou", "precision", "recall"):
-        rows.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
-                                        *(f"{table[m][metric]:.3f}" for m in methods)]) + " |")
     report = [f"# Fusion of {sequence_dir.name}: {len(frame_list)} frames", "",
               "Mean over the frames fused so far, after each frame (the paper's Table 3 averages the first 50 frames).", "",
-              *rows, "", "After the last frame:", "",
-              "| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
-    for metric in ("iou", "precision", "recall"):
-        report.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
-                                          *(f"{final[m][metric]:.3f}" for m in methods)]) + " |")
-    report += ["", f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
-               f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
-               f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
-               f"- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
+              *metrics_table(table), "", "After the last frame:", "", *metrics_table(final), "",
+              f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
+              f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
+              f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
+              f"- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
     (out_dir / "report.md").write_text("\n".join(report))
     with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
     with_gt.to_json(out_dir / "metrics_gt_thickness.json")
@@ -174,11 +175,7 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
     if with_pred is not None:
         methods["Ours (predicted)"] = (with_pred, "ours")
     table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
-    lines = [f"# YCB-Video {video:04d}: first {len(frame_ids)} frames", "",
-             "| " + " | ".join(["metric", *methods]) + " |", "|" + "---|" * (len(methods) + 1)]
-    for metric in ("iou", "precision", "recall"):
-        lines.append("| " + " | ".join([{"iou": "IoU"}.get(metric, metric.capitalize()),
-                                        *(f"{table[m][metric]:.3f}" for m in methods)]) + " |")
+    lines = [f"# YCB-Video {video:04d}: first {len(frame_ids)} frames", "", *metrics_table(table)]
     st = with_gt.settings
     lines += ["", f"- mean over frames; occupancy: {st['occupancy_rule_text']}; voxels: {st['voxels']}",
               f"- grid {st['grid_shape']} ({grid.voxel_size * 1000:.2f} mm) in the world frame inverse(rotation_translation_matrix); "
