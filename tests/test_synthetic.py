@@ -150,7 +150,8 @@ def test_shard_alone_equals_shard_of_full_run_and_rerun_skips(small_dataset, tmp
 
 
 def test_killed_run_leaves_no_final_file_and_rerun_completes(tmp_path):
-    cfg = write_config(tmp_path, samples_per_shard=12, views_per_object=8)
+    # 32 spp makes a shard take several seconds, so the kill lands well inside the second one.
+    cfg = write_config(tmp_path, samples_per_shard=12, views_per_object=8, render={"samples": 32, "denoise": False})
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "xsection.cli", "dataset", "--config", str(cfg), "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -160,7 +161,7 @@ def test_killed_run_leaves_no_final_file_and_rerun_completes(tmp_path):
     while not first.exists() and time.time() < deadline:
         time.sleep(0.2)
     assert first.exists(), "first shard never finished"
-    time.sleep(0.5)  # well inside the ~2 s the 12 samples of the second shard take
+    time.sleep(0.5)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     finals = sorted(p.name for p in (out / "shards").glob("*.h5"))
