@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from dataset_spec.schema import first_error
 from xsection.camera import NYU_K, YCBV_K_0000_0059, scale_intrinsics
 
 SCHEMA_PATH = Path(__file__).with_name("config.schema.json")
@@ -48,14 +49,9 @@ def merge(base: dict, override: dict) -> dict:
 
 
 def validate(data: Any, source: str = "<config>") -> None:
-    import jsonschema
-
-    schema = json.loads(SCHEMA_PATH.read_text())
-    errors = sorted(jsonschema.Draft202012Validator(schema).iter_errors(data), key=lambda e: list(e.absolute_path))
-    if errors:
-        e = errors[0]
-        path = ".".join(str(p) for p in e.absolute_path) or "<root>"
-        raise ConfigError(f"{source}: field '{path}': {e.message}")
+    problem = first_error(SCHEMA_PATH, data)
+    if problem:
+        raise ConfigError(f"{source}: {problem}")
 
 
 def load_config(path: Path | str | None = None, overrides: dict | None = None) -> dict:

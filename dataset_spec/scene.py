@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from dataset_spec.schema import first_error
 from xsection.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
@@ -84,26 +85,11 @@ class Scene:
         }
 
 
-def _validator():
-    import jsonschema
-
-    schema = json.loads(SCHEMA_PATH.read_text())
-    return jsonschema.Draft202012Validator(schema)
-
-
-def _field_path(error) -> str:
-    parts = []
-    for p in error.absolute_path:
-        parts.append(f"[{p}]" if isinstance(p, int) else (("." if parts else "") + str(p)))
-    return "".join(parts) or "<root>"
-
-
 def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene>") -> Scene:
     """Validate ``data`` against the schema and build a :class:`Scene`; relative paths resolve against ``base_dir``."""
-    errors = sorted(_validator().iter_errors(data), key=lambda e: list(e.absolute_path))
-    if errors:
-        e = errors[0]
-        raise SceneError(f"{source}: field '{_field_path(e)}': {e.message}")
+    problem = first_error(SCHEMA_PATH, data)
+    if problem:
+        raise SceneError(f"{source}: {problem}")
     base_dir = Path(base_dir)
     cam = data["camera"]
     try:
