@@ -49,7 +49,8 @@ def _render_scene(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with ``only``, the lazily imported subcommands other than ``only`` are stubs."""
     parser = argparse.ArgumentParser(
         prog="xsection",
         description="Render RGB-D + cross-sectional thickness datasets with Blender, train the X-Section "
@@ -71,53 +72,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="Cycles CPU threads (default: all cores)")
     p.set_defaults(func=_render_scene)
 
-    for name, module in (("dataset", "pipelines.synthetic:cli"), ("dataset-ycbv", "pipelines.ycbv_pipeline:cli"),
-                         ("validate", "pipelines.validate:cli"), ("preview", "pipelines.dataset_preview:cli"),
-                         ("train", "xsection.trainer.cli:train"), ("eval", "xsection.trainer.cli:evaluate"),
-                         ("predict", "xsection.trainer.cli:predict"), ("fuse", "xsection.fusion.sequence:fuse"), ("tabletop", "pipelines.tabletop:cli"),
-                         ("demo", "xsection.demo")):
-        _add_lazy(sub, name, module)
+    for name, (target, help_text) in COMMANDS.items():
+        if only is None or name == only:
+            _add_lazy(sub, name, target, help_text)
+        else:
+            sub.add_parser(name, help=help_text, add_help=False)
     return parser
 
 
-_HELP = {
-    "dataset": "render a synthetic dataset (random views, NYU/procedural backgrounds, 4:3 crops, HDF5 shards)",
-    "dataset-ycbv": "render thickness aligned with YCB-Video frames into shards",
-    "validate": "check every shard of a dataset folder against the spec",
-    "preview": "write a contact sheet and statistics of a dataset",
-    "train": "train the X-Section network on shards",
-    "eval": "2-D evaluation (the paper's Table 1) of a checkpoint",
-    "predict": "predict full-frame thickness maps from frames and instance masks",
-    "fuse": "fuse a tabletop sequence with DF, GT and predicted thickness; the paper's Table 3 and Figure 8",
-    "tabletop": "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)",
-    "demo": "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report",
+# name -> (module[:prefix] defining <prefix>_add_arguments / <prefix>_run, one-line help). Only the module of the
+# command being run is imported, so `xsection validate` does not pay for importing torch.
+COMMANDS = {
+    "dataset": ("pipelines.synthetic:cli", "render a synthetic dataset (random views, NYU/procedural backgrounds, 4:3 crops, HDF5 shards)"),
+    "dataset-ycbv": ("pipelines.ycbv_pipeline:cli", "render thickness aligned with YCB-Video frames into shards"),
+    "validate": ("pipelines.validate:cli", "check every shard of a dataset folder against the spec"),
+    "preview": ("pipelines.dataset_preview:cli", "write a contact sheet and statistics of a dataset"),
+    "tabletop": ("pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
+    "train": ("xsection.trainer.cli:train", "train the X-Section network on shards"),
+    "eval": ("xsection.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
+    "predict": ("xsection.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
+    "fuse": ("xsection.fusion.sequence:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
+    "demo": ("xsection.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
 }
 
 
-def _add_lazy(sub, name: str, target: str) -> None:
-    """Register a subcommand whose module defines ``add_arguments(parser)`` and ``run(args)``."""
+def _add_lazy(sub, name: str, target: str, help_text: str) -> None:
+    """Register a subcommand whose module defines ``[prefix_]add_arguments(parser)`` and ``[prefix_]run(args)``."""
     import importlib
 
     module_name, _, prefix = target.partition(":")
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:
-        if exc.name and exc.name.split(".")[0] in ("torch", "torchvision", "open3d"):
-            return  # an optional extra (e.g. [train]) is not installed
-        if exc.name == module_name:
-            return
+        missing = (exc.name or "").split(".")[0]
+        if missing in ("torch", "torchvision", "open3d"):
+            raise SystemExit(f"xsection {name}: needs {missing}; install the extra: pip install -e '.[train]'") from exc
         raise
-    add = getattr(module, f"{prefix}_add_arguments" if prefix else "add_arguments", None)
-    run = getattr(module, f"{prefix}_run" if prefix else "run", None)
-    if add is None or run is None:
-        return
-    p = sub.add_parser(name, help=_HELP.get(name), description=(module.__doc__ or "").strip().split("\n\n")[0])
+    add = getattr(module, f"{prefix}_add_arguments" if prefix else "add_arguments")
+    run = getattr(module, f"{prefix}_run" if prefix else "run")
+    p = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip().split("\n\n")[0])
     add(p)
     p.set_defaults(func=run)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(only=command if command in COMMANDS else "").parse_args(argv)
     from dataset_spec.scene import SceneError
     from dataset_spec.shards import SpecError
 
