@@ -134,3 +134,17 @@ def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_pa
     assert ours["iou"] >= 2 * df["iou"] and ours["recall"] >= 2 * df["recall"], result["table"]
     assert ours["precision"] >= df["precision"] - 0.05, result["table"]
     assert (tmp_path / "fuse" / "report.md").exists() and (tmp_path / "fuse" / "curves_gt_thickness.png").exists()
+
+
+@pytest.mark.torch
+def test_trainer_reads_real_shards_with_holes_for_inpainting(dataset):
+    """The fine-tuning path: YCB-Video-aligned shards feed the trainer's dataset like synthetic ones."""
+    from xsection.trainer.data import ShardDataset
+
+    out, _, _ = dataset
+    train = ShardDataset(out, "train", "ds", inpaint=True)
+    val = ShardDataset(out, "val", "ds")
+    assert len(train) + len(val) == len(load(out)) and len(train) > 0
+    x, t, m = train[0]
+    assert tuple(x.shape) == (2, 96, 128) and tuple(t.shape) == (1, 96, 128) and tuple(m.shape) == (1, 96, 128)
+    assert float(t[m > 0].mean()) > 0.01
