@@ -251,9 +251,24 @@ def write_manifest(out: Path, ds: SyntheticDataset) -> dict:
     return manifest
 
 
+def _worker_init() -> None:
+    import os
+    import threading
+
+    from tqdm import tqdm
+
+    # A spawned worker inherits the parent's sys.path; if the parent had imported bpy, that path starts with
+    # Blender's own script folders, whose pure-Python "bpy" would shadow the real module.
+    sys.path[:] = [p for p in sys.path if f"{os.sep}bpy{os.sep}" not in p]
+
+    # tqdm's default lock is a multiprocessing RLock made in every spawned worker, which the parent's resource
+    # tracker then reports as leaked semaphores; the bars of one worker only need a thread lock.
+    tqdm.set_lock(threading.RLock())
+
+
 def _worker(args):
-    config, out, shard_list, position = args
-    return render_shards(config, out, shard_list, progress=True, position=position)
+    config, out, shard_list, position, progress = args
+    return render_shards(config, out, shard_list, progress=progress, position=position)
 
 
 def run(config: dict, out: Path, shards: list[int] | None = None, workers: int = 1, progress: bool = True) -> dict:
@@ -273,8 +288,8 @@ def run(config: dict, out: Path, shards: list[int] | None = None, workers: int =
         chunks = [shard_list[i::workers] for i in range(workers)]
         threads = max(1, (mp.cpu_count() // workers))
         cfg = {**config, "render": {**config["render"], "threads": config["render"]["threads"] or threads}}
-        with mp.get_context("spawn").Pool(workers) as pool:
-            parts = pool.map(_worker, [(cfg, out, c, i) for i, c in enumerate(chunks) if c])
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+            parts = pool.map(_worker, [(cfg, out, c, i, progress) for i, c in enumerate(chunks) if c])
         timings = defaultdict(float)
         for part in parts:
             for k, v in part.items():

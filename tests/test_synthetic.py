@@ -149,6 +149,17 @@ def test_shard_alone_equals_shard_of_full_run_and_rerun_skips(small_dataset, tmp
     assert (tmp_path / "one" / "shards" / "shard-00001.h5").stat().st_mtime_ns == before
 
 
+def test_parallel_workers_render_the_same_shards(small_dataset, tmp_path):
+    root, config, _ = small_dataset
+    report = synthetic.run(config, tmp_path / "par", workers=2, progress=False)
+    assert report["complete"] and report["samples_rendered"] == 12
+    serial, parallel = read_all(root), read_all(tmp_path / "par")
+    assert serial.keys() == parallel.keys()
+    for shard in serial:
+        for name in ("depth", "mask", "thickness", "crop_box", "world_from_camera"):
+            np.testing.assert_array_equal(serial[shard][name], parallel[shard][name], err_msg=f"{shard} {name}")
+
+
 def test_killed_run_leaves_no_final_file_and_rerun_completes(tmp_path):
     # 32 spp makes a shard take several seconds, so the kill lands well inside the second one.
     cfg = write_config(tmp_path, samples_per_shard=12, views_per_object=8, render={"samples": 32, "denoise": False})
