@@ -49,11 +49,12 @@ Speed
     The grid is split into blocks of 8^3 voxels. Per frame each block is classified from its 8 corners and
     min/max image pyramids of the per-pixel limits: outside the frustum or behind every update limit (skipped),
     entirely in front of every surface band (``phi = +1`` everywhere), entirely inside a thickness interior
-    (``phi = -1``), or mixed. Uniform blocks are updated as whole slabs without projecting a single voxel; only
-    mixed blocks (near surfaces, silhouettes and the frustum's sides) are split once into 4^3 sub-cells,
-    classified the same way, and only mixed sub-cells run the per-voxel projection. The classification is
-    conservative, so the result is the per-voxel rule above on every voxel (the kernel projects in float32: a
-    voxel centre within ~1e-5 pixel of a pixel border may round to the neighbouring pixel).
+    (``phi = -1``), or mixed. Superblocks of 4^3 blocks are classified first; the blocks of a uniform one inherit
+    its label (the tests are monotone under containment). Uniform blocks are updated as whole slabs without
+    projecting a single voxel; only mixed blocks (near surfaces, silhouettes and the frustum's sides) are split
+    once into 4^3 sub-cells, classified the same way, and only mixed sub-cells run the per-voxel projection. The
+    classification is conservative, so the result is the per-voxel rule above on every voxel (the kernel projects
+    in float32: a voxel centre within ~1e-5 pixel of a pixel border may round to the neighbouring pixel).
 """
 
 from __future__ import annotations
@@ -244,8 +245,9 @@ class _NumpyOps:
         a[idx] = v
 
     @staticmethod
-    def clip_(a, lo, hi):
-        return np.clip(a, lo, hi, out=a)
+    def clip_(a, lo, hi):  # np.clip's wrapper costs more than the two ufuncs (same values, NaN included)
+        np.maximum(a, lo, out=a)
+        return np.minimum(a, hi, out=a)
 
     @staticmethod
     def maximum_(a, b):
@@ -365,19 +367,35 @@ def _make_ops(device: str):
 # Per-frame pixel tables
 
 
+def _reduce4(a: np.ndarray, ufunc, fill) -> np.ndarray:
+    """(H, W) -> (ceil(H / 4), ceil(W / 4)): ``ufunc`` over each 4x4 tile, the image padded with ``fill`` (the
+    same values as two 2x2 pyramid steps)."""
+    h, w = a.shape
+    if h % 4 or w % 4:
+        a = np.pad(a, ((0, -h % 4), (0, -w % 4)), constant_values=fill)
+    t = ufunc(a[0::4], a[1::4])
+    ufunc(t, a[2::4], out=t)
+    ufunc(t, a[3::4], out=t)
+    c = ufunc(t[:, 0::4], t[:, 1::4])
+    ufunc(c, t[:, 2::4], out=c)
+    ufunc(c, t[:, 3::4], out=c)
+    return c
+
+
 class _Pyramid:
     """Min or max mip pyramids of a stack of (H, W) images; ``query`` bounds rectangles from at most four tiles.
 
     Levels below ``first`` (tiles under 2^first pixels) are not kept: a small rectangle is bounded by coarser
-    tiles, a superset, which only makes the classification more conservative.
+    tiles, a superset, which only makes the classification more conservative. ``level2``: the images are already
+    reduced to level 2 (4x4 tiles, e.g. by :func:`_reduce4`).
     """
 
-    def __init__(self, imgs: np.ndarray, op: str, first: int = 2):
+    def __init__(self, imgs: np.ndarray, op: str, first: int = 2, level2: bool = False):
         reduce = np.minimum if op == "min" else np.maximum
         fill = np.inf if op == "min" else -np.inf
         a = imgs
         levels = []
-        level = 0
+        level = 2 if level2 else 0
         while True:
             if level >= first:
                 levels.append(a)
@@ -388,7 +406,11 @@ class _Pyramid:
                 break
             h, w = a.shape[1:]
             if h % 2 or w % 2:
-                a = np.pad(a, ((0, 0), (0, h % 2), (0, w % 2)), constant_values=fill)
+                b = np.empty((a.shape[0], h + h % 2, w + w % 2), a.dtype)
+                b[:, :h, :w] = a
+                b[:, h:] = fill
+                b[:, :, w:] = fill
+                a = b
             a = reduce(a[:, 0::2], a[:, 1::2])  # row pairs first: contiguous rows, half the data for the columns
             a = reduce(a[:, :, 0::2], a[:, :, 1::2])
             level += 1
@@ -399,16 +421,35 @@ class _Pyramid:
         self.widths = np.array([lv.shape[2] for lv in levels])
         self.top = self.first + len(levels) - 1
 
+    def tiles(self, u0, u1, v0, v1):
+        """Flat indices (4 arrays) of the tiles that :meth:`query` reduces over; pyramids of images of one size
+        share them."""
+        span = np.maximum(u1 - u0, v1 - v0)
+        # ceil(log2(span + 1)) = bit length of span (frexp's exponent; 0 for span 0), exact for integers
+        k = np.frexp(span)[1].astype(np.int64)
+        np.clip(k, self.first, self.top, out=k)
+        off, wid = self.offsets[k - self.first], self.widths[k - self.first]
+        row0, row1 = off + (v0 >> k) * wid, off + (v1 >> k) * wid
+        tx0, tx1 = u0 >> k, u1 >> k
+        return row0 + tx0, row0 + tx1, row1 + tx0, row1 + tx1
+
+    def reduce_tiles(self, tiles) -> np.ndarray:
+        f, r = self.flat, self.reduce
+        a, b, c, d = tiles
+        # np.take along axis 1, not f[:, idx]: the same gather, several times faster in NumPy 1.x
+        out = r(np.take(f, a, axis=1), np.take(f, b, axis=1))
+        r(out, np.take(f, c, axis=1), out=out)
+        r(out, np.take(f, d, axis=1), out=out)
+        return out
+
+    def same_tiles(self, other: "_Pyramid") -> bool:
+        return (self.first == other.first and self.top == other.top and np.array_equal(self.offsets, other.offsets)
+                and np.array_equal(self.widths, other.widths))
+
     def query(self, u0, u1, v0, v1) -> np.ndarray:
         """(C, n) reduction over each inclusive pixel rectangle ``[u0, u1] x [v0, v1]`` (inside the image), or over
         a superset of it: a span of at most ``2**k`` pixels touches at most two tiles of level ``k`` per axis."""
-        span = np.maximum(u1 - u0, v1 - v0) + 1
-        k = np.clip(np.ceil(np.log2(span)).astype(np.int64), self.first, self.top)
-        off, wid = self.offsets[k - self.first], self.widths[k - self.first]
-        tx0, tx1, ty0, ty1 = u0 >> k, u1 >> k, v0 >> k, v1 >> k
-        f, r = self.flat, self.reduce
-        return r(r(f[:, off + ty0 * wid + tx0], f[:, off + ty0 * wid + tx1]),
-                 r(f[:, off + ty1 * wid + tx0], f[:, off + ty1 * wid + tx1]))
+        return self.reduce_tiles(self.tiles(u0, u1, v0, v1))
 
 
 class _PixelTables:
@@ -419,42 +460,90 @@ class _PixelTables:
     bound them over pixel rectangles for the block classification.
     """
 
-    def __init__(self, depth, thickness, valid, tau, carve_behind):
+    def __init__(self, depth, thickness, valid, tau, carve_behind, buffers=None):
         inf = np.float32(np.inf)
         tau = np.float32(tau)
-        tpix = valid & (thickness > 0) if thickness is not None else None
-        self.has_thickness = bool(tpix is not None and tpix.any())
         H, W = depth.shape
-        self.D = np.zeros((H + 2, W + 2), np.float32)
-        d = self.D[1:-1, 1:-1]
-        np.copyto(d, depth, where=valid)
-        self.Zl = np.full((H + 2, W + 2), -inf, np.float32)
-        zl = self.Zl[1:-1, 1:-1]
-        np.add(d, tau, out=zl, where=valid)
-        self.Bk = None
-        if self.has_thickness:
-            back = d + thickness
-            if carve_behind:
-                zl[tpix] = inf
-            else:
-                np.add(back, tau, out=zl, where=tpix)
-            self.Bk = np.full((H + 2, W + 2), inf, np.float32)
-            np.copyto(self.Bk[1:-1, 1:-1], back, where=tpix)
-        self.zl_top = float(zl.max())
-        # Pyramid inputs, stacked: -inf depth fails every uniform test of a rectangle holding an invalid pixel.
-        mins = np.full((2 if self.has_thickness else 1, H, W), -inf, np.float32)
-        np.copyto(mins[0], d, where=valid)
-        maxs = np.empty((2 + carve_behind if self.has_thickness else 1, H, W), np.float32)
-        maxs[0] = zl
-        if self.has_thickness:
-            np.subtract(back, tau, out=mins[1], where=tpix)  # where a thickness interior ends
-            maxs[1] = mins[0]
-            if carve_behind:
-                maxs[2] = inf
-                np.add(back, tau, out=maxs[2], where=tpix)
+        everywhere = bool(valid.all())
+        tpix = None
+        if thickness is not None:
+            tpix = thickness > 0
+            if not everywhere:
+                tpix &= valid
+        self.has_thickness = bool(tpix is not None and tpix.any())
         self.carve_behind = carve_behind
-        self.min = _Pyramid(mins, "min")
-        self.max = _Pyramid(maxs, "max")
+        # Padded tables: only the border is filled, the interior is written once. D keeps the raw depth on
+        # invalid pixels too: the kernel never reads it there (Zl = -inf).
+        # ``buffers`` (a dict the volume keeps) recycles the padded tables across frames of one size: fresh
+        # megabyte arrays cost page faults on first touch.
+        buf = {} if buffers is None else buffers
+        self.D = _padded(H, W, 0.0, buf, "D")
+        self.D[1:-1, 1:-1] = depth
+        # zl and bk are built contiguous (the padded tables' strided interiors are slower to compute in) and
+        # copied in once.
+        self.Zl = _padded(H, W, -inf, buf, "Zl")
+        self.Bk = None
+        bk = None
+        if self.has_thickness:
+            bk = np.add(depth, thickness)  # back surface d + t (= d where t == 0)
+            zl = np.add(bk, tau)  # d + t + tau on thickness pixels, d + tau on DF pixels
+            if carve_behind:
+                np.copyto(zl, inf, where=tpix)
+            np.copyto(bk, inf, where=~tpix)
+            self.Bk = _padded(H, W, inf, buf, "Bk")
+            self.Bk[1:-1, 1:-1] = bk
+        else:
+            zl = np.add(depth, tau)
+        if not everywhere:
+            np.copyto(zl, -inf, where=~valid)
+        self.Zl[1:-1, 1:-1] = zl
+        self.zl_top = float(zl.max())
+        # Pyramid inputs: -inf depth fails every uniform test of a rectangle holding an invalid pixel. Rows:
+        # mins = (d[, back - tau]), maxs = (Zl[, d[, back + tau]]) with d = -inf on invalid pixels and
+        # back -+ tau = -+inf off thickness pixels.
+        if max(H, W) <= 2:  # tiny images: the pyramid has no level 2
+            mins = [np.where(valid, depth, -inf)]
+            maxs = [zl]
+            if self.has_thickness:
+                maxs.append(mins[0])
+                mins.append(np.where(tpix, bk - tau, -inf))
+                if carve_behind:
+                    maxs.append(bk + tau)
+            self.min = _Pyramid(np.stack(mins), "min")
+            self.max = _Pyramid(np.stack(maxs), "max")
+            self.shared_tiles = self.min.same_tiles(self.max)
+            return
+        # Level 2 (4x4 tiles) straight from the images: valid depths are > 0, so a tile whose depth minimum is 0
+        # holds an invalid pixel, and one whose maximum is 0 holds no valid one; the back-surface table is +inf
+        # exactly off thickness pixels, and min / max commute with adding a constant.
+        dv = depth if everywhere else depth * valid
+        dmin = _reduce4(dv, np.minimum, inf)
+        dmin[dmin == 0] = -inf
+        mins = [dmin]
+        maxs = [_reduce4(zl, np.maximum, -inf)]
+        if self.has_thickness:
+            dmax = _reduce4(dv, np.maximum, -inf)
+            dmax[dmax == 0] = -inf
+            maxs.append(dmax)
+            bmax = _reduce4(bk, np.maximum, -inf)
+            all_t = np.isfinite(bmax)
+            mins.append(np.where(all_t, _reduce4(bk, np.minimum, inf) - tau, -inf))
+            if carve_behind:
+                maxs.append(np.where(all_t, bmax + tau, inf))
+        self.min = _Pyramid(np.stack(mins), "min", level2=True)
+        self.max = _Pyramid(np.stack(maxs), "max", level2=True)
+        self.shared_tiles = self.min.same_tiles(self.max)
+
+
+def _padded(H, W, border, buffers: dict, name: str) -> np.ndarray:
+    """(H + 2, W + 2) float32 with ``border`` on its one-pixel frame and an unspecified interior, taken from
+    ``buffers[name]`` when that has this shape."""
+    a = buffers.get(name)
+    if a is None or a.shape != (H + 2, W + 2):
+        a = buffers[name] = np.empty((H + 2, W + 2), np.float32)
+    a[0] = a[-1] = border
+    a[:, 0] = a[:, -1] = border
+    return a
 
 
 @dataclass
@@ -547,6 +636,7 @@ class TSDFVolume:
         self._nb = tuple(-(-n // _BLOCK) for n in self.grid.shape)
         self._padded = tuple(b * _BLOCK for b in self._nb)
         self.frames_integrated = 0
+        self._table_buffers = {}  # per-frame pixel tables, recycled (integrate is not reentrant)
         self._alloc()
         self._init_block_tables()
 
@@ -710,7 +800,7 @@ class TSDFVolume:
             )
         stats = IntegrationStats(0, 0, 0, frac, 0.0)
         if valid.any():
-            tables = _PixelTables(depth, thick, valid, self.truncation, self.carve_behind)
+            tables = _PixelTables(depth, thick, valid, self.truncation, self.carve_behind, self._table_buffers)
             self._fuse(tables, K, W, H, cam_T_world, wn, stats)
             self.frames_integrated += 1
             self._invalidate()
@@ -722,12 +812,13 @@ class TSDFVolume:
         if depth.ndim != 2:
             raise ValueError(f"depth_m: expected an (H, W) image, got shape {depth.shape}")
         depth = depth.astype(np.float32, copy=False)
-        if not np.all(np.isfinite(depth)):
+        ok = _finite_nonnegative(depth)  # fast path; the exact checks below only name what is wrong
+        if not ok and not np.all(np.isfinite(depth)):
             raise ValueError(
                 f"depth_m: {int(np.count_nonzero(~np.isfinite(depth)))} NaN or infinite values "
                 "(use 0 for 'no measurement')"
             )
-        if np.any(depth < 0):
+        if not ok and np.any(depth < 0):
             raise ValueError(f"depth_m: {int(np.count_nonzero(depth < 0))} negative values (depth is planar z >= 0)")
         valid = depth > 0
         thick = None
@@ -736,9 +827,10 @@ class TSDFVolume:
             if thick.shape != depth.shape:
                 raise ValueError(f"thickness_m: shape {thick.shape} does not match depth_m {depth.shape}")
             thick = thick.astype(np.float32, copy=False)
-            if not np.all(np.isfinite(thick)):
+            ok = _finite_nonnegative(thick)
+            if not ok and not np.all(np.isfinite(thick)):
                 raise ValueError(f"thickness_m: {int(np.count_nonzero(~np.isfinite(thick)))} NaN or infinite values")
-            if np.any(thick < 0):
+            if not ok and np.any(thick < 0):
                 raise ValueError(f"thickness_m: {int(np.count_nonzero(thick < 0))} negative values")
         if mask is not None:
             m = np.asarray(mask)
@@ -795,27 +887,39 @@ class TSDFVolume:
         cand = np.flatnonzero(alive & ~near)
         if cand.size == 0:
             return label, oc, near, in_image
-        # Corners in premultiplied image coordinates (X, Y, z) = K @ p_cam, so that u = X / z and v = Y / z;
-        # corner-major layouts keep the reductions over the 8 corners elementwise.
+        # Corners in premultiplied image coordinates (X, Y, z) = K @ p_cam, so that u = X / z and v = Y / z.
         K, W, H = g.K, g.W, g.H
         box = np.array([[a, b, c] for a in (0, S - 1) for b in (0, S - 1) for c in (0, S - 1)], float)
         box = box @ (K @ g.steps).T  # (8, 3)
-        c = (K @ oc[cand].T)[:, None, :] + box.T[:, :, None]  # (3, 8, m)
-        iz = 1.0 / c[2]
-        u = c[0] * iz
-        v = c[1] * iz
+        base = K @ oc[cand].T  # (3, m)
+        if cand.size <= 4096:  # few cells: all 8 corners at once, (3, 8, m), in fewer calls
+            c = base[:, None, :] + box.T[:, :, None]
+            iz = 1.0 / c[2]
+            u = c[0] * iz
+            v = c[1] * iz
+            umin, umax, vmin, vmax = u.min(axis=0), u.max(axis=0), v.min(axis=0), v.max(axis=0)
+        else:
+            umin, umax, vmin, vmax = _corner_extremes(base, box)
         # Nearest-pixel rounding is monotone, so the rounded corner extremes bound every voxel's pixel; one more
         # pixel on each side absorbs float32 rounding in the per-voxel kernel.
-        u0 = np.floor(u.min(axis=0) + 0.5).astype(np.int64) - 1
-        u1 = np.floor(u.max(axis=0) + 0.5).astype(np.int64) + 1
-        v0 = np.floor(v.min(axis=0) + 0.5).astype(np.int64) - 1
-        v1 = np.floor(v.max(axis=0) + 0.5).astype(np.int64) + 1
+        u0 = np.floor(umin + 0.5).astype(np.int64) - 1
+        u1 = np.floor(umax + 0.5).astype(np.int64) + 1
+        v0 = np.floor(vmin + 0.5).astype(np.int64) - 1
+        v1 = np.floor(vmax + 0.5).astype(np.int64) + 1
         hit = (u1 >= 0) & (u0 <= W - 1) & (v1 >= 0) & (v0 <= H - 1)
         inside = (u0 >= 0) & (u1 <= W - 1) & (v0 >= 0) & (v1 <= H - 1)
-        cu0, cu1 = np.clip(u0, 0, W - 1), np.clip(u1, 0, W - 1)
-        cv0, cv1 = np.clip(v0, 0, H - 1), np.clip(v1, 0, H - 1)
-        mins = tables.min.query(cu0, cu1, cv0, cv1)
-        maxs = tables.max.query(cu0, cu1, cv0, cv1)
+        cu0, cu1 = np.maximum(u0, 0), np.minimum(u1, W - 1)  # = np.clip, without its wrapper
+        cv0, cv1 = np.maximum(v0, 0), np.minimum(v1, H - 1)
+        np.minimum(cu0, W - 1, out=cu0)
+        np.maximum(cu1, 0, out=cu1)
+        np.minimum(cv0, H - 1, out=cv0)
+        np.maximum(cv1, 0, out=cv1)
+        if tables.shared_tiles:
+            tiles = tables.min.tiles(cu0, cu1, cv0, cv1)
+            mins, maxs = tables.min.reduce_tiles(tiles), tables.max.reduce_tiles(tiles)
+        else:
+            mins = tables.min.query(cu0, cu1, cv0, cv1)
+            maxs = tables.max.query(cu0, cu1, cv0, cv1)
         zlo, zhi = zmin[cand], zmax[cand]
         tau = self.truncation
         lab = np.where(hit & (zlo <= maxs[0]), np.int8(3), np.int8(0))
@@ -835,10 +939,14 @@ class TSDFVolume:
         g = self._geometry(K, W, H, cam_T_world)
         shape = np.array(self.grid.shape)
         sb_label = self._classify(self._sbijk * (_SUPER * _BLOCK), _SUPER * _BLOCK, tables, g)[0]
-        cand = np.flatnonzero(sb_label[self._sb_of_block] > 0)
+        label = sb_label[self._sb_of_block]
         nblocks = len(self._bijk)
-        label, near, in_image = np.zeros(nblocks, np.int8), np.zeros(nblocks, bool), np.zeros(nblocks, bool)
+        near, in_image = np.zeros(nblocks, bool), np.zeros(nblocks, bool)
         oc = np.zeros((nblocks, 3))
+        # A superblock labelled uniform (+1 or -1) passes the same tests for each of its blocks (their pixel
+        # rectangles, depth ranges and pyramid tiles nest inside its own), so only the blocks of mixed superblocks
+        # are classified; the voxel kernel needs the placement of every live block.
+        cand = np.flatnonzero((label > 0) if self._kernel_everything else (label == 3))
         label[cand], oc[cand], near[cand], in_image[cand] = self._classify(self._bijk[cand] * _BLOCK, _BLOCK, tables, g)
         # Premultiplied projection: (X, Y, z) = P @ p_cam gives the padded table's column and row as X / z, Y / z
         # (pixel centre + 0.5 for the rounding + 1 for the padding), affine in the voxel position like p_cam.
@@ -848,6 +956,7 @@ class TSDFVolume:
             Zl=ops.asarray(tables.Zl.ravel()),
             Bk=ops.asarray(tables.Bk.ravel()) if tables.has_thickness else None,
             P=P, W=W, H=H, wn=wn, inv_tau=1.0 / self.truncation,
+            float_pix=ops.name == "numpy" and (W + 2) * (H + 2) < (1 << 24),
             local={S: cs.local_projected(P @ g.steps) for S, cs in self._cells.items()},
         )
         stats.blocks_uniform = int(np.isin(label, (1, 2)).sum())
@@ -896,7 +1005,7 @@ class TSDFVolume:
 
     def _update_runs(self, sel: np.ndarray, phi: float, wn: float) -> int:
         """Apply a constant ``phi`` to every 8^3 block where ``sel`` (flat over blocks) holds, merging consecutive
-        blocks along z into one slab."""
+        blocks along z into one slab, and equal runs on consecutive block rows along y."""
         nbx, nby, nbz = self._nb
         if not sel.any():
             return 0
@@ -905,20 +1014,28 @@ class TSDFVolume:
         d = np.diff(m, axis=1)
         rows, starts = np.nonzero(d == 1)
         _, ends = np.nonzero(d == -1)  # same row order as the starts
-        runs = np.stack([rows, starts, ends], axis=1)
+        # Merge runs with the same z extent on consecutive block rows b of one block column a into one slab
+        # (fewer Python-level slab updates; the voxels are the same).
+        a, b = np.divmod(rows, nby)
+        order = np.lexsort((b, ends, starts, a))
+        a, b, starts, ends = a[order], b[order], starts[order], ends[order]
+        new = np.ones(len(a), bool)
+        new[1:] = (a[1:] != a[:-1]) | (starts[1:] != starts[:-1]) | (ends[1:] != ends[:-1]) | (b[1:] != b[:-1] + 1)
+        first = np.flatnonzero(new)
+        last = np.append(first[1:], len(a)) - 1
+        runs = np.stack([a[first], b[first], b[last] + 1, starts[first], ends[first]], axis=1)
         n_tasks = 1 if self._pool is None else 4 * self._threads
         return self._map(self._slabs, [(part, phi, wn) for part in np.array_split(runs, n_tasks) if len(part)])
 
     def _slabs(self, runs: np.ndarray, phi: float, wn: float) -> int:
+        """``runs``: rows (a, b0, b1, c0, c1), the blocks [a] x [b0, b1) x [c0, c1)."""
         nx, ny, nz = self.grid.shape
-        nby = self._nb[1]
         B = _BLOCK
         Sw, Wt = self._S, self._W
         add = wn * phi
         count = 0
-        for r, c0, c1 in runs.tolist():
-            a, b = divmod(r, nby)
-            sl = (slice(a * B, min(a * B + B, nx)), slice(b * B, min(b * B + B, ny)), slice(c0 * B, min(c1 * B, nz)))
+        for a, b0, b1, c0, c1 in runs.tolist():
+            sl = (slice(a * B, min(a * B + B, nx)), slice(b0 * B, min(b1 * B, ny)), slice(c0 * B, min(c1 * B, nz)))
             Sw[sl] += add
             Wt[sl] += wn
             count += (sl[0].stop - sl[0].start) * (sl[1].stop - sl[1].start) * (sl[2].stop - sl[2].start)
@@ -962,7 +1079,13 @@ class TSDFVolume:
         if clamp:  # a projection outside the image lands on the padded table's invalid border
             ops.clip_(u, 0.0, f["W"] + 1.0)
             ops.clip_(v, 0.0, f["H"] + 1.0)
-        pix = ops.to_index(v) * (f["W"] + 2) + ops.to_index(u)
+        if f["float_pix"]:  # u, v >= 0 here, so truncation is the floor; the sum is an integer below 2^24
+            np.trunc(v, out=v)
+            v *= np.float32(f["W"] + 2)
+            v += np.trunc(u, out=u)
+            pix = v.astype(np.intp)
+        else:
+            pix = ops.to_index(v) * (f["W"] + 2) + ops.to_index(u)
         cond = z <= ops.take(f["Zl"], pix)
         if guarded:
             cond &= front
@@ -987,7 +1110,8 @@ class TSDFVolume:
         base = ops.asarray(ijk @ cs.strides)
         vox = (base[:, None] + cs.local_flat).reshape(-1)[sel]  # flat storage index of each selected voxel
         Sf, Wf = self._S.reshape(-1), self._W.reshape(-1)
-        phi *= f["wn"]
+        if f["wn"] != 1.0:
+            phi *= f["wn"]
         phi += ops.take(Sf, vox)
         ops.put(Sf, vox, phi)
         w = ops.take(Wf, vox)
@@ -1082,6 +1206,38 @@ class TSDFVolume:
             f"bounds_min={self.bounds_min.tolist()}, bounds_max={self.bounds_max.tolist()}, device={self._ops.name!r}, "
             f"frames={self.frames_integrated})"
         )
+
+
+def _corner_extremes(base: np.ndarray, box: np.ndarray):
+    """Min and max of ``u = X / z`` and ``v = Y / z`` over the 8 corners ``base + box[j]`` ((3, m) and (8, 3),
+    premultiplied image coordinates), one corner at a time so that the temporaries stay (m,) and in cache."""
+    m = base.shape[1]
+    iz = np.empty(m)
+    u = np.empty(m)
+    v = np.empty(m)
+    for j, (bx, by, bz) in enumerate(box.tolist()):
+        np.add(base[2], bz, out=iz)
+        np.divide(1.0, iz, out=iz)
+        np.add(base[0], bx, out=u)
+        u *= iz
+        np.add(base[1], by, out=v)
+        v *= iz
+        if j == 0:
+            umin, umax, vmin, vmax = u.copy(), u.copy(), v.copy(), v.copy()
+        else:
+            np.minimum(umin, u, out=umin)
+            np.maximum(umax, u, out=umax)
+            np.minimum(vmin, v, out=vmin)
+            np.maximum(vmax, v, out=vmax)
+    return umin, umax, vmin, vmax
+
+
+def _finite_nonnegative(a: np.ndarray) -> bool:
+    """True if every value of ``a`` is finite and >= 0 (two reductions: min and max propagate NaN)."""
+    if a.size == 0:
+        return True
+    lo, hi = a.min(), a.max()
+    return bool(np.isfinite(lo) and np.isfinite(hi) and lo >= 0)
 
 
 def _file_kind(path: Path) -> str:
