@@ -158,6 +158,23 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     return digest
 
 
+def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: int) -> bool:
+    """True for a complete shard (final name) of this config: same ``config_hash`` and ``count_attr == expected``.
+
+    Anything else (missing, unreadable, another config, another size) is to be rendered again.
+    """
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        return False
+    try:
+        with h5py.File(path, "r") as h5:
+            return h5.attrs.get("config_hash") == config_hash and int(h5.attrs.get(count_attr, -1)) == expected
+    except OSError:
+        return False
+
+
 def manifest_entry(path: Path) -> dict:
     """The manifest's record of one complete shard: file name, sample count, sha256 and split counts."""
     import h5py

@@ -189,16 +189,8 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
 
 def shard_is_complete(path: Path, ds: SyntheticDataset, shard: int) -> bool:
     """A shard under its final name with this config's hash and the planned sample count."""
-    import h5py
-
-    if not path.exists():
-        return False
-    try:
-        with h5py.File(path, "r") as h5:
-            return (h5.attrs.get("config_hash") == ds.config_hash
-                    and int(h5.attrs.get("num_samples", -1)) == len(plan.shard_indices(ds.config, len(ds.objects), shard)))
-    except OSError:
-        return False
+    expected = len(plan.shard_indices(ds.config, len(ds.objects), shard))
+    return spec.shard_is_current(path, ds.config_hash, "num_samples", expected)
 
 
 def render_shards(config: dict, out: Path, shard_list: list[int], progress: bool = True,

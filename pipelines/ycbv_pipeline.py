@@ -133,15 +133,7 @@ class YCBVPipeline:
                 "object_names": json.dumps(self.data.classes)}
 
     def shard_complete(self, path: Path, k: int) -> bool:
-        import h5py
-
-        if not path.exists():
-            return False
-        try:
-            with h5py.File(path, "r") as h5:
-                return h5.attrs.get("config_hash") == self.config_hash and int(h5.attrs.get("num_frames", -1)) == len(self.shard_frames(k))
-        except OSError:
-            return False
+        return spec.shard_is_current(path, self.config_hash, "num_frames", len(self.shard_frames(k)))
 
     def run(self, out: Path, shards: list[int] | None = None, progress: bool = True) -> dict:
         from tqdm import tqdm
