@@ -243,6 +243,14 @@ def write_manifest(out: Path, ds: SyntheticDataset) -> dict:
     return manifest
 
 
+def _finish(out: Path, ds: SyntheticDataset, timings: dict, wall: float) -> dict:
+    """Write the manifest and return the run report (local and SLURM runs alike)."""
+    manifest = write_manifest(out, ds)
+    n = timings.get("samples", 0)
+    return {"out": str(out), "samples_rendered": int(n), "wall_s": wall, "crops_per_s": n / wall if n else 0.0,
+            "timings_s": dict(timings), "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
+
+
 def _worker_init() -> None:
     import os
     import threading
@@ -286,12 +294,7 @@ def run(config: dict, out: Path, shards: list[int] | None = None, workers: int =
         for part in parts:
             for k, v in part.items():
                 timings[k] += v
-    wall = time.perf_counter() - t0
-    manifest = write_manifest(out, ds)
-    n = timings.get("samples", 0)
-    return {"out": str(out), "samples_rendered": int(n), "wall_s": wall,
-            "crops_per_s": n / wall if n else 0.0, "timings_s": dict(timings),
-            "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
+    return _finish(out, ds, timings, time.perf_counter() - t0)
 
 
 def run_on_slurm(config: dict, out: Path, shards: list[int] | None = None, tasks: int = 4,
@@ -338,11 +341,7 @@ def run_on_slurm(config: dict, out: Path, shards: list[int] | None = None, tasks
         if failures:
             write_manifest(out, ds)
             raise RuntimeError("SLURM tasks failed (complete shards are kept; rerun to finish):\n" + "\n".join(failures))
-    wall = time.perf_counter() - t0
-    manifest = write_manifest(out, ds)
-    n = timings.get("samples", 0)
-    return {"out": str(out), "samples_rendered": int(n), "wall_s": wall, "crops_per_s": n / wall if n else 0.0,
-            "timings_s": dict(timings), "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
+    return _finish(out, ds, timings, time.perf_counter() - t0)
 
 
 def cli_add_arguments(p) -> None:
