@@ -1,5 +1,5 @@
-"""Fusion speed: ms per frame and voxel updates per second, DF and thickness fusion, NumPy and torch paths,
-against Open3D's ``UniformTSDFVolume`` (depth only, CPU) on the same frames.
+"""Fusion speed: ms per frame and voxel updates per second, DF and thickness fusion, on every CPU back end (the
+compiled numba kernel, NumPy, torch), against Open3D's ``UniformTSDFVolume`` (depth only, CPU) on the same frames.
 
     .venv/bin/python benchmarks/bench_fusion.py                 # 128^3 and 256^3, both scenes, all back ends
     .venv/bin/python benchmarks/bench_fusion.py --quick         # fewer frames and one round, for a smoke run
@@ -86,7 +86,7 @@ def grid_params(res):
 
 
 def make_runner(method, res):
-    """``method``: "open3d" or "<backend>:<threads>:<df|thick>" with backend "numpy" or "torch"."""
+    """``method``: "open3d" or "<backend>:<threads>:<df|thick>" with backend "numba", "numpy" or "torch"."""
     origin, length, tau = grid_params(res)
     if method == "open3d":
         import open3d as o3d
@@ -113,7 +113,7 @@ def make_runner(method, res):
         torch.set_num_threads(threads)
         vol = TSDFVolume(origin, origin + length, length / res, tau, device="cpu")
     else:
-        vol = TSDFVolume(origin, origin + length, length / res, tau, device="numpy", threads=threads)
+        vol = TSDFVolume(origin, origin + length, length / res, tau, device=backend, threads=threads)
 
     def run(fr, K):
         t = time.perf_counter()
@@ -150,8 +150,10 @@ def methods_for(backends, with_o3d):
     n = len(os.sched_getaffinity(0))
     out = [("Open3D UniformTSDFVolume, DF", "open3d")] if with_o3d else []
     for be in backends:
-        if be == "numpy":
-            variants = [("NumPy", 1)] + ([(f"NumPy {n} worker threads", n)] if n > 1 else [])
+        if be == "numba":
+            variants = [(f"numba {n} threads (default)", n)] + ([("numba 1 thread", 1)] if n > 1 else [])
+        elif be == "numpy":
+            variants = [("NumPy", 1)]
         else:
             variants = [(f"torch CPU {n} threads", n)] + ([("torch CPU 1 thread", 1)] if n > 1 else [])
         for label, t in variants:
@@ -166,7 +168,8 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=13, help="frames per scene (the first is a warm-up)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--scenes", nargs="+", default=["tabletop", "fullview"])
-    ap.add_argument("--backends", nargs="+", default=None, help="numpy and/or torch (default: both if torch)")
+    ap.add_argument("--backends", nargs="+", default=None,
+                    help="numba, numpy and/or torch (default: all three, torch if it imports)")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--quick", action="store_true", help="5 frames, 1 round")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fusion.md"))
@@ -179,7 +182,7 @@ def main(argv=None):
     rounds = 1 if args.quick else args.rounds
     backends = args.backends
     if backends is None:
-        backends = ["numpy"]
+        backends = ["numba", "numpy"]
         try:
             import torch  # noqa: F401
 
@@ -254,37 +257,40 @@ def main(argv=None):
         out.append(f"| {r['scene']} | {r['res']}^3 | {r['method']} | {r['ms']:.1f} | {r['best']:.1f} | {r['p90']:.1f} "
                    f"| {r['updates'] / 1e6:.2f} M | {r['rate'] / 1e6:.0f} | {gr} |")
     out.append("")
-    out.append("Target: thickness fusion no slower than Open3D's depth-only integration.")
+    out.append("Target: thickness fusion no slower than Open3D's depth-only integration. Verdicts for the default "
+               "configuration (numba, one worker thread per CPU; Open3D also uses every CPU), and for one thread:")
     out.append("")
+    verdict = lambda a, b: "met" if a <= b else "missed"  # noqa: E731
     for scene in args.scenes:
         for res in args.res:
             rs = [r for r in rows if r["scene"] == scene and r["res"] == res]
             o3 = next((r for r in rs if r["method"].startswith("Open3D")), None)
-            th = [r for r in rs if r["method"].endswith("thickness")]
-            if o3 and th:
-                best = min(th, key=lambda r: r["ms"])
-                fastest = min(th, key=lambda r: r["best"])
-                verdict = lambda a, b: "met" if a <= b else "missed"  # noqa: E731
-                out.append(
-                    f"- {scene} {res}^3: median {best['ms']:.1f} ms ({best['method']}) vs Open3D {o3['ms']:.1f} ms: "
-                    f"{verdict(best['ms'], o3['ms'])} (x{o3['ms'] / best['ms']:.2f}); best case {fastest['best']:.1f} "
-                    f"ms vs {o3['best']:.1f} ms: {verdict(fastest['best'], o3['best'])} "
-                    f"(x{o3['best'] / fastest['best']:.2f}).")
+            for tag in ("(default)", "1 thread"):
+                ours = next((r for r in rs if "numba" in r["method"] and tag in r["method"]
+                             and r["method"].endswith("thickness")), None)
+                if o3 and ours:
+                    out.append(
+                        f"- {scene} {res}^3, {ours['method']}: median {ours['ms']:.1f} ms vs Open3D {o3['ms']:.1f} ms: "
+                        f"{verdict(ours['ms'], o3['ms'])} (x{o3['ms'] / ours['ms']:.2f}); best case "
+                        f"{ours['best']:.1f} ms vs {o3['best']:.1f} ms: {verdict(ours['best'], o3['best'])} "
+                        f"(x{o3['best'] / ours['best']:.2f}).")
     out += [
         "",
         "Notes:",
         "",
-        "- xsection skips the voxels a frame cannot touch (frustum and depth-range culling over 32^3 and 8^3 blocks, "
-        "4^3 sub-cells), updates uniform blocks (all free or all interior) as slabs, and projects voxel by voxel only "
-        "near surfaces, silhouettes and the frustum's sides; Open3D visits every voxel of the grid with 2 threads. "
-        "Its cost therefore grows with the voxels a frame updates (compare the two scenes), Open3D's with the grid.",
-        "- Per frame xsection also pays a fixed ~5-8 ms (input checks, per-pixel tables and min/max pyramids of a "
-        "640x480 frame, block classification), which dominates at 128^3.",
+        "- xsection skips the voxels a frame cannot touch: each 8^3 block is classified from its corners against the "
+        "frustum's side planes and min/max pyramids of the per-pixel update limits; blocks wholly in front of every "
+        "surface band (or inside a thickness interior) are updated without projecting a voxel, and only blocks near "
+        "surfaces, silhouettes and the frustum's edges run the per-voxel rule. Open3D visits every voxel of the grid. "
+        "xsection's cost therefore grows with the voxels a frame reaches (compare the two scenes), Open3D's with the "
+        "grid.",
+        "- numba (the CPU default) compiles that classification and the per-voxel rule; a frame's fixed cost (input "
+        "checks, the pixel pyramid of a 640x480 frame) is about 1 ms. NumPy runs the same culling as array passes, "
+        "whose fixed per-frame cost (several ms) dominates at 128^3; it remains as the back end that needs no "
+        "compiler, and as the code the torch path shares.",
         "- torch on the CPU: with 2 intra-op threads on a 2-CPU machine that other jobs share, the median is "
         "dominated by oversubscription stalls (compare its min); with 1 thread it is stable but slower than NumPy. "
-        "`device=\"auto\"` therefore uses NumPy on the CPU and torch only for CUDA (not measured here: no GPU).",
-        "- NumPy worker threads (`TSDFVolume(threads=2)`) gave no measurable gain on this machine, so the default "
-        "is 1.",
+        "`device=\"auto\"` therefore uses numba on the CPU and torch only for CUDA (not measured here: no GPU).",
     ]
     text = "\n".join(out) + "\n"
     path = Path(args.out)

@@ -7,6 +7,7 @@ expected value is known exactly. CPU only; Open3D is used as the reference TSDF 
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import warnings
@@ -41,8 +42,12 @@ K_MID = np.array([[400.0, 0.0, 159.0], [0.0, 400.0, 119.0], [0.0, 0.0, 1.0]])
 W_MID, H_MID = 320, 240
 
 
-def numpy_volume(*args, **kwargs):
-    return TSDFVolume(*args, device="numpy", **kwargs)
+HOST_DEVICES = ("numba", "numpy")  # the compiled kernel (the CPU default) and the block-culled array kernel
+HOST = pytest.mark.parametrize("device", HOST_DEVICES)
+
+
+def host_volume(*args, device="numba", **kwargs):
+    return TSDFVolume(*args, device=device, **kwargs)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -98,10 +103,10 @@ def paper_phi(z, d, t, tau):
 COLUMN = pytest.mark.filterwarnings("ignore::xsection.fusion.OutOfBoundsWarning")  # the frame is wider than 1 voxel
 
 
-def column_volume(tau, **kw):
+def column_volume(tau, device="numba", **kw):
     """One voxel column on the optical axis of a camera at the origin looking along +z (world = camera frame)."""
     vs = 0.01
-    return numpy_volume((-vs / 2, -vs / 2, 0.5), (vs / 2, vs / 2, 2.5), vs, tau, **kw)
+    return host_volume((-vs / 2, -vs / 2, 0.5), (vs / 2, vs / 2, 2.5), vs, tau, device=device, **kw)
 
 
 def column_frame(d, t):
@@ -112,9 +117,10 @@ def column_frame(d, t):
 
 @COLUMN
 @pytest.mark.parametrize("d, t", [(1.0034, 0.5), (1.2, 0.1), (0.9, 0.731)])
-def test_single_ray_reproduces_the_papers_profile(d, t):
+@HOST
+def test_single_ray_reproduces_the_papers_profile(d, t, device):
     tau = 0.05
-    vol = column_volume(tau)
+    vol = column_volume(tau, device)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -127,9 +133,10 @@ def test_single_ray_reproduces_the_papers_profile(d, t):
 
 
 @COLUMN
-def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces():
+@HOST
+def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces(device):
     tau, d, t = 0.05, 1.0, 0.04  # t < 2 tau: the ramps overlap
-    vol = column_volume(tau)
+    vol = column_volume(tau, device)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -148,10 +155,11 @@ def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces():
 
 
 @COLUMN
-def test_df_pixel_updates_only_up_to_d_plus_tau():
+@HOST
+def test_df_pixel_updates_only_up_to_d_plus_tau(device):
     tau, d = 0.05, 1.0034
     for thickness in (None, 0.0):  # no thickness image, or thickness 0 at the pixel: standard TSDF
-        vol = column_volume(tau)
+        vol = column_volume(tau, device)
         depth, thick = column_frame(d, 0.0)
         vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=None if thickness is None else thick)
         z = vol.grid.axis_centers(2)
@@ -162,9 +170,10 @@ def test_df_pixel_updates_only_up_to_d_plus_tau():
 
 
 @COLUMN
-def test_carve_behind_writes_plus_one_behind_the_object():
+@HOST
+def test_carve_behind_writes_plus_one_behind_the_object(device):
     tau, d, t = 0.05, 1.0, 0.3
-    vol = column_volume(tau, carve_behind=True)
+    vol = column_volume(tau, device, carve_behind=True)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -173,8 +182,9 @@ def test_carve_behind_writes_plus_one_behind_the_object():
 
 
 @COLUMN
-def test_pixels_without_depth_or_outside_mask_do_not_update():
-    vol = column_volume(0.05)
+@HOST
+def test_pixels_without_depth_or_outside_mask_do_not_update(device):
+    vol = column_volume(0.05, device)
     depth, thick = column_frame(1.0, 0.3)
     depth[59, 79] = 0.0  # the column's pixel
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
@@ -189,8 +199,9 @@ def test_pixels_without_depth_or_outside_mask_do_not_update():
 
 
 @COLUMN
-def test_weighted_running_average():
-    vol = column_volume(0.05)
+@HOST
+def test_weighted_running_average(device):
+    vol = column_volume(0.05, device)
     z = vol.grid.axis_centers(2)
     i = int(np.argmin(np.abs(z - 1.0)))  # a voxel in both frames' front ramps
     d1, d2 = 1.02, 0.99
@@ -216,7 +227,8 @@ def random_scene(rng):
 
 
 @pytest.mark.parametrize("trial", range(7))
-def test_block_culling_equals_brute_force_per_voxel_rule(trial):
+@HOST
+def test_block_culling_equals_brute_force_per_voxel_rule(trial, device):
     rng = np.random.default_rng(100 + trial)
     vs = 0.02
     bmin = np.array([-0.5, -0.5, -0.2])
@@ -227,7 +239,7 @@ def test_block_culling_equals_brute_force_per_voxel_rule(trial):
         K = np.array([[700.0, 0.0, 79.0], [0.0, 700.0, 59.0], [0.0, 0.0, 1.0]])
     tau = vs * float(rng.uniform(1, 5))
     carve = trial == 2
-    vol = numpy_volume(bmin, bmax, vs, tau, carve_behind=carve)
+    vol = host_volume(bmin, bmax, vs, tau, device=device, carve_behind=carve)
     if trial == 5:
         vol._kernel_everything = True  # the GPU routing (every live block through the voxel kernel), on the CPU
     T_ref = vol.tsdf.astype(np.float64)
@@ -257,10 +269,11 @@ def test_block_culling_equals_brute_force_per_voxel_rule(trial):
     assert np.abs(vol.tsdf[agree] - T_ref[agree]).max() < 2e-5
 
 
-def test_worker_threads_give_identical_volumes():
+@HOST
+def test_worker_threads_give_identical_volumes(device):
     rng = np.random.default_rng(11)
     spheres, boxes, planes = random_scene(rng)
-    vols = [numpy_volume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.01, 0.03, threads=n) for n in (1, 3)]
+    vols = [host_volume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.01, 0.03, device=device, threads=n) for n in (1, 3)]
     for f in range(2):
         pose = look_at(rng.uniform(0.6, 1.0, 3), (0, 0, 0))
         fr = syn.render(K_MID, W_MID, H_MID, pose, spheres, boxes, planes)
@@ -268,6 +281,35 @@ def test_worker_threads_give_identical_volumes():
             v.integrate(fr.depth, K_MID, pose, thickness_m=fr.thickness)
     np.testing.assert_array_equal(vols[0].tsdf, vols[1].tsdf)
     np.testing.assert_array_equal(vols[0].weight, vols[1].weight)
+
+
+def test_volumes_fused_from_two_python_threads_at_once_match_sequential_fusion():
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(12)
+    spheres, boxes, planes = random_scene(rng)
+    poses = [look_at(rng.uniform(0.6, 1.0, 3), (0, 0, 0)) for _ in range(3)]
+    frames = [syn.render(K_MID, W_MID, H_MID, T, spheres, boxes, planes) for T in poses]
+
+    def fuse(threads):
+        vol = host_volume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.01, 0.03, threads=threads)
+        for fr in frames:
+            vol.integrate(fr.depth, K_MID, fr.world_from_camera, thickness_m=fr.thickness)
+        return vol
+
+    alone = fuse(2)
+    with ThreadPoolExecutor(2) as ex:
+        both = list(ex.map(fuse, (2, 2)))
+    for vol in both:
+        np.testing.assert_array_equal(vol.weight, alone.weight)
+        np.testing.assert_array_equal(vol.tsdf, alone.tsdf)
+
+
+def test_default_device_on_a_cpu_is_the_compiled_kernel():
+    cuda = importlib.util.find_spec("torch") is not None and __import__("torch").cuda.is_available()
+    vol = TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06)
+    assert vol._ops.name == ("torch:cuda" if cuda else "numba")
+    assert "device='numba'" in repr(TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06, device="numba"))
 
 
 def test_torch_cpu_path_matches_numpy():
@@ -312,7 +354,7 @@ def edge_zero_crossings(vol):
 
 def test_df_plane_zero_crossing_within_half_a_voxel():
     z0, vs = 0.0123, 0.01
-    vol = numpy_volume((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2), vs, 3 * vs)
+    vol = host_volume((-0.3, -0.3, -0.2), (0.3, 0.3, 0.2), vs, 3 * vs)
     pose = look_at((0.4, -0.3, 0.7), (0, 0, 0))
     fr = syn.render(K_MID, W_MID, H_MID, pose, planes=[syn.Plane((0, 0, z0), (0, 0, 1))])
     vol.integrate(fr.depth, K_MID, pose)
@@ -324,7 +366,7 @@ def test_df_plane_zero_crossing_within_half_a_voxel():
 
 def test_df_sphere_zero_crossing_within_half_a_voxel():
     c, R, vs = np.array([0.01, -0.013, 0.02]), 0.15, 0.01
-    vol = numpy_volume((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25), vs, 3 * vs)
+    vol = host_volume((-0.25, -0.25, -0.25), (0.25, 0.25, 0.25), vs, 3 * vs)
     eye = np.array([0.5, -0.6, 0.4])
     pose = look_at(eye, c)
     fr = syn.render(K_MID, W_MID, H_MID, pose, [syn.Sphere(tuple(c), R)])
@@ -357,7 +399,7 @@ def test_single_view_gt_thickness_recovers_the_solid(sphere_setup):
     pose = look_at((0.5, -0.5, 0.3), (0, 0, 0))
     fr = syn.render(K_MID, W_MID, H_MID, pose, [syn.Sphere((0, 0, 0), R)])
     for tau, rule, bar in ((vs, "paper", 0.85), (3 * vs, "inside", 0.95)):
-        ours, df = numpy_volume(bmin, bmax, vs, tau), numpy_volume(bmin, bmax, vs, tau)
+        ours, df = host_volume(bmin, bmax, vs, tau), host_volume(bmin, bmax, vs, tau)
         ours.integrate(fr.depth, K_MID, pose, thickness_m=fr.thickness)
         df.integrate(fr.depth, K_MID, pose)
         m_ours = occupancy_metrics(ours.occupancy(rule), gt)
@@ -379,7 +421,7 @@ def test_more_orbit_views_never_lower_thickness_iou(shape):
         Tb = trimesh.transformations.rotation_matrix(0.4, (0, 0, 1))
         prims = dict(boxes=[syn.Box((0.12, 0.08, 0.1), Tb)])
         gt = voxelize_mesh(trimesh.creation.box((0.24, 0.16, 0.2)), grid, Tb)
-    vol = numpy_volume(bmin, bmax, vs, tau)
+    vol = host_volume(bmin, bmax, vs, tau)
     ious, paper = [], []
     for pose in syn.orbit_poses((0, 0, 0), 0.8, 8, elevation_deg=25):
         fr = syn.render(K_MID, W_MID, H_MID, pose, **prims)
@@ -396,7 +438,7 @@ def test_more_orbit_views_never_lower_thickness_iou(shape):
 
 
 def test_weight_zero_voxels_are_unknown_not_free_or_occupied():
-    vol = numpy_volume((-0.24, -0.24, -0.24), (0.24, 0.24, 0.24), 0.01, 0.03)
+    vol = host_volume((-0.24, -0.24, -0.24), (0.24, 0.24, 0.24), 0.01, 0.03)
     pose = look_at((0.6, 0.0, 0.0), (0, 0, 0))
     fr = syn.render(K_MID, W_MID, H_MID, pose, [syn.Sphere((0, 0, 0), 0.15)])
     vol.integrate(fr.depth, K_MID, pose)  # DF: the sphere's far half stays unobserved
@@ -420,7 +462,7 @@ def test_weight_zero_voxels_are_unknown_not_free_or_occupied():
 
 
 def fused_sphere(n_views=4, vs=0.01, tau=0.03):
-    vol = numpy_volume((-0.24, -0.24, -0.24), (0.24, 0.24, 0.24), vs, tau)
+    vol = host_volume((-0.24, -0.24, -0.24), (0.24, 0.24, 0.24), vs, tau)
     for pose in syn.orbit_poses((0, 0, 0), 0.8, n_views, elevation_deg=20):
         fr = syn.render(K_MID, W_MID, H_MID, pose, [syn.Sphere((0, 0, 0), 0.15)])
         vol.integrate(fr.depth, K_MID, pose, thickness_m=fr.thickness)
@@ -432,7 +474,7 @@ def test_save_load_round_trip(tmp_path, suffix):
     vol = fused_sphere(2)
     path = tmp_path / f"vol{suffix}"
     vol.save(path)
-    back = TSDFVolume.load(path, device="numpy")
+    back = TSDFVolume.load(path)
     assert back.grid == vol.grid
     assert back.voxel_size == vol.voxel_size and back.truncation == vol.truncation
     np.testing.assert_allclose(back.bounds_max, vol.bounds_max)
@@ -488,8 +530,9 @@ def test_surface_nets_closed_and_outward_on_an_analytic_sdf():
 
 @COLUMN
 @pytest.mark.parametrize("w, h", [(1, 1), (3, 2), (17, 5)])
-def test_tiny_images(w, h):
-    vol = column_volume(0.05)
+@HOST
+def test_tiny_images(w, h, device):
+    vol = column_volume(0.05, device)
     K = np.array([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])
     depth = np.full((h, w), 1.0, np.float32)
     vol.integrate(depth, K, np.eye(4), thickness_m=np.full((h, w), 0.3, np.float32))
@@ -498,7 +541,7 @@ def test_tiny_images(w, h):
 
 
 def test_bad_inputs_fail_clearly():
-    vol = numpy_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2), 0.02, 0.05)
+    vol = host_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2), 0.02, 0.05)
     depth = np.full((H_SMALL, W_SMALL), 0.5, np.float32)
     pose = look_at((0, 0, 0.6), (0, 0, 0))
     with pytest.raises(ValueError, match="thickness_m: shape"):
@@ -542,7 +585,7 @@ def test_bad_inputs_fail_clearly():
 
 
 def test_bounds_that_miss_the_object_warn():
-    vol = numpy_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2), 0.02, 0.05)
+    vol = host_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.2), 0.02, 0.05)
     pose = look_at((1.5, 0.0, 0.0), (2.0, 0.0, 0.0))  # looking away from the volume at a sphere outside it
     fr = syn.render(K_SMALL, W_SMALL, H_SMALL, pose, [syn.Sphere((2.0, 0.0, 0.0), 0.2)])
     with pytest.warns(OutOfBoundsWarning, match="outside the volume bounds"):
@@ -554,7 +597,7 @@ def test_bounds_that_miss_the_object_warn():
         warnings.simplefilter("error", OutOfBoundsWarning)
         assert vol.integrate(fr.depth, K_SMALL, inside, mask=fr.instance == 1).fraction_outside == 0.0
     # Object-only fusion with a strict threshold: bounds that clip the object warn.
-    strict = numpy_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.02), 0.02, 0.05, warn_outside=0.02)
+    strict = host_volume((-0.2, -0.2, -0.2), (0.2, 0.2, 0.02), 0.02, 0.05, warn_outside=0.02)
     fr = syn.render(K_SMALL, W_SMALL, H_SMALL, inside, [syn.Sphere((0, 0, 0), 0.15)])
     with pytest.warns(OutOfBoundsWarning):
         stats = strict.integrate(fr.depth, K_SMALL, inside, mask=fr.instance == 1)
@@ -589,7 +632,7 @@ def test_fusion_evaluator_outputs(tmp_path, sphere_setup):
     import cv2
 
     R, vs, bmin, bmax, gt = sphere_setup
-    ev = FusionEvaluator(VoxelGrid.from_bounds(bmin, bmax, vs), 2 * vs, gt, rule="paper", device="numpy")
+    ev = FusionEvaluator(VoxelGrid.from_bounds(bmin, bmax, vs), 2 * vs, gt, rule="paper")
     for i, pose in enumerate(syn.orbit_poses((0, 0, 0), 0.8, 4, elevation_deg=20)):
         fr = syn.render(K_MID, W_MID, H_MID, pose, [syn.Sphere((0, 0, 0), R)])
         row = ev.add_frame(fr.depth, K_MID, pose, fr.thickness, frame_id=f"{i:06d}")
@@ -684,7 +727,7 @@ def test_df_agrees_with_open3d_uniform_tsdf_volume():
     res, L, origin = 48, 0.72, np.array([-0.36, -0.36, -0.24])
     vs = L / res
     tau = 3 * vs
-    ours = numpy_volume(origin, origin + L, vs, tau)
+    ours = host_volume(origin, origin + L, vs, tau)
     # Open3D: voxel centres at origin + (i + 0.5) * voxel_length as ours; sdf_trunc in metres (it stores
     # sdf / sdf_trunc); depth_scale 1 for metres; extrinsic = camera_from_world; array index x * res^2 + y * res + z.
     o3v = o3d.pipelines.integration.UniformTSDFVolume(

@@ -1,7 +1,8 @@
 """The fuser: thickness-enhanced TSDF fusion (the paper's Section 3.3), the depth-only baseline (DF), solid
 ground-truth voxelisation and the IoU / precision / recall evaluation.
 
-Pure NumPy / SciPy / trimesh; torch (CPU threads or CUDA) is an optional accelerator. Never imports ``bpy``.
+NumPy / SciPy / trimesh, with the CPU fusion kernel compiled by numba; torch (CUDA) is an optional accelerator.
+Never imports ``bpy``.
 
     vol = TSDFVolume(bounds_min, bounds_max, voxel_size, truncation)       # metres, world frame
     vol.integrate(depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0)
@@ -12,9 +13,10 @@ Pure NumPy / SciPy / trimesh; torch (CPU threads or CUDA) is an optional acceler
     occupancy_metrics(vol.occupancy(), gt)                                # IoU / precision / recall
     ev = FusionEvaluator(vol.grid, truncation, gt); ev.add_frame(...)     # DF vs thickness, per frame
 
-Modules: :mod:`~xsection.fusion.volume` (the update rules, documented exactly), :mod:`~xsection.fusion.groundtruth`
-(voxelisation, YCB-Video grid), :mod:`~xsection.fusion.metrics`, :mod:`~xsection.fusion.mesh` (Surface Nets),
-:mod:`~xsection.fusion.synthetic` (analytic depth / thickness of spheres, boxes, planes).
+Modules: :mod:`~xsection.fusion.volume` (the update rules, documented exactly), :mod:`~xsection.fusion.kernels`
+(the compiled CPU kernel), :mod:`~xsection.fusion.groundtruth` (voxelisation, YCB-Video grid),
+:mod:`~xsection.fusion.metrics`, :mod:`~xsection.fusion.mesh` (Surface Nets), :mod:`~xsection.fusion.synthetic`
+(analytic depth / thickness of spheres, boxes, planes).
 """
 
 from xsection.fusion.groundtruth import (

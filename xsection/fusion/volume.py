@@ -49,12 +49,16 @@ Speed
     The grid is split into blocks of 8^3 voxels. Per frame each block is classified from its 8 corners and
     min/max image pyramids of the per-pixel limits: outside the frustum or behind every update limit (skipped),
     entirely in front of every surface band (``phi = +1`` everywhere), entirely inside a thickness interior
-    (``phi = -1``), or mixed. Superblocks of 4^3 blocks are classified first; the blocks of a uniform one inherit
-    its label (the tests are monotone under containment). Uniform blocks are updated as whole slabs without
-    projecting a single voxel; only mixed blocks (near surfaces, silhouettes and the frustum's sides) are split
-    once into 4^3 sub-cells, classified the same way, and only mixed sub-cells run the per-voxel projection. The
-    classification is conservative, so the result is the per-voxel rule above on every voxel (the kernel projects
-    in float32: a voxel centre within ~1e-5 pixel of a pixel border may round to the neighbouring pixel).
+    (``phi = -1``), or mixed. Uniform blocks are updated without projecting a single voxel; only mixed blocks
+    (near surfaces, silhouettes, the frustum's sides and the camera plane) run the per-voxel projection. The
+    classification is conservative, so the result is the per-voxel rule above on every voxel.
+
+    Back ends (``device``): ``"numba"``, the CPU default, runs all of this as compiled loops
+    (:mod:`xsection.fusion.kernels`, float64 projection) on worker threads. ``"numpy"`` (no compiler needed) and
+    torch (``"cpu"``, ``"cuda"``) run it as array passes: superblocks of 4^3 blocks are classified first and mixed
+    blocks are refined once into 4^3 sub-cells, and the per-voxel projection is in float32 (a voxel centre within
+    ~1e-5 pixel of a pixel border may round to the neighbouring pixel). Every back end gives the same volume up to
+    such border voxels and float32 rounding of the sums.
 """
 
 from __future__ import annotations
@@ -70,6 +74,7 @@ from pathlib import Path
 import numpy as np
 
 from xsection.camera import CameraError, check_intrinsics, check_pose
+from xsection.fusion import kernels
 
 __all__ = [
     "OCCUPANCY_RULES",
@@ -88,7 +93,7 @@ UNKNOWN, FREE, OCCUPIED = -1, 0, 1
 FILE_FORMAT = "xsection-tsdf"
 FILE_VERSION = 1
 
-_BLOCK = 8  # voxels per block edge; 8^3 = 512 keeps a block's arithmetic in cache
+_BLOCK = kernels.BLOCK  # voxels per block edge; 8^3 = 512 keeps a block's arithmetic in cache
 _B3 = _BLOCK**3
 _SUB = 4  # mixed blocks are refined once into 4^3 sub-cells
 _SUPER = 4  # blocks per superblock edge (frustum culling only)
@@ -105,7 +110,7 @@ def camera_from_world(world_from_camera) -> np.ndarray:
     """(4, 4) float64 inverse of a rigid ``world_from_camera`` (raises :class:`CameraError` if not rigid)."""
     T = check_pose(world_from_camera, "world_from_camera")
     R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
         raise CameraError("world_from_camera: rotation block is not a proper rotation (a camera pose must be rigid)")
     out = np.eye(4)
     out[:3, :3] = R.T
@@ -200,8 +205,9 @@ class VoxelGrid:
 
     def contains(self, points) -> np.ndarray:
         """(N, 3) world points -> (N,) bool, inside ``[bounds_min, bounds_max)``."""
-        idx = self.index_of(points)
-        return np.all((idx >= 0) & (idx < np.asarray(self.shape)), axis=1)
+        q = (np.asarray(points, dtype=np.float64).reshape(-1, 3) - self.origin) / self.voxel_size
+        ok = (q >= 0) & (q < np.asarray(self.shape))  # = 0 <= floor(q) < shape, without the floor
+        return ok[:, 0] & ok[:, 1] & ok[:, 2]  # np.all(axis=1) on a narrow array is several times slower
 
 
 @dataclass
@@ -222,7 +228,8 @@ class IntegrationStats:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Array back ends: the same kernel runs on NumPy or on torch (CPU threads or CUDA)
+# Array back ends: the compiled line kernel (numba, :mod:`xsection.fusion.kernels`) on the CPU, and the block-culled
+# array kernel on NumPy or on torch (CPU threads or CUDA)
 
 
 class _NumpyOps:
@@ -266,6 +273,12 @@ class _NumpyOps:
     @staticmethod
     def count(mask_or_idx):
         return int(mask_or_idx.size)
+
+
+class _NumbaOps(_NumpyOps):
+    """NumPy storage, updated by the compiled line kernel instead of the array kernel."""
+
+    name = "numba"
 
 
 class _TorchOps:
@@ -339,19 +352,24 @@ def _pool(n: int):
 
 
 def _make_ops(device: str):
-    """``device``: "numpy", "auto" (CUDA through torch when available, else NumPy), "cpu" (torch CPU threads),
-    "cuda" / "cuda:N" (torch)."""
+    """``device``: "auto" (CUDA through torch when available, else the compiled kernel, else NumPy), "numba",
+    "numpy", "cpu" (torch CPU threads), "cuda" / "cuda:N" (torch)."""
     if device == "numpy":
         return _NumpyOps()
+    if device == "numba":
+        if not kernels.available():
+            raise ValueError("device='numba' needs numba, which is not installed (use device='numpy')")
+        return _NumbaOps()
     if device == "auto":
         import importlib.util
 
+        # Only look for CUDA where torch is already imported or cheap to find: importing torch costs seconds.
         if importlib.util.find_spec("torch") is not None:
             import torch
 
             if torch.cuda.is_available():
                 return _TorchOps("cuda")
-        return _NumpyOps()
+        return _NumbaOps() if kernels.available() else _NumpyOps()
     if device == "cpu" or device.startswith("cuda"):
         try:
             import torch
@@ -360,7 +378,7 @@ def _make_ops(device: str):
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise ValueError(f"device={device!r}: CUDA is not available")
         return _TorchOps(device)
-    raise ValueError(f"device: expected 'auto', 'numpy', 'cpu' or 'cuda[:N]', got {device!r}")
+    raise ValueError(f"device: expected 'auto', 'numba', 'numpy', 'cpu' or 'cuda[:N]', got {device!r}")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -590,11 +608,12 @@ class TSDFVolume:
     voxel_size : metres.
     truncation : ``tau`` in metres (> 0); a few voxels is typical (the Voxlets data: 25 mm at 5 mm voxels).
     carve_behind : also write ``phi = +1`` behind ``d + t + tau`` on thickness pixels (the literal paper reading).
-    device : "auto" (default: CUDA through torch when available, else NumPy), "numpy", "cpu" (torch CPU threads),
-        "cuda" / "cuda:N".
-    threads : worker threads of the NumPy back end (default 1: none; ``None``: one per CPU this process may use).
-        Chunks touch disjoint voxels and NumPy releases the GIL in its loops, so they can overlap; on the 2-CPU
-        shared development machine this measured no gain, hence the default.
+    device : "auto" (default: CUDA through torch when available, else "numba"), "numba" (the compiled CPU line
+        kernel of :mod:`xsection.fusion.kernels`), "numpy" (block-culled array kernel, no compiler needed),
+        "cpu" (the array kernel on torch CPU threads), "cuda" / "cuda:N" (torch).
+    threads : worker threads of the "numba" and "numpy" back ends. ``None`` (default): one per CPU this process
+        may use for "numba", 1 for "numpy" (its chunks overlap little: on the 2-CPU development machine they
+        measured no gain). Threads work on disjoint voxels, so the volume is the same for any count.
     warn_outside : share (0-1) of a frame's measured surface points outside the bounds above which
         :meth:`integrate` warns :class:`OutOfBoundsWarning`. The default 0.9 flags frames that hardly touch the
         volume (bounds that miss the scene) without nagging about background beyond a tabletop grid; for
@@ -609,7 +628,7 @@ class TSDFVolume:
     """
 
     def __init__(self, bounds_min, bounds_max, voxel_size, truncation, *, carve_behind=False, device="auto",
-                 warn_outside=0.9, threads=1):
+                 warn_outside=0.9, threads=None):
         self.grid = VoxelGrid.from_bounds(bounds_min, bounds_max, voxel_size)
         tau = float(truncation)
         if not (math.isfinite(tau) and tau > 0):
@@ -625,11 +644,15 @@ class TSDFVolume:
         self.warn_outside = float(warn_outside)
         self.device = device
         self._ops = _make_ops(device)
-        # NumPy is single-threaded; independent chunks run on a small shared thread pool. torch has its own.
-        self._threads = _default_threads() if threads is None else int(threads)
-        if self._threads < 1:
-            raise ValueError(f"threads: must be >= 1, got {threads!r}")
-        self._pool = _pool(self._threads) if self._ops.name == "numpy" and self._threads > 1 else None
+        # The numba and NumPy kernels are single-threaded and release the GIL; independent chunks run on a small
+        # shared thread pool. torch has its own.
+        if threads is None:
+            threads = _default_threads() if self._ops.name == "numba" else 1
+        if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+            raise ValueError(f"threads: must be an integer >= 1 or None, got {threads!r}")
+        self._threads = int(threads)
+        host = self._ops.name in ("numpy", "numba")
+        self._pool = _pool(self._threads) if host and self._threads > 1 else None
         # On a GPU kernel launches dominate, so every live block runs through the per-voxel kernel instead of
         # slab updates and sub-cell refinement (same values; the tests flip this on the CPU to check that).
         self._kernel_everything = self._ops.name.startswith("torch:cuda")
@@ -781,7 +804,7 @@ class TSDFVolume:
         the frame's measured points (a pixel grid subsample of the valid, masked depth) fall outside the grid.
         """
         t0 = time.perf_counter()
-        depth, thick, valid = self._check_frame(depth_m, thickness_m, mask)
+        depth, thick, mask, valid = self._check_frame(depth_m, thickness_m, mask)
         H, W = depth.shape
         K = np.asarray(K, dtype=np.float64)
         check_intrinsics(K, W, H, where="K")
@@ -800,8 +823,11 @@ class TSDFVolume:
             )
         stats = IntegrationStats(0, 0, 0, frac, 0.0)
         if valid.any():
-            tables = _PixelTables(depth, thick, valid, self.truncation, self.carve_behind, self._table_buffers)
-            self._fuse(tables, K, W, H, cam_T_world, wn, stats)
+            if self._ops.name == "numba":
+                self._fuse_compiled(depth, thick, mask, K, cam_T_world, wn, stats)
+            else:
+                tables = _PixelTables(depth, thick, valid, self.truncation, self.carve_behind, self._table_buffers)
+                self._fuse(tables, K, W, H, cam_T_world, wn, stats)
             self.frames_integrated += 1
             self._invalidate()
         stats.seconds = time.perf_counter() - t0
@@ -832,6 +858,7 @@ class TSDFVolume:
                 raise ValueError(f"thickness_m: {int(np.count_nonzero(~np.isfinite(thick)))} NaN or infinite values")
             if not ok and np.any(thick < 0):
                 raise ValueError(f"thickness_m: {int(np.count_nonzero(thick < 0))} negative values")
+        m = None
         if mask is not None:
             m = np.asarray(mask)
             if m.shape != depth.shape:
@@ -841,11 +868,11 @@ class TSDFVolume:
                     raise ValueError(f"mask: expected a bool (or integer 0/1) image, got dtype {m.dtype}")
                 m = m != 0
             valid &= m
-        return depth, thick, valid
+        return depth, thick, m, valid
 
     def _fraction_outside(self, depth, valid, K, world_from_camera) -> float:
         H, W = depth.shape
-        step = max(1, int(math.sqrt(H * W / 4096)))  # a few thousand samples whatever the resolution
+        step = max(1, int(math.sqrt(H * W / 1024)))  # about a thousand samples whatever the resolution
         v, u = np.nonzero(valid[::step, ::step])
         if v.size == 0:
             return 0.0
@@ -855,6 +882,46 @@ class TSDFVolume:
         T = np.asarray(world_from_camera, dtype=np.float64)
         pw = pc @ T[:3, :3].T + T[:3, 3]
         return float(1.0 - self.grid.contains(pw).mean())
+
+    def _fuse_compiled(self, depth, thick, mask, K, cam_T_world, wn, stats: IntegrationStats):
+        """The numba kernels (:mod:`xsection.fusion.kernels`): the frame's pixel pyramid, then the blocks, each
+        shared out over the worker threads."""
+        R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
+        vs = self.grid.voxel_size
+        c0 = np.ascontiguousarray(R @ (self.grid.origin + 0.5 * vs) + t)
+        steps = np.ascontiguousarray(R * vs)
+        depth = np.ascontiguousarray(depth)
+        thick = np.zeros((0, 0), np.float32) if thick is None else np.ascontiguousarray(thick)
+        mask = np.zeros((0, 0), bool) if mask is None else np.ascontiguousarray(mask)
+        tau = self.truncation
+        H, W = depth.shape
+        offsets, widths, heights = kernels.pyramid_shape(H, W)
+        n_tiles = int(offsets[-1] + heights[-1] * widths[-1])
+        table = self._table_buffers.get("pyramid")
+        if table is None or len(table) != n_tiles:
+            table = self._table_buffers["pyramid"] = np.empty((n_tiles, kernels.CHANNELS))
+        self._split(kernels.pyramid_tiles, int(heights[0]),
+                    (depth, thick, mask, tau, self.carve_behind), lead=(table, int(widths[0])))
+        z_top = kernels.pyramid_levels(table, offsets, widths, heights)
+        shape = np.array(self.grid.shape, dtype=np.int64)
+        counts = self._split(kernels.fuse_blocks, self._nb[0],
+                             (shape, c0, steps, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), depth,
+                              thick, mask, tau, wn, self.carve_behind, table, offsets, widths, z_top),
+                             lead=(self._S, self._W))
+        voxels, uniform, mixed = np.sum(counts, axis=0).tolist()
+        stats.voxels_updated += voxels
+        stats.blocks_uniform += uniform
+        stats.blocks_mixed += mixed
+
+    def _split(self, kernel, n, args, lead=()):
+        """``kernel(*lead, start, n, step, *args)`` for ``start`` in ``range(step)``: interleaved rows of ``range(n)``
+        (so that uneven work, e.g. a frustum, spreads evenly), one share per worker thread, the last on the calling
+        thread; returns the list of results."""
+        step = 1 if self._pool is None else max(1, min(n, self._threads))
+        tasks = [lead + (s, n, step) + args for s in range(step)]
+        futures = [self._pool.submit(kernel, *t) for t in tasks[:-1]]
+        last = kernel(*tasks[-1])
+        return [f.result() for f in futures] + [last]
 
     def _geometry(self, K, W, H, cam_T_world) -> _FrameGeometry:
         R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
