@@ -28,11 +28,13 @@ try:  # numba is a required dependency; the guard only lets device="numpy" work 
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None
 
-__all__ = ["available", "pyramid_shape", "pyramid_tiles", "pyramid_levels", "fuse_blocks", "BLOCK", "CHANNELS", "FIRST_LEVEL"]
+__all__ = ["available", "pyramid_shape", "pyramid_tiles", "pyramid_levels", "fuse_blocks", "BLOCK", "CHANNELS",
+           "FIRST_LEVEL", "NEAR"]
 
 BLOCK = 8  # voxels per block edge
+_BLOCK_SHIFT = 3  # log2(BLOCK): voxel n of a block is (n >> 6, (n >> 3) & 7, n & 7)
 FIRST_LEVEL = 2  # finest pyramid level: 4x4-pixel tiles
-_NEAR = 1e-3  # metres: blocks reaching this close to the camera plane take the per-voxel path
+NEAR = 1e-3  # metres: blocks reaching this close to the camera plane take the per-voxel path
 # Pyramid channels, each the maximum over a tile (minima are stored negated, so one reduction serves all):
 # farthest updated z (-inf where invalid), depth (-inf where invalid), back surface + tau (+inf on a pixel
 # without thickness), -depth (+inf where invalid), -(back surface - tau) (+inf on a pixel without thickness).
@@ -140,13 +142,13 @@ def _rect_max(table, ch, lv, u0, u1, v0, v1, offsets, widths):
     return out
 
 
-def _fuse_cell(S, Wt, i0, j0, k0, size, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth, thick, mask, tau, wn, carve,
-               zbuf, pbuf):
-    """The exact per-voxel rule on the ``size``^3 voxels from ``(i0, j0, k0)`` (those inside ``shape``), whose first
-    voxel centre is at camera coordinates ``(ox, oy, oz)``; returns the count updated.
+def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth, thick, mask, tau, wn, carve,
+                zbuf, pbuf):
+    """The exact per-voxel rule on the block of BLOCK^3 voxels from ``(i0, j0, k0)`` (those inside ``shape``), whose
+    first voxel centre is at camera coordinates ``(ox, oy, oz)``; returns the count updated.
 
     Two passes: the projection of every voxel to its pixel (branch-free, so the compiler vectorises it) into
-    ``zbuf`` / ``pbuf`` (>= size^3 float64 / int64 scratch), then the depth tests and updates voxel by voxel.
+    ``zbuf`` / ``pbuf`` (BLOCK^3 float64 / int64 scratch), then the depth tests and updates voxel by voxel.
     """
     H, W = depth.shape
     has_thick = thick.shape[0] > 0
@@ -154,12 +156,9 @@ def _fuse_cell(S, Wt, i0, j0, k0, size, shape, ox, oy, oz, steps, fx, fy, cx, cy
     inv_tau = 1.0 / tau
     wn32 = np.float32(wn)
     ax, ay = cx + 0.5, cy + 0.5  # nearest pixel: column floor(u + 0.5)
-    sh = 0
-    while (1 << sh) < size:
-        sh += 1
-    m, low = size * size * size, size - 1
+    sh, low = _BLOCK_SHIFT, BLOCK - 1
     ni, nj, nk = shape[0] - i0, shape[1] - j0, shape[2] - k0
-    for n in range(m):
+    for n in range(BLOCK**3):
         li, lj, lk = n >> (2 * sh), (n >> sh) & low, n & low
         x = ox + li * steps[0, 0] + lj * steps[0, 1] + lk * steps[0, 2]
         y = oy + li * steps[1, 0] + lj * steps[1, 1] + lk * steps[1, 2]
@@ -168,11 +167,12 @@ def _fuse_cell(S, Wt, i0, j0, k0, size, shape, ox, oy, oz, steps, fx, fy, cx, cy
         u = fx * x * iz + ax
         v = fy * y * iz + ay
         ok = (z > 0.0) & (u >= 0.0) & (u < W) & (v >= 0.0) & (v < H) & (li < ni) & (lj < nj) & (lk < nk)
+        # Converting NaN or inf to an integer is undefined: select 0 first.
         pbuf[n] = np.int64(v if ok else 0.0) * W + np.int64(u if ok else 0.0) if ok else -1
         zbuf[n] = z
     dflat, tflat, mflat = depth.reshape(-1), thick.reshape(-1), mask.reshape(-1)
     count = 0
-    for n in range(m):
+    for n in range(BLOCK**3):
         p = pbuf[n]
         if p < 0:
             continue
@@ -238,7 +238,7 @@ def _classify(ox, oy, oz, corner, W, H, fx, fy, cx, cy, tau, has_thick, carve, t
         ov1 |= (H + 0.5 - cy) * z - fy * y >= 0.0
     if not (ou0 and ou1 and ov0 and ov1):
         return 0
-    if zmin <= _NEAR:
+    if zmin <= NEAR:
         return 3
     umin, umax, vmin, vmax = np.inf, -np.inf, np.inf, -np.inf
     for n in range(8):
@@ -281,7 +281,8 @@ def _fuse_blocks(S, Wt, b0, b1, b_step, shape, c0, steps, fx, fy, cx, cy, depth,
     - ``c0``: (3,) float64 camera coordinates of voxel (0, 0, 0)'s centre; ``steps``: (3, 3) float64, column ``a``
       the camera-frame displacement of one voxel along world axis ``a`` (metres).
     - ``fx, fy, cx, cy``: intrinsics (pixels, integer pixel centres); ``depth``, ``thick``, ``mask``, ``tau``,
-      ``carve``: as for :func:`pyramid_tiles`; ``table``, ``offsets``, ``widths``, ``z_top``: the pyramid; ``wn``: the frame weight.
+      ``carve``: as for :func:`pyramid_tiles`; ``table``, ``offsets``, ``widths``, ``z_top``: the pyramid;
+      ``wn``: the frame weight.
     - Returns (3,) int64: voxels updated, blocks updated uniformly, blocks projected voxel by voxel.
     """
     H, W = depth.shape
@@ -309,8 +310,8 @@ def _fuse_blocks(S, Wt, b0, b1, b_step, shape, c0, steps, fx, fy, cx, cy, depth,
                     out[1] += 1
                     continue
                 out[2] += 1
-                out[0] += _fuse_cell(S, Wt, i0, j0, k0, B, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth,
-                                     thick, mask, tau, wn, carve, zbuf, pbuf)
+                out[0] += _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth,
+                                      thick, mask, tau, wn, carve, zbuf, pbuf)
     return out
 
 
@@ -322,7 +323,7 @@ if numba is not None:
     _jit = numba.njit(nogil=True, cache=True, error_model="numpy")
     _rect_level = _inline(_rect_level)
     _rect_max = _inline(_rect_max)
-    _fuse_cell = _inline(_fuse_cell)
+    _fuse_block = _inline(_fuse_block)
     _fill = _inline(_fill)
     _corners = _jit(_corners)
     _classify = _inline(_classify)

@@ -98,7 +98,7 @@ _B3 = _BLOCK**3
 _SUB = 4  # mixed blocks are refined once into 4^3 sub-cells
 _SUPER = 4  # blocks per superblock edge (frustum culling only)
 _SUB_OFFSETS = np.array([[a, b, c] for a in (0, _SUB) for b in (0, _SUB) for c in (0, _SUB)], dtype=np.int64)
-_NEAR = 1e-3  # metres: blocks reaching this close to the camera plane take the guarded per-voxel path
+_NEAR = kernels.NEAR  # metres: blocks reaching this close to the camera plane take the guarded per-voxel path
 _MAX_VOXELS = 1 << 31  # flat indices stay well inside int64 and memory stays bounded
 
 
@@ -228,8 +228,8 @@ class IntegrationStats:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Array back ends: the compiled line kernel (numba, :mod:`xsection.fusion.kernels`) on the CPU, and the block-culled
-# array kernel on NumPy or on torch (CPU threads or CUDA)
+# Back ends: the compiled block kernel (numba, :mod:`xsection.fusion.kernels`) on the CPU, and the same culling as
+# array passes on NumPy or on torch (CPU threads or CUDA)
 
 
 class _NumpyOps:
@@ -276,7 +276,7 @@ class _NumpyOps:
 
 
 class _NumbaOps(_NumpyOps):
-    """NumPy storage, updated by the compiled line kernel instead of the array kernel."""
+    """NumPy storage, updated by the compiled kernel instead of the array passes."""
 
     name = "numba"
 
@@ -363,7 +363,6 @@ def _make_ops(device: str):
     if device == "auto":
         import importlib.util
 
-        # Only look for CUDA where torch is already imported or cheap to find: importing torch costs seconds.
         if importlib.util.find_spec("torch") is not None:
             import torch
 
@@ -608,8 +607,8 @@ class TSDFVolume:
     voxel_size : metres.
     truncation : ``tau`` in metres (> 0); a few voxels is typical (the Voxlets data: 25 mm at 5 mm voxels).
     carve_behind : also write ``phi = +1`` behind ``d + t + tau`` on thickness pixels (the literal paper reading).
-    device : "auto" (default: CUDA through torch when available, else "numba"), "numba" (the compiled CPU line
-        kernel of :mod:`xsection.fusion.kernels`), "numpy" (block-culled array kernel, no compiler needed),
+    device : "auto" (default: CUDA through torch when available, else "numba"), "numba" (the compiled CPU
+        kernel of :mod:`xsection.fusion.kernels`), "numpy" (block-culled array passes, no compiler needed),
         "cpu" (the array kernel on torch CPU threads), "cuda" / "cuda:N" (torch).
     threads : worker threads of the "numba" and "numpy" back ends. ``None`` (default): one per CPU this process
         may use for "numba", 1 for "numpy" (its chunks overlap little: on the 2-CPU development machine they
@@ -886,15 +885,13 @@ class TSDFVolume:
     def _fuse_compiled(self, depth, thick, mask, K, cam_T_world, wn, stats: IntegrationStats):
         """The numba kernels (:mod:`xsection.fusion.kernels`): the frame's pixel pyramid, then the blocks, each
         shared out over the worker threads."""
-        R, t = cam_T_world[:3, :3], cam_T_world[:3, 3]
-        vs = self.grid.voxel_size
-        c0 = np.ascontiguousarray(R @ (self.grid.origin + 0.5 * vs) + t)
-        steps = np.ascontiguousarray(R * vs)
+        H, W = depth.shape
+        g = self._geometry(K, W, H, cam_T_world)
+        c0, steps = np.ascontiguousarray(g.c0), np.ascontiguousarray(g.steps)
         depth = np.ascontiguousarray(depth)
         thick = np.zeros((0, 0), np.float32) if thick is None else np.ascontiguousarray(thick)
         mask = np.zeros((0, 0), bool) if mask is None else np.ascontiguousarray(mask)
         tau = self.truncation
-        H, W = depth.shape
         offsets, widths, heights = kernels.pyramid_shape(H, W)
         n_tiles = int(offsets[-1] + heights[-1] * widths[-1])
         table = self._table_buffers.get("pyramid")
@@ -915,12 +912,18 @@ class TSDFVolume:
 
     def _split(self, kernel, n, args, lead=()):
         """``kernel(*lead, start, n, step, *args)`` for ``start`` in ``range(step)``: interleaved rows of ``range(n)``
-        (so that uneven work, e.g. a frustum, spreads evenly), one share per worker thread, the last on the calling
-        thread; returns the list of results."""
+        (so that uneven work, e.g. a frustum, spreads evenly), one share per worker thread; returns the list of
+        results."""
         step = 1 if self._pool is None else max(1, min(n, self._threads))
-        tasks = [lead + (s, n, step) + args for s in range(step)]
-        futures = [self._pool.submit(kernel, *t) for t in tasks[:-1]]
-        last = kernel(*tasks[-1])
+        return self._run(kernel, [lead + (s, n, step) + args for s in range(step)])
+
+    def _run(self, fn, tasks) -> list:
+        """``[fn(*task) for task in tasks]``, on the worker threads when there are several (the kernels release the
+        GIL, so independent tasks overlap); the calling thread runs the last task instead of waiting idle."""
+        if self._pool is None or len(tasks) < 2:
+            return [fn(*t) for t in tasks]
+        futures = [self._pool.submit(fn, *t) for t in tasks[:-1]]
+        last = fn(*tasks[-1])
         return [f.result() for f in futures] + [last]
 
     def _geometry(self, K, W, H, cam_T_world) -> _FrameGeometry:
@@ -1064,11 +1067,8 @@ class TSDFVolume:
         return self._map(self._voxel_kernel, tasks)
 
     def _map(self, fn, tasks) -> int:
-        """Sum of ``fn(*task)`` over ``tasks``, on the worker threads when there are several (NumPy releases the
-        GIL inside its loops, so independent chunks overlap)."""
-        if self._pool is None or len(tasks) < 2:
-            return sum(fn(*t) for t in tasks)
-        return sum(self._pool.map(lambda t: fn(*t), tasks))
+        """Sum of ``fn(*task)`` over ``tasks`` (see :meth:`_run`)."""
+        return sum(self._run(fn, tasks))
 
     def _update_runs(self, sel: np.ndarray, phi: float, wn: float) -> int:
         """Apply a constant ``phi`` to every 8^3 block where ``sel`` (flat over blocks) holds, merging consecutive
