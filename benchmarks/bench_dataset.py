@@ -11,8 +11,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
-from dataset_spec.config import load_config  # noqa: E402
-from pipelines import synthetic  # noqa: E402
+from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
+from xsection_toolkit.pipelines import synthetic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,7 +25,7 @@ def measure(region: str, views: int) -> dict:
 
 
 def shares(report: dict) -> str:
-    t = {k: v for k, v in report["timings_s"].items() if k not in ("samples", "skipped_shards")}
+    t = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards")}
     busy = sum(t.values())
     return ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in sorted(t.items(), key=lambda kv: -kv[1]))
 

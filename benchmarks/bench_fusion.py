@@ -1,10 +1,11 @@
-"""Fusion speed: ms per frame and voxel updates per second, DF and thickness fusion, on every CPU back end (the
-compiled numba kernel, NumPy, torch), against Open3D's ``UniformTSDFVolume`` (depth only, CPU) on the same frames.
+"""Fusion speed: ms per frame and voxel updates per second, DF and thickness fusion, on the fuser's engine (the
+compiled numba kernel, all worker threads and one), against Open3D's ``UniformTSDFVolume`` (depth only, CPU) on
+the same frames.
 
-    .venv/bin/python benchmarks/bench_fusion.py                 # 128^3 and 256^3, both scenes, all back ends
+    .venv/bin/python benchmarks/bench_fusion.py                 # 128^3 and 256^3, both scenes
     .venv/bin/python benchmarks/bench_fusion.py --quick         # fewer frames and one round, for a smoke run
 
-Scenes (analytic depth and thickness from ``xsection.fusion.synthetic``, 640x480, truncation 4 voxels):
+Scenes (analytic depth and thickness from ``xsection_toolkit.fusion.synthetic``, 640x480, truncation 4 voxels):
 
 - ``tabletop``: the YCB-Video ground-truth grid (x, y in [-0.75, 0.75] m, z in [-0.3, 1.2] m), a table plane
   with six objects, YCB-Video intrinsics (fx 1066.8), an orbit at 0.9 m: a realistic, narrow frustum;
@@ -40,10 +41,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from xsection.camera import NYU_K, YCBV_K_0000_0059  # noqa: E402
-from xsection.fusion import OutOfBoundsWarning, TSDFVolume  # noqa: E402
-from xsection.fusion import synthetic as syn  # noqa: E402
-from xsection.fusion.groundtruth import YCBV_BOUNDS_MAX, YCBV_BOUNDS_MIN  # noqa: E402
+from xsection_toolkit.dataset_spec.camera import NYU_K, YCBV_K_0000_0059  # noqa: E402
+from xsection_toolkit.fusion import OutOfBoundsWarning, TSDFVolume  # noqa: E402
+from xsection_toolkit.fusion import synthetic as syn  # noqa: E402
+from xsection_toolkit.fusion.groundtruth import YCBV_BOUNDS_MAX, YCBV_BOUNDS_MIN  # noqa: E402
 
 W, H = 640, 480
 
@@ -86,7 +87,7 @@ def grid_params(res):
 
 
 def make_runner(method, res):
-    """``method``: "open3d" or "<backend>:<threads>:<df|thick>" with backend "numba", "numpy" or "torch"."""
+    """``method``: "open3d" or "numba:<threads>:<df|thick>" (the fuser's one engine)."""
     origin, length, tau = grid_params(res)
     if method == "open3d":
         import open3d as o3d
@@ -105,15 +106,10 @@ def make_runner(method, res):
             return time.perf_counter() - t, None
 
         return run
-    backend, threads, kind = method.split(":")
-    threads = int(threads)
-    if backend == "torch":
-        import torch
-
-        torch.set_num_threads(threads)
-        vol = TSDFVolume(origin, origin + length, length / res, tau, device="cpu")
-    else:
-        vol = TSDFVolume(origin, origin + length, length / res, tau, device=backend, threads=threads)
+    engine, threads, kind = method.split(":")
+    if engine != "numba":
+        raise ValueError(f"method: unknown engine {engine!r} (the fuser has one, numba)")
+    vol = TSDFVolume(origin, origin + length, length / res, tau, threads=int(threads))
 
     def run(fr, K):
         t = time.perf_counter()
@@ -146,19 +142,13 @@ def machine():
     return {"nproc": os.cpu_count(), "cpu": model, "python": platform.python_version(), "numpy": np.__version__}
 
 
-def methods_for(backends, with_o3d):
+def methods_for(with_o3d):
     n = len(os.sched_getaffinity(0))
     out = [("Open3D UniformTSDFVolume, DF", "open3d")] if with_o3d else []
-    for be in backends:
-        if be == "numba":
-            variants = [(f"numba {n} threads (default)", n)] + ([("numba 1 thread", 1)] if n > 1 else [])
-        elif be == "numpy":
-            variants = [("NumPy", 1)]
-        else:
-            variants = [(f"torch CPU {n} threads", n)] + ([("torch CPU 1 thread", 1)] if n > 1 else [])
-        for label, t in variants:
-            for kind, name in (("df", "DF"), ("thick", "thickness")):
-                out.append((f"xsection {label}, {name}", f"{be}:{t}:{kind}"))
+    variants = [(f"numba {n} threads (default)", n)] + ([("numba 1 thread", 1)] if n > 1 else [])
+    for label, t in variants:
+        for kind, name in (("df", "DF"), ("thick", "thickness")):
+            out.append((f"xsection {label}, {name}", f"numba:{t}:{kind}"))
     return out
 
 
@@ -168,8 +158,6 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=13, help="frames per scene (the first is a warm-up)")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--scenes", nargs="+", default=["tabletop", "fullview"])
-    ap.add_argument("--backends", nargs="+", default=None,
-                    help="numba, numpy and/or torch (default: all three, torch if it imports)")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--quick", action="store_true", help="5 frames, 1 round")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "fusion.md"))
@@ -180,15 +168,6 @@ def main(argv=None):
         return worker(scene, int(res), method, int(n))
     n = 5 if args.quick else args.frames
     rounds = 1 if args.quick else args.rounds
-    backends = args.backends
-    if backends is None:
-        backends = ["numba", "numpy"]
-        try:
-            import torch  # noqa: F401
-
-            backends.append("torch")
-        except ImportError:
-            pass
     versions = []
     with_o3d = not args.no_open3d
     if with_o3d:
@@ -199,11 +178,10 @@ def main(argv=None):
         except Exception as e:  # noqa: BLE001 - ImportError or OSError (libusb)
             print(f"open3d unavailable ({type(e).__name__}: {e}); no Open3D rows", file=sys.stderr)
             with_o3d = False
-    if "torch" in backends:
-        import torch
+    import numba
 
-        versions.append(f"torch {torch.__version__}")
-    methods = methods_for(backends, with_o3d)
+    versions.append(f"numba {numba.__version__}")
+    methods = methods_for(with_o3d)
     samples = {}
     load0 = os.getloadavg()
     t_start = time.time()
@@ -284,13 +262,9 @@ def main(argv=None):
         "surfaces, silhouettes and the frustum's edges run the per-voxel rule. Open3D visits every voxel of the grid. "
         "xsection's cost therefore grows with the voxels a frame reaches (compare the two scenes), Open3D's with the "
         "grid.",
-        "- numba (the CPU default) compiles that classification and the per-voxel rule; a frame's fixed cost (input "
-        "checks, the pixel pyramid of a 640x480 frame) is about 1 ms. NumPy runs the same culling as array passes, "
-        "whose fixed per-frame cost (several ms) dominates at 128^3; it remains as the back end that needs no "
-        "compiler, and as the code the torch path shares.",
-        "- torch on the CPU: with 2 intra-op threads on a 2-CPU machine that other jobs share, the median is "
-        "dominated by oversubscription stalls (compare its min); with 1 thread it is stable but slower than NumPy. "
-        "`device=\"auto\"` therefore uses numba on the CPU and torch only for CUDA (not measured here: no GPU).",
+        "- numba (the fuser's one engine, `device=\"auto\"` on every machine) compiles that classification and the "
+        "per-voxel rule; a frame's fixed cost (input checks, the pixel pyramid of a 640x480 frame) is about 1 ms. "
+        "There is no GPU engine (none measured here).",
     ]
     text = "\n".join(out) + "\n"
     path = Path(args.out)

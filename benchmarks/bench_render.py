@@ -18,10 +18,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
-from blender_addon.renderer import BlenderRenderer  # noqa: E402
-from dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene  # noqa: E402
-from pipelines.objects import embedded_objects  # noqa: E402
-from xsection.camera import YCBV_K_0000_0059, PinholeCamera, look_at  # noqa: E402
+from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
+from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene  # noqa: E402
+from xsection_toolkit.pipelines.objects import embedded_objects  # noqa: E402
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at  # noqa: E402
 
 
 def make_scene(objects, samples: int, crop=None, passes=("rgb", "depth", "instance", "thickness"), angle=0.0) -> Scene:
@@ -60,7 +60,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=200)
     args = ap.parse_args()
     objects = embedded_objects()[:3]
-    renderer = BlenderRenderer.shared()
+    renderer = BlenderRenderer()
     crop = (240, 180, 400, 300)
     rows = ["| pass | full 640x480 (ms/view) | 160x120 crop region (ms/view) | speed-up |", "|---|---|---|---|"]
     for label, passes, samples in (("data (depth, instance, thickness), 1 spp", ("depth", "instance", "thickness"), 1),

@@ -30,10 +30,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from xsection.trainer.data import EpochBatchSampler, ShardDataset, make_loader  # noqa: E402
-from xsection.trainer.metrics import masked_l2  # noqa: E402
-from xsection.trainer.model import XSectionNet  # noqa: E402
-from xsection.trainer.toydata import write_toy_dataset  # noqa: E402
+from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader  # noqa: E402
+from xsection_toolkit.trainer.metrics import masked_l2  # noqa: E402
+from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
+from xsection_toolkit.trainer.toydata import write_toy_dataset  # noqa: E402
 
 
 def cpu_seconds() -> float:

@@ -28,9 +28,9 @@ import numpy as np
 import OpenEXR
 import trimesh
 
-from dataset_spec.scene import PASSES, Scene, SceneError
-from shaders import ID_STRIDE, THICKNESS_GRAPH
-from xsection.camera import BLENDER_FROM_OPENCV, blender_camera_params
+from xsection_toolkit.dataset_spec.scene import PASSES, Scene, SceneError
+from xsection_toolkit.shaders import ID_STRIDE, THICKNESS_GRAPH
+from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
 
 from . import compat
 from .nodegraph import build_material
@@ -78,6 +78,16 @@ class RenderResult:
         return out
 
 
+@contextlib.contextmanager
+def session(renderer: "BlenderRenderer | None" = None, threads: int | None = None):
+    """``renderer`` if one is handed in, else a new session (with ``threads``) that is closed on exit."""
+    if renderer is not None:
+        yield renderer
+        return
+    with BlenderRenderer(threads=threads) as own:
+        yield own
+
+
 @dataclass
 class _CachedMesh:
     data: object
@@ -95,16 +105,11 @@ class BlenderRenderer:
     """
 
     _instance_alive = False
-    _shared: "BlenderRenderer | None" = None
 
-    @classmethod
-    def shared(cls, threads: int | None = None) -> "BlenderRenderer":
-        """The process's session, created on first use (pipelines and tests share one warm session)."""
-        if cls._shared is None or not cls._instance_alive:
-            cls._shared = cls(threads=threads)
-        elif threads and threads != cls._shared.threads:
-            cls._shared.set_threads(threads)
-        return cls._shared
+    @property
+    def blender_version(self) -> str:
+        """``bpy.app.version_string`` of this session (recorded in every shard)."""
+        return bpy.app.version_string
 
     def set_threads(self, threads: int | None) -> None:
         self.threads = threads
@@ -163,8 +168,6 @@ class BlenderRenderer:
         self._clear_scene_objects()
         self._own_tmp.cleanup()
         BlenderRenderer._instance_alive = False
-        if BlenderRenderer._shared is self:
-            BlenderRenderer._shared = None
 
     def __enter__(self) -> "BlenderRenderer":
         return self
@@ -451,7 +454,7 @@ def _mat(T: np.ndarray):
 
 def _look_from(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Blender object matrix whose -Z axis points from ``eye`` to ``target`` (lights)."""
-    from xsection.camera import look_at
+    from xsection_toolkit.dataset_spec.camera import look_at
 
     return look_at(eye, target) @ BLENDER_FROM_OPENCV
 

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from dataset_spec.schema import first_error
-from xsection.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
+from xsection_toolkit.dataset_spec.schema import first_error
+from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
 PASSES = ("rgb", "depth", "instance", "thickness")

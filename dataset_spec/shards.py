@@ -75,6 +75,7 @@ FILE_ATTRS = {
     "tool_version": "xsection version",
     "blender_version": "bpy.app.version_string of the renderer",
     "shard_index": "int",
+    "num_items": "int, items (samples or frames) the shard was rendered from; a rerun keeps a shard only if it matches",
     "crop_width": "int",
     "crop_height": "int",
     "object_names": "JSON list of object names; object_id indexes it",
@@ -255,7 +256,7 @@ def markdown() -> str:
     lines = [f"# Shard spec, version {SPEC_VERSION}", "",
              "Machine-readable source: `shards.py` in this folder (`FIELDS`, `FILE_ATTRS`); the writer (`write_shard`), the",
              "validator (`xsection validate`) and every reader (the trainer's `ShardDataset`, `xsection preview`) use it.",
-             "This page is generated from it (`python -m dataset_spec.shards --markdown`).", "",
+             "This page is generated from it (`python -m xsection_toolkit.dataset_spec.shards --markdown`).", "",
              "## Folder", "", "```",
              "DIR/manifest.json            written last; lists complete shards with sha256, sample and split counts",
              "DIR/shards/shard-00000.h5    N samples; written as shard-00000.h5.tmp-<pid>, renamed when complete",
@@ -291,4 +292,4 @@ if __name__ == "__main__":
     if sys.argv[1:] == ["--markdown"]:
         sys.stdout.write(markdown())
     else:
-        sys.exit("usage: python -m dataset_spec.shards --markdown > dataset_spec/SPEC.md")
+        sys.exit("usage: python -m xsection_toolkit.dataset_spec.shards --markdown > dataset_spec/SPEC.md")

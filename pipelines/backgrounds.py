@@ -1,7 +1,7 @@
 """RGB-D background sources: NYU Depth v2 (labeled .mat), folders of image pairs, procedural rooms.
 
 Every source is a :class:`BackgroundSource`: ``len(source)`` frames, ``source.get(i)`` returns a
-:class:`Background`. Cameras follow :mod:`xsection.camera` (OpenCV axes, pixel centres at integer
+:class:`Background`. Cameras follow :mod:`xsection_toolkit.dataset_spec.camera` (OpenCV axes, pixel centres at integer
 coordinates, planar depth in metres with 0 = missing).
 """
 
@@ -19,7 +19,7 @@ import cv2
 import h5py
 import numpy as np
 
-from xsection.camera import NYU_K, check_intrinsics, look_at, pixel_rays, CameraError
+from xsection_toolkit.dataset_spec.camera import NYU_K, check_intrinsics, look_at, pixel_rays, CameraError
 
 NYU_WIDTH, NYU_HEIGHT = 640, 480
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_spec import shards as spec
-from xsection import preview
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import preview
 
 
 def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | None = None) -> list[Path]:

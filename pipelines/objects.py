@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import trimesh
 
-from pipelines import procedural
+from xsection_toolkit.pipelines import procedural
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")

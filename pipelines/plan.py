@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xsection.camera import look_at
+from xsection_toolkit.dataset_spec.camera import look_at
 
 STREAM_SAMPLE, STREAM_SPLIT = 1, 2
 

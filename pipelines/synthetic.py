@@ -8,22 +8,22 @@ temporary name and renamed when complete, so a rerun skips complete shards and r
 
 from __future__ import annotations
 
+import functools
 import json
-import multiprocessing as mp
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-from dataset_spec import shards as spec
-from dataset_spec.config import ConfigError, intrinsics, load_config
-from dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
-from xsection import __version__
-from xsection.camera import PinholeCamera, project, transform_points
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
+from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.camera import PinholeCamera, project, transform_points
 
-from . import compose, crop, plan
+from xsection_toolkit.dataset_spec import crop
+
+from . import compose, engine, plan
 
 MAX_VIEW_ATTEMPTS = 8
 SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
@@ -124,12 +124,29 @@ class SyntheticDataset:
         obj = ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)
         return Scene(self.camera, p.world_from_camera, [obj], lights, settings, source=f"sample {p.index}")
 
-    def shard_attrs(self, shard: int) -> dict:
-        import bpy
+    # -- the engine's job protocol (pipelines.engine.ShardJob) ---------------------------------------
 
-        return {"source": "synthetic", "config_hash": self.config_hash, "tool_version": __version__,
-                "blender_version": bpy.app.version_string, "shard_index": shard,
-                "object_names": json.dumps([o.name for o in self.objects])}
+    source = "synthetic"
+
+    @property
+    def threads(self) -> int | None:
+        return self.config["render"]["threads"]
+
+    def shard_items(self, shard: int) -> range:
+        """The global sample indices of a shard."""
+        return plan.shard_indices(self.config, len(self.objects), shard)
+
+    def render_item(self, renderer, index: int, stats: dict) -> list[dict]:
+        return [render_sample(self, renderer, index, stats)]
+
+    def shard_attrs(self, shard: int) -> dict:
+        return {"object_names": json.dumps([o.name for o in self.objects])}
+
+    def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
+        return {"name": self.config["name"], "config": self.config, "object_names": [o.name for o in self.objects],
+                "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight}
+                            for o in self.objects],
+                "planned_samples": self.num_samples}
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
@@ -187,182 +204,25 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     return sample
 
 
-def shard_is_complete(path: Path, ds: SyntheticDataset, shard: int) -> bool:
-    """A shard under its final name with this config's hash and the planned sample count."""
-    expected = len(plan.shard_indices(ds.config, len(ds.objects), shard))
-    return spec.shard_is_current(path, ds.config_hash, "num_samples", expected)
+def job(config: dict) -> functools.partial:
+    """The engine's picklable factory of the dataset a config describes."""
+    return functools.partial(SyntheticDataset, config)
 
 
-def render_shards(config: dict, out: Path, shard_list: list[int], progress: bool = True,
-                  position: int = 0) -> dict:
-    """Render the listed shards in this process (one Blender session); returns stage timings."""
-    from tqdm import tqdm
-
-    from blender_addon.renderer import BlenderRenderer
-
-    ds = SyntheticDataset(config)
-    out = Path(out)
-    todo = [k for k in shard_list if not shard_is_complete(out / spec.SHARD_DIR / spec.shard_name(k), ds, k)]
-    timings: dict = defaultdict(float)
-    timings["skipped_shards"] = len(shard_list) - len(todo)
-    if not todo:
-        return dict(timings)
-    total = sum(len(plan.shard_indices(config, len(ds.objects), k)) for k in todo)
-    bar = tqdm(total=total, unit="crop", desc=f"worker {position}" if position else "rendering", position=position,
-               disable=not progress, dynamic_ncols=True, file=sys.stderr)
-    renderer = BlenderRenderer.shared(threads=config["render"]["threads"])
-    for k in todo:
-        samples = []
-        for index in plan.shard_indices(config, len(ds.objects), k):
-            samples.append(render_sample(ds, renderer, index, timings))
-            bar.update(1)
-        t = time.perf_counter()
-        spec.write_shard(out / spec.SHARD_DIR / spec.shard_name(k), samples, ds.shard_attrs(k), *ds.crop_size)
-        timings["write"] += time.perf_counter() - t
-        timings["samples"] += len(samples)
-    bar.close()
-    return dict(timings)
-
-
-def write_manifest(out: Path, ds: SyntheticDataset) -> dict:
-    """Manifest of every complete shard under ``out`` (sha256, sample and split counts)."""
-    paths = [Path(out) / spec.SHARD_DIR / spec.shard_name(k) for k in range(ds.num_shards)]
-    entries = [spec.manifest_entry(p) for k, p in enumerate(paths) if shard_is_complete(p, ds, k)]
-    manifest = {
-        "spec_version": spec.SPEC_VERSION, "source": "synthetic", "name": ds.config["name"],
-        "config": ds.config, "config_hash": ds.config_hash, "tool_version": __version__,
-        "object_names": [o.name for o in ds.objects],
-        "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight} for o in ds.objects],
-        "crop_width": ds.crop_size[0], "crop_height": ds.crop_size[1],
-        "planned_shards": ds.num_shards, "planned_samples": ds.num_samples,
-        "complete": len(entries) == ds.num_shards,
-        "num_samples": sum(e["num_samples"] for e in entries),
-        "shards": entries,
-    }
-    spec.write_json_atomic(Path(out) / spec.MANIFEST, manifest)
-    return manifest
-
-
-def _finish(out: Path, ds: SyntheticDataset, timings: dict, wall: float) -> dict:
-    """Write the manifest and return the run report (local and SLURM runs alike)."""
-    manifest = write_manifest(out, ds)
-    n = timings.get("samples", 0)
-    return {"out": str(out), "samples_rendered": int(n), "wall_s": wall, "crops_per_s": n / wall if n else 0.0,
-            "timings_s": dict(timings), "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
-
-
-def _worker_init() -> None:
-    import os
-    import threading
-
-    from tqdm import tqdm
-
-    # A spawned worker inherits the parent's sys.path; if the parent had imported bpy, that path starts with
-    # Blender's own script folders, whose pure-Python "bpy" would shadow the real module.
-    sys.path[:] = [p for p in sys.path if f"{os.sep}bpy{os.sep}" not in p]
-
-    # tqdm's default lock is a multiprocessing RLock made in every spawned worker, which the parent's resource
-    # tracker then reports as leaked semaphores; the bars of one worker only need a thread lock.
-    tqdm.set_lock(threading.RLock())
-
-
-def _worker(args):
-    config, out, shard_list, position, progress = args
-    return render_shards(config, out, shard_list, progress=progress, position=position)
-
-
-def run(config: dict, out: Path, shards: list[int] | None = None, workers: int = 1, progress: bool = True) -> dict:
+def run(config: dict, out: Path, shards: list[int] | None = None, workers: int = 1, progress: bool = True,
+        renderer=None) -> dict:
     """Render (the listed or all) shards of ``config`` into ``out`` and write the manifest; returns a report."""
-    out = Path(out)
-    ds = SyntheticDataset(config)
-    shard_list = list(range(ds.num_shards)) if shards is None else list(shards)
-    bad = [k for k in shard_list if not 0 <= k < ds.num_shards]
-    if bad:
-        raise ConfigError(f"--shards {bad}: this config has shards 0..{ds.num_shards - 1}")
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    if workers <= 1:
-        timings = render_shards(config, out, shard_list, progress)
-    else:
-        # One Blender session per process; spawn, since bpy's state must not be forked.
-        chunks = [shard_list[i::workers] for i in range(workers)]
-        threads = max(1, (mp.cpu_count() // workers))
-        cfg = {**config, "render": {**config["render"], "threads": config["render"]["threads"] or threads}}
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-            parts = pool.map(_worker, [(cfg, out, c, i, progress) for i, c in enumerate(chunks) if c])
-        timings = defaultdict(float)
-        for part in parts:
-            for k, v in part.items():
-                timings[k] += v
-    return _finish(out, ds, timings, time.perf_counter() - t0)
-
-
-def run_on_slurm(config: dict, out: Path, shards: list[int] | None = None, tasks: int = 4,
-                 partition: str | None = None, cpus_per_task: int | None = None, timeout_min: int = 240,
-                 mem_gb: float | None = None) -> dict:
-    """Render the shards as a SLURM array job (one Blender session per task), wait, then write the manifest.
-
-    Task ``i`` renders shards ``i, i + tasks, ...``; each shard is atomic, so a failed or preempted task is
-    simply resubmitted by running the same command again (complete shards are skipped). Job logs go to
-    ``out/slurm/``.
-    """
-    import submitit
-
-    out = Path(out)
-    ds = SyntheticDataset(config)
-    shard_list = list(range(ds.num_shards)) if shards is None else list(shards)
-    pending = [k for k in shard_list if not shard_is_complete(out / spec.SHARD_DIR / spec.shard_name(k), ds, k)]
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    timings: dict = defaultdict(float)
-    if pending:
-        tasks = max(1, min(tasks, len(pending)))
-        chunks = [pending[i::tasks] for i in range(tasks)]
-        executor = submitit.AutoExecutor(folder=out / "slurm", cluster="slurm")
-        params = {"slurm_array_parallelism": tasks, "timeout_min": timeout_min, "name": f"xsection-{config['name']}"}
-        if partition:
-            params["slurm_partition"] = partition
-        if cpus_per_task:
-            params["cpus_per_task"] = cpus_per_task
-        if mem_gb:
-            params["mem_gb"] = mem_gb
-        executor.update_parameters(**params)
-        cfg = {**config, "render": {**config["render"], "threads": config["render"]["threads"] or cpus_per_task}}
-        jobs = executor.map_array(render_shards, [cfg] * tasks, [out] * tasks, chunks, [False] * tasks)
-        print(f"submitted SLURM array job {jobs[0].job_id.split('_')[0]} ({tasks} tasks, {len(pending)} shards); "
-              f"logs in {out / 'slurm'}", file=sys.stderr)
-        failures = []
-        for job in jobs:
-            try:
-                for k, v in job.result().items():
-                    timings[k] += v
-            except Exception as exc:  # submitit re-raises the task's exception with its log path
-                failures.append(f"task {job.job_id}: {exc}")
-        if failures:
-            write_manifest(out, ds)
-            raise RuntimeError("SLURM tasks failed (complete shards are kept; rerun to finish):\n" + "\n".join(failures))
-    return _finish(out, ds, timings, time.perf_counter() - t0)
+    return engine.run(job(config), out, shards, workers, progress, renderer)
 
 
 def cli_add_arguments(p) -> None:
     p.add_argument("--config", help="YAML or JSON config (dataset_spec/config.schema.json); "
                                     "default: the embedded default objects and backgrounds")
-    p.add_argument("--out", required=True, help="dataset folder (created; complete shards are kept on rerun)")
-    p.add_argument("--shards", type=int, nargs="+", help="render only these shard indices")
     p.add_argument("--views-per-object", type=int, help="override views_per_object")
     p.add_argument("--samples-per-shard", type=int, help="override samples_per_shard")
     p.add_argument("--samples", type=int, help="override render.samples (RGB samples per pixel)")
     p.add_argument("--region", choices=["crop", "full"], help="render only the crop region (default) or the full frame")
-    p.add_argument("--workers", type=int, default=1, help="parallel Blender processes (default 1)")
-    p.add_argument("--preview", action="store_true", help="write previews/contact_sheet.png and stats afterwards")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    slurm = p.add_argument_group("cluster (SLURM, through submitit)")
-    slurm.add_argument("--slurm", action="store_true", help="render as a SLURM array job and wait for it")
-    slurm.add_argument("--slurm-tasks", type=int, default=4, help="array tasks (default 4)")
-    slurm.add_argument("--slurm-partition", help="partition (default: the cluster's default)")
-    slurm.add_argument("--slurm-cpus", type=int, help="CPUs per task (also Cycles' thread count)")
-    slurm.add_argument("--slurm-timeout-min", type=int, default=240, help="time limit per task in minutes")
-    slurm.add_argument("--slurm-mem-gb", type=float, help="memory per task")
+    engine.add_run_arguments(p)
 
 
 def config_from_args(args) -> dict:
@@ -378,13 +238,8 @@ def config_from_args(args) -> dict:
 
 def cli_run(args) -> int:
     config = config_from_args(args)
-    if args.slurm:
-        report = run_on_slurm(config, Path(args.out), args.shards, args.slurm_tasks, args.slurm_partition,
-                              args.slurm_cpus, args.slurm_timeout_min, args.slurm_mem_gb)
-    else:
-        report = run(config, Path(args.out), args.shards, args.workers, progress=not args.quiet)
-    t = report["timings_s"]
-    stages = {k: v for k, v in t.items() if k not in ("samples", "skipped_shards")}
+    report = engine.run_from_args(job(config), args, name=f"xsection-{config['name']}")
+    stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards")}
     busy = sum(stages.values()) or 1.0
     print(f"{report['out']}: {report['num_samples']} samples in the manifest"
           f"{'' if report['complete'] else ' (incomplete: some shards not rendered yet)'}; rendered "
@@ -392,9 +247,5 @@ def cli_run(args) -> int:
     if report["samples_rendered"]:
         print("time per stage: " + ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in sorted(stages.items())))
     if args.preview:
-        from .dataset_preview import write_preview
-
-        for path in write_preview(Path(args.out)):
-            print(f"wrote {path}")
+        engine.print_preview(Path(args.out))
     return 0
-

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
-from dataset_spec.shards import write_json_atomic
-from xsection.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
+from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec import sequence
+from xsection_toolkit.dataset_spec.shards import write_json_atomic
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
 
 from .compose import corrupt_depth
 
@@ -95,18 +96,23 @@ def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], 
     return scenes, description
 
 
-def render_sequence(config: TabletopConfig, out: Path, progress: bool = True) -> Path:
-    """Render every frame into ``out`` (skipping frames already there); returns ``out``."""
+def render_sequence(config: TabletopConfig, out: Path, progress: bool = True, renderer=None) -> Path:
+    """Render every frame into ``out`` (skipping frames already there) with ``renderer`` (default: a session
+    opened for the call); returns ``out``."""
+    from xsection_toolkit.blender_addon.renderer import session
+
+    with session(renderer) as renderer:
+        return _render_frames(config, Path(out), progress, renderer)
+
+
+def _render_frames(config: TabletopConfig, out: Path, progress: bool, renderer) -> Path:
     from tqdm import tqdm
 
-    from blender_addon.renderer import BlenderRenderer
-
     out = Path(out)
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    (out / sequence.FRAMES_DIR).mkdir(parents=True, exist_ok=True)
     scenes, description = sequence_scenes(config, out)
-    renderer = BlenderRenderer.shared()
     for i, scene in enumerate(tqdm(scenes, unit="frame", disable=not progress, file=sys.stderr, desc="tabletop")):
-        path = out / "frames" / f"{i:06d}.npz"
+        path = sequence.frame_path(out, i)
         if path.exists():
             continue
         r = renderer.render(scene)
@@ -121,25 +127,8 @@ def render_sequence(config: TabletopConfig, out: Path, progress: bool = True) ->
         tmp = path.with_name(path.stem + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         tmp.replace(path)
-    write_json_atomic(out / "sequence.json", description)
+    write_json_atomic(out / sequence.DESCRIPTION, description)
     return out
-
-
-def load_frames(folder: Path, limit: int | None = None):
-    """Yield dicts of arrays for the frames of a rendered sequence, in order."""
-    paths = sorted((Path(folder) / "frames").glob("[0-9]*.npz"))[:limit]
-    if not paths:
-        raise FileNotFoundError(f"{folder}/frames: no frames (render the sequence first)")
-    for p in paths:
-        with np.load(p) as z:
-            yield {k: z[k] for k in z.files}
-
-
-def load_description(folder: Path) -> dict:
-    path = Path(folder) / "sequence.json"
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing (render the sequence first)")
-    return json.loads(path.read_text())
 
 
 def cli_add_arguments(p) -> None:

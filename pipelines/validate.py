@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import shards as spec
 
 
 @dataclass

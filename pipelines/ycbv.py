@@ -16,7 +16,7 @@ Meta fields: ``cls_indexes`` (N, 1) uint8; ``factor_depth`` (1, 1); ``intrinsic_
 ``rotation_translation_matrix`` (3, 4) world-to-camera; ``vertmap`` (480, 640, 3) float32.
 
 Every error names the file and, for meta files, the field. Camera conventions come from
-:mod:`xsection.camera` (OpenCV axes, pixel centres at integer coordinates).
+:mod:`xsection_toolkit.dataset_spec.camera` (OpenCV axes, pixel centres at integer coordinates).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from xsection.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, CameraError, check_intrinsics, check_pose
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, CameraError, check_intrinsics, check_pose
 
 IMAGE_WIDTH = 640
 IMAGE_HEIGHT = 480
@@ -47,7 +47,7 @@ VALIDATION_VIDEOS: tuple[int, ...] = tuple(range(48, 60))
 PAPER_TRAINING_VIDEOS = 80
 PAPER_FRAMES_PER_VIDEO = 100
 
-#: The camera changed at video 0060 (see ``xsection.camera.YCBV_K_0000_0059`` / ``YCBV_K_0060_ON``).
+#: The camera changed at video 0060 (see ``xsection_toolkit.dataset_spec.camera.YCBV_K_0000_0059`` / ``YCBV_K_0060_ON``).
 CAMERA_CHANGE_VIDEO = 60
 
 FRAME_SUFFIXES = ("color.png", "depth.png", "label.png", "meta.mat", "box.txt")

@@ -1,4 +1,4 @@
-"""Write a tiny YCB-Video dataset in exactly the released layout (see :mod:`pipelines.ycbv`).
+"""Write a tiny YCB-Video dataset in exactly the released layout (see :mod:`xsection_toolkit.pipelines.ycbv`).
 
 The real dataset cannot be downloaded here, so tests and demos use this: a few short videos of procedural
 YCB-sized objects standing on a table, seen by a camera that circles the table. Every file has the real name,
@@ -16,7 +16,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from pipelines.ycbv import (
+from xsection_toolkit.pipelines.ycbv import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     YCBV_CLASSES,
@@ -24,7 +24,7 @@ from pipelines.ycbv import (
     is_validation_video,
     rigid_inverse,
 )
-from xsection.camera import backproject, look_at, project, transform_points
+from xsection_toolkit.dataset_spec.camera import backproject, look_at, project, transform_points
 
 FACTOR_DEPTH = 10000
 #: Largest depth a uint16 PNG holds at ``FACTOR_DEPTH``; farther surfaces are written as missing (0).
@@ -223,7 +223,7 @@ def camera_orbit(n_frames: int, rng: np.random.Generator) -> list[np.ndarray]:
 def _upright(world_from_camera: np.ndarray) -> np.ndarray:
     """Roll a (4, 4) ``world_from_camera`` 180 degrees about its optical axis if its image-down axis points up.
 
-    ``xsection.camera.look_at`` currently yields cameras whose OpenCV y axis points up the world (images
+    ``xsection_toolkit.dataset_spec.camera.look_at`` currently yields cameras whose OpenCV y axis points up the world (images
     upside down); YCB-Video was filmed upright, and this guard stays correct once ``look_at`` is fixed.
     """
     if world_from_camera[2, 1] > 0:  # world z component of the camera's y (image-down) axis

@@ -12,24 +12,26 @@ The paper used 100 frames of each of the 80 training videos; videos 0048-0059 ar
 
 from __future__ import annotations
 
+import functools
 import json
-import sys
 import tempfile
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from dataset_spec import shards as spec
-from dataset_spec.scene import ObjectSpec, RenderSettings, Scene
-from xsection import __version__
-from xsection.camera import PinholeCamera
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.camera import PinholeCamera
 
-from . import crop
+from xsection_toolkit.dataset_spec import crop
+
+from . import engine
 from .ycbv import YCBVideo, YCBVideoError, is_validation_video
 
+#: ``sample_index`` of a crop = frame number in the dataset * this + the crop's position in its frame.
+MAX_OBJECTS_PER_FRAME = 100
 SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
 
 
@@ -75,11 +77,46 @@ class YCBVPipeline:
     def num_shards(self) -> int:
         return (len(self.frames) + self.config.frames_per_shard - 1) // self.config.frames_per_shard
 
-    def shard_frames(self, k: int) -> list:
-        per = self.config.frames_per_shard
-        return self.frames[k * per:(k + 1) * per]
+    # -- the engine's job protocol (pipelines.engine.ShardJob) ---------------------------------------
 
-    def render_frame(self, renderer, seq: int, frame_id: int, stats: Counter) -> list[dict]:
+    source = "real"
+    threads = None
+
+    @property
+    def crop_size(self) -> tuple[int, int]:
+        return self.config.crop_width, self.config.crop_height
+
+    def shard_items(self, shard: int) -> list[tuple[int, int, int]]:
+        """``(frame number in the dataset, video, frame id)`` of the frames of a shard."""
+        per = self.config.frames_per_shard
+        return [(i, *self.frames[i]) for i in range(shard * per, min((shard + 1) * per, len(self.frames)))]
+
+    def render_item(self, renderer, item: tuple[int, int, int], stats: dict) -> list[dict]:
+        t = time.perf_counter()
+        samples = self.render_frame(renderer, item[1], item[2], stats)
+        for j, s in enumerate(samples):
+            s["sample_index"] = item[0] * MAX_OBJECTS_PER_FRAME + j
+        stats["render_frames"] += time.perf_counter() - t
+        return samples
+
+    def shard_attrs(self, shard: int) -> dict:
+        return {"object_names": json.dumps(self.data.classes)}
+
+    def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
+        import h5py
+
+        align = []
+        for e in entries:
+            with h5py.File(Path(out) / spec.SHARD_DIR / e["file"], "r") as h5:
+                align.extend(h5["align_median_m"][()].tolist())
+        a = np.array([v for v in align if np.isfinite(v)])
+        return {"name": "ycb-video-aligned", "config": asdict(self.config), "root": str(self.data.root),
+                "object_names": self.data.classes,
+                "alignment_median_m": {"median": float(np.median(a)) if a.size else None,
+                                       "p90": float(np.percentile(a, 90)) if a.size else None,
+                                       "max": float(a.max()) if a.size else None}}
+
+    def render_frame(self, renderer, seq: int, frame_id: int, stats: dict) -> list[dict]:
         """All crops of one frame (objects under ``min_visible_px`` skipped and counted)."""
         c = self.config
         frame = self.data.read_frame(seq, frame_id)
@@ -125,80 +162,24 @@ class YCBVPipeline:
             stats["crops"] += 1
         return samples
 
-    def shard_attrs(self, k: int, n_frames: int) -> dict:
-        import bpy
-
-        return {"source": "real", "config_hash": self.config_hash, "tool_version": __version__,
-                "blender_version": bpy.app.version_string, "shard_index": k, "num_frames": n_frames,
-                "object_names": json.dumps(self.data.classes)}
-
-    def shard_complete(self, path: Path, k: int) -> bool:
-        return spec.shard_is_current(path, self.config_hash, "num_frames", len(self.shard_frames(k)))
-
-    def run(self, out: Path, shards: list[int] | None = None, progress: bool = True) -> dict:
-        from tqdm import tqdm
-
-        from blender_addon.renderer import BlenderRenderer
-
-        out = Path(out)
-        todo = [k for k in (shards if shards is not None else range(self.num_shards))
-                if not self.shard_complete(out / spec.SHARD_DIR / spec.shard_name(k), k)]
-        stats: Counter = Counter()
-        renderer = BlenderRenderer.shared()
-        t0 = time.perf_counter()
-        bar = tqdm(total=sum(len(self.shard_frames(k)) for k in todo), unit="frame", disable=not progress,
-                   file=sys.stderr, dynamic_ncols=True)
-        render_s = 0.0
-        for k in todo:
-            samples = []
-            for seq, f in self.shard_frames(k):
-                t = time.perf_counter()
-                samples.extend(self.render_frame(renderer, seq, f, stats))
-                render_s += time.perf_counter() - t
-                bar.update(1)
-            for j, s in enumerate(samples):
-                s["sample_index"] = k * 100000 + j
-            spec.write_shard(out / spec.SHARD_DIR / spec.shard_name(k), samples,
-                             self.shard_attrs(k, len(self.shard_frames(k))), self.config.crop_width, self.config.crop_height)
-        bar.close()
-        manifest = self.write_manifest(out, stats)
-        return {"frames_rendered": stats["frames"], "wall_s": time.perf_counter() - t0,
-                "frames_per_s": stats["frames"] / render_s if render_s else 0.0, "stats": dict(stats),
-                "complete": manifest["complete"], "num_samples": manifest["num_samples"]}
-
-    def write_manifest(self, out: Path, stats: Counter) -> dict:
-        import h5py
-
-        entries, align = [], []
-        for k in range(self.num_shards):
-            path = out / spec.SHARD_DIR / spec.shard_name(k)
-            if not self.shard_complete(path, k):
-                continue
-            entries.append(spec.manifest_entry(path))
-            with h5py.File(path, "r") as h5:
-                align.extend(h5["align_median_m"][()].tolist())
-        a = np.array([v for v in align if np.isfinite(v)])
-        manifest = {
-            "spec_version": spec.SPEC_VERSION, "source": "real", "name": "ycb-video-aligned",
-            "config": asdict(self.config), "config_hash": self.config_hash, "tool_version": __version__,
-            "root": str(self.data.root), "object_names": self.data.classes,
-            "crop_width": self.config.crop_width, "crop_height": self.config.crop_height,
-            "planned_shards": self.num_shards, "complete": len(entries) == self.num_shards,
-            "num_samples": sum(e["num_samples"] for e in entries), "shards": entries,
-            "last_run": dict(stats),
-            "alignment_median_m": {"median": float(np.median(a)) if a.size else None,
-                                   "p90": float(np.percentile(a, 90)) if a.size else None,
-                                   "max": float(a.max()) if a.size else None},
-        }
-        spec.write_json_atomic(out / spec.MANIFEST, manifest)
-        return manifest
+def job(root: Path, config: YCBVConfig) -> functools.partial:
+    """The engine's picklable factory of the YCB-Video-aligned dataset."""
+    return functools.partial(YCBVPipeline, Path(root), config)
 
 
-def blender_depth_fn(meshes_in_camera_frame, class_indexes, K, width, height):
-    """A ``depth_fn`` for :func:`pipelines.ycbv_fixture.write_fixture` that renders with the render core."""
-    from blender_addon.renderer import BlenderRenderer
+def run(root: Path, config: YCBVConfig, out: Path, shards: list[int] | None = None, workers: int = 1,
+        progress: bool = True, renderer=None) -> dict:
+    """Render (the listed or all) shards into ``out`` and write the manifest; returns the engine's report."""
+    return engine.run(job(root, config), out, shards, workers, progress, renderer)
 
-    renderer = BlenderRenderer.shared()
+
+def blender_depth_fn(renderer):
+    """A ``depth_fn`` for :func:`xsection_toolkit.pipelines.ycbv_fixture.write_fixture` that renders with
+    ``renderer`` (an open :class:`~xsection_toolkit.blender_addon.renderer.BlenderRenderer`)."""
+    return functools.partial(_render_fixture_depth, renderer)
+
+
+def _render_fixture_depth(renderer, meshes_in_camera_frame, class_indexes, K, width, height):
     with tempfile.TemporaryDirectory(prefix="xsection-fixture-") as tmp:
         objects = []
         for i, mesh in enumerate(meshes_in_camera_frame):
@@ -216,43 +197,42 @@ def cli_add_arguments(p) -> None:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--root", help="YCB-Video root (data/, models/, image_sets/, classes.txt)")
     src.add_argument("--fixture", metavar="DIR", help="write a small fixture in the real layout to DIR and use it")
-    p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--frames-per-video", type=int, default=100, help="frames per video, evenly spread (default 100, as the paper)")
     p.add_argument("--videos", type=int, nargs="+", help="video numbers (default: all found)")
     p.add_argument("--image-set", help="take frames from image_sets/NAME.txt instead of spreading them evenly")
     p.add_argument("--frames-per-shard", type=int, default=20)
     p.add_argument("--min-visible-px", type=int, default=200, help="skip objects with fewer label pixels")
     p.add_argument("--max-align-median-mm", type=float, help="drop object crops whose rendered-vs-real depth median exceeds this")
-    p.add_argument("--preview", action="store_true", help="write previews/contact_sheet.png afterwards")
-    p.add_argument("--quiet", action="store_true")
+    engine.add_run_arguments(p)
 
 
 def cli_run(args) -> int:
     root = args.root
     if args.fixture:
+        from xsection_toolkit.blender_addon.renderer import BlenderRenderer
+
         from .ycbv_fixture import write_fixture
 
-        info = write_fixture(args.fixture, depth_fn=blender_depth_fn, frames_per_video=4,
-                             wrong_pose_frames={(60, 2): {"object": 0, "translation_m": (0.03, 0.0, 0.0)}})
+        with BlenderRenderer() as renderer:
+            info = write_fixture(args.fixture, depth_fn=blender_depth_fn(renderer), frames_per_video=4,
+                                 wrong_pose_frames={(60, 2): {"object": 0, "translation_m": (0.03, 0.0, 0.0)}})
         root = info["root"]
         print(f"wrote a YCB-Video fixture to {root} (videos {info['videos']}; one frame with a wrong pose: 0060/000002)")
     config = YCBVConfig(frames_per_video=args.frames_per_video, videos=args.videos,
                         frame_mode="image_set" if args.image_set else "even", image_set=args.image_set,
                         frames_per_shard=args.frames_per_shard, min_visible_px=args.min_visible_px,
                         max_align_median_m=args.max_align_median_mm / 1000 if args.max_align_median_mm else None)
-    pipeline = YCBVPipeline(Path(root), config)
-    report = pipeline.run(Path(args.out), progress=not args.quiet)
-    manifest = spec.read_manifest(Path(args.out))
-    a = manifest["alignment_median_m"]
-    print(f"{args.out}: {report['num_samples']} crops from {report['frames_rendered']} frames rendered "
-          f"({report['frames_per_s']:.2f} frames/s); skipped: {report['stats'].get('objects_skipped_small', 0)} small "
-          f"objects, {report['stats'].get('objects_rejected_alignment', 0)} badly aligned objects")
+    report = engine.run_from_args(job(Path(root), config), args, name="xsection-ycbv")
+    s = report["stats"]
+    a = report["manifest"]["alignment_median_m"]
+    frames_s = s.get("render_frames", 0.0)
+    print(f"{args.out}: {report['num_samples']} crops from {report['items_rendered']} frames rendered "
+          f"({report['items_rendered'] / frames_s if frames_s else 0.0:.2f} frames/s); skipped: "
+          f"{int(s.get('objects_skipped_small', 0))} small objects, "
+          f"{int(s.get('objects_rejected_alignment', 0))} badly aligned objects")
     if a["median"] is not None:
         print(f"alignment |rendered - real depth| per-object medians: median {1000 * a['median']:.2f} mm, "
               f"p90 {1000 * a['p90']:.2f} mm, worst {1000 * a['max']:.2f} mm")
     if args.preview:
-        from .dataset_preview import write_preview
-
-        for path in write_preview(Path(args.out)):
-            print(f"wrote {path}")
+        engine.print_preview(Path(args.out))
     return 0

@@ -5,8 +5,8 @@ import pytest
 
 @pytest.fixture(scope="session")
 def renderer():
-    from blender_addon.renderer import BlenderRenderer
+    from xsection_toolkit.blender_addon.renderer import BlenderRenderer
 
-    r = BlenderRenderer.shared()
+    r = BlenderRenderer()
     yield r
     r.close()

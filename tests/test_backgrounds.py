@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipelines.backgrounds import (
+from xsection_toolkit.pipelines.backgrounds import (
     FLOOR,
     Background,
     BackgroundError,
@@ -22,7 +22,7 @@ from pipelines.backgrounds import (
     ProceduralBackgrounds,
     load_background_source,
 )
-from xsection.camera import NYU_K, backproject, transform_points
+from xsection_toolkit.dataset_spec.camera import NYU_K, backproject, transform_points
 
 H, W = 480, 640
 

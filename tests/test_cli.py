@@ -5,18 +5,18 @@ import sys
 
 import pytest
 
-from xsection.cli import COMMANDS
+from xsection_toolkit.cli import COMMANDS
 
 
 @pytest.mark.parametrize("command", ["render-scene", *COMMANDS])
 def test_every_subcommand_has_help(command):
-    r = subprocess.run([sys.executable, "-m", "xsection.cli", command, "--help"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", command, "--help"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert f"usage: xsection {command}" in r.stdout and "--" in r.stdout
 
 
 def test_top_level_help_is_light():
-    code = "import sys; from xsection.cli import build_parser; build_parser(only='');" \
+    code = "import sys; from xsection_toolkit.cli import build_parser; build_parser(only='');" \
            "print('torch' in sys.modules, 'bpy' in sys.modules)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.split() == ["False", "False"], r.stdout + r.stderr

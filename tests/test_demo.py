@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from xsection.demo import DemoConfig, run_demo
+from xsection_toolkit.experiments.demo import DemoConfig, run_demo
 
 pytestmark = [pytest.mark.blender, pytest.mark.torch, pytest.mark.slow]
 
@@ -12,7 +12,7 @@ pytestmark = [pytest.mark.blender, pytest.mark.torch, pytest.mark.slow]
 def test_demo_trains_a_network_that_beats_the_mean_baseline_and_helps_fusion(renderer, tmp_path):
     cfg = DemoConfig(views_per_object=6, image_width=320, image_height=240, train_steps=100, frames=10,
                      threads=1, progress=False)
-    summary = run_demo(tmp_path / "demo", cfg)
+    summary = run_demo(tmp_path / "demo", cfg, renderer=renderer)
     cols = summary["eval_2d"]
     model = next(v for k, v in cols.items() if k != "Baseline")
     assert model["abs_rel"] < cols["Baseline"]["abs_rel"], cols

@@ -1,13 +1,12 @@
 """Fuser: the paper's thickness TSDF, the DF baseline, ground-truth voxelisation and the 3-D metrics.
 
-Scenes are analytic (ray / sphere, box and plane intersections through ``xsection.camera.pixel_rays``), so every
+Scenes are analytic (ray / sphere, box and plane intersections through ``xsection_toolkit.dataset_spec.camera.pixel_rays``), so every
 expected value is known exactly. CPU only; Open3D is used as the reference TSDF when it imports.
 """
 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import warnings
@@ -16,8 +15,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from xsection.camera import CameraError, look_at
-from xsection.fusion import (
+from xsection_toolkit.dataset_spec.camera import CameraError, look_at
+from xsection_toolkit.fusion import (
     FREE,
     OCCUPIED,
     UNKNOWN,
@@ -33,8 +32,8 @@ from xsection.fusion import (
     ycbv_world_from_camera,
     ycbv_world_from_object,
 )
-from xsection.fusion import synthetic as syn
-from xsection.fusion.mesh import surface_nets
+from xsection_toolkit.fusion import synthetic as syn
+from xsection_toolkit.fusion.mesh import surface_nets
 
 K_SMALL = np.array([[300.0, 0.0, 79.0], [0.0, 300.0, 59.0], [0.0, 0.0, 1.0]])
 W_SMALL, H_SMALL = 160, 120
@@ -42,12 +41,9 @@ K_MID = np.array([[400.0, 0.0, 159.0], [0.0, 400.0, 119.0], [0.0, 0.0, 1.0]])
 W_MID, H_MID = 320, 240
 
 
-HOST_DEVICES = ("numba", "numpy")  # the compiled kernel (the CPU default) and the block-culled array kernel
-HOST = pytest.mark.parametrize("device", HOST_DEVICES)
-
-
-def host_volume(*args, device="numba", **kwargs):
-    return TSDFVolume(*args, device=device, **kwargs)
+def host_volume(*args, **kwargs):
+    """A volume on the numba CPU engine (the only engine; what device="auto" selects on every machine)."""
+    return TSDFVolume(*args, device="cpu", **kwargs)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -100,13 +96,13 @@ def paper_phi(z, d, t, tau):
 # The per-ray profile
 
 
-COLUMN = pytest.mark.filterwarnings("ignore::xsection.fusion.OutOfBoundsWarning")  # the frame is wider than 1 voxel
+COLUMN = pytest.mark.filterwarnings("ignore::xsection_toolkit.fusion.OutOfBoundsWarning")  # the frame is wider than 1 voxel
 
 
-def column_volume(tau, device="numba", **kw):
+def column_volume(tau, **kw):
     """One voxel column on the optical axis of a camera at the origin looking along +z (world = camera frame)."""
     vs = 0.01
-    return host_volume((-vs / 2, -vs / 2, 0.5), (vs / 2, vs / 2, 2.5), vs, tau, device=device, **kw)
+    return host_volume((-vs / 2, -vs / 2, 0.5), (vs / 2, vs / 2, 2.5), vs, tau, **kw)
 
 
 def column_frame(d, t):
@@ -117,10 +113,9 @@ def column_frame(d, t):
 
 @COLUMN
 @pytest.mark.parametrize("d, t", [(1.0034, 0.5), (1.2, 0.1), (0.9, 0.731)])
-@HOST
-def test_single_ray_reproduces_the_papers_profile(d, t, device):
+def test_single_ray_reproduces_the_papers_profile(d, t):
     tau = 0.05
-    vol = column_volume(tau, device)
+    vol = column_volume(tau)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -133,10 +128,9 @@ def test_single_ray_reproduces_the_papers_profile(d, t, device):
 
 
 @COLUMN
-@HOST
-def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces(device):
+def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces():
     tau, d, t = 0.05, 1.0, 0.04  # t < 2 tau: the ramps overlap
-    vol = column_volume(tau, device)
+    vol = column_volume(tau)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -155,11 +149,10 @@ def test_overlap_case_is_a_v_with_zero_crossings_at_both_surfaces(device):
 
 
 @COLUMN
-@HOST
-def test_df_pixel_updates_only_up_to_d_plus_tau(device):
+def test_df_pixel_updates_only_up_to_d_plus_tau():
     tau, d = 0.05, 1.0034
     for thickness in (None, 0.0):  # no thickness image, or thickness 0 at the pixel: standard TSDF
-        vol = column_volume(tau, device)
+        vol = column_volume(tau)
         depth, thick = column_frame(d, 0.0)
         vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=None if thickness is None else thick)
         z = vol.grid.axis_centers(2)
@@ -170,10 +163,9 @@ def test_df_pixel_updates_only_up_to_d_plus_tau(device):
 
 
 @COLUMN
-@HOST
-def test_carve_behind_writes_plus_one_behind_the_object(device):
+def test_carve_behind_writes_plus_one_behind_the_object():
     tau, d, t = 0.05, 1.0, 0.3
-    vol = column_volume(tau, device, carve_behind=True)
+    vol = column_volume(tau, carve_behind=True)
     depth, thick = column_frame(d, t)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
     z = vol.grid.axis_centers(2)
@@ -182,9 +174,8 @@ def test_carve_behind_writes_plus_one_behind_the_object(device):
 
 
 @COLUMN
-@HOST
-def test_pixels_without_depth_or_outside_mask_do_not_update(device):
-    vol = column_volume(0.05, device)
+def test_pixels_without_depth_or_outside_mask_do_not_update():
+    vol = column_volume(0.05)
     depth, thick = column_frame(1.0, 0.3)
     depth[59, 79] = 0.0  # the column's pixel
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick)
@@ -199,9 +190,8 @@ def test_pixels_without_depth_or_outside_mask_do_not_update(device):
 
 
 @COLUMN
-@HOST
-def test_weighted_running_average(device):
-    vol = column_volume(0.05, device)
+def test_weighted_running_average():
+    vol = column_volume(0.05)
     z = vol.grid.axis_centers(2)
     i = int(np.argmin(np.abs(z - 1.0)))  # a voxel in both frames' front ramps
     d1, d2 = 1.02, 0.99
@@ -227,21 +217,18 @@ def random_scene(rng):
 
 
 @pytest.mark.parametrize("trial", range(7))
-@HOST
-def test_block_culling_equals_brute_force_per_voxel_rule(trial, device):
+def test_block_culling_equals_brute_force_per_voxel_rule(trial):
     rng = np.random.default_rng(100 + trial)
     vs = 0.02
     bmin = np.array([-0.5, -0.5, -0.2])
     bmax = bmin + vs * (np.array([40, 36, 32]) + rng.integers(0, 8, 3))  # shapes off the 8-voxel blocks too
     K = K_SMALL
-    if trial == 6:  # a narrow frustum in a larger grid: whole superblocks and blocks are culled
+    if trial == 6:  # a narrow frustum in a larger grid: most blocks are culled
         bmin, bmax, vs = np.array([-0.8, -0.8, -0.4]), np.array([0.8, 0.7, 0.9]), 0.0125
         K = np.array([[700.0, 0.0, 79.0], [0.0, 700.0, 59.0], [0.0, 0.0, 1.0]])
     tau = vs * float(rng.uniform(1, 5))
     carve = trial == 2
-    vol = host_volume(bmin, bmax, vs, tau, device=device, carve_behind=carve)
-    if trial == 5:
-        vol._kernel_everything = True  # the GPU routing (every live block through the voxel kernel), on the CPU
+    vol = host_volume(bmin, bmax, vs, tau, carve_behind=carve)
     T_ref = vol.tsdf.astype(np.float64)
     W_ref = vol.weight.astype(np.float64)
     spheres, boxes, planes = random_scene(rng)
@@ -262,18 +249,18 @@ def test_block_culling_equals_brute_force_per_voxel_rule(trial, device):
             vol.integrate(fr.depth, K, pose, thickness_m=thick, mask=mask, weight=wn)
         T_ref, W_ref = reference_integrate(T_ref, W_ref, vol.grid, tau, fr.depth, K, pose, thick, mask, wn, carve)
     assert (W_ref > 0).sum() > 500
-    # float32 projection vs float64: a voxel centre within ~1e-6 px of a pixel border may round the other way.
+    # The kernel sums per-voxel offsets, the reference multiplies by the inverse pose (both float64): a voxel centre
+    # within rounding of a pixel border may round the other way.
     differ = (np.abs(vol.weight - W_ref) > 1e-4) | (np.abs(vol.tsdf - T_ref) > 1e-4)
     assert differ.sum() <= 3, f"{differ.sum()} voxels differ from the per-voxel rule"
     agree = ~differ
     assert np.abs(vol.tsdf[agree] - T_ref[agree]).max() < 2e-5
 
 
-@HOST
-def test_worker_threads_give_identical_volumes(device):
+def test_worker_threads_give_identical_volumes():
     rng = np.random.default_rng(11)
     spheres, boxes, planes = random_scene(rng)
-    vols = [host_volume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.01, 0.03, device=device, threads=n) for n in (1, 3)]
+    vols = [host_volume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.01, 0.03, threads=n) for n in (1, 3)]
     for f in range(2):
         pose = look_at(rng.uniform(0.6, 1.0, 3), (0, 0, 0))
         fr = syn.render(K_MID, W_MID, H_MID, pose, spheres, boxes, planes)
@@ -305,28 +292,16 @@ def test_volumes_fused_from_two_python_threads_at_once_match_sequential_fusion()
         np.testing.assert_array_equal(vol.tsdf, alone.tsdf)
 
 
-def test_default_device_on_a_cpu_is_the_compiled_kernel():
-    cuda = importlib.util.find_spec("torch") is not None and __import__("torch").cuda.is_available()
-    vol = TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06)
-    assert vol._ops.name == ("torch:cuda" if cuda else "numba")
-    assert "device='numba'" in repr(TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06, device="numba"))
-
-
-def test_torch_cpu_path_matches_numpy():
-    pytest.importorskip("torch")
-    rng = np.random.default_rng(7)
-    spheres, boxes, planes = random_scene(rng)
-    vols = [TSDFVolume((-0.5, -0.5, -0.2), (0.42, 0.38, 0.5), 0.02, 0.06, device=d) for d in ("numpy", "cpu", "cpu")]
-    vols[2]._kernel_everything = True  # the CUDA routing, run by torch on the CPU
-    for f in range(2):
-        pose = look_at(rng.uniform(0.6, 1.0, 3), (0, 0, 0))
-        fr = syn.render(K_SMALL, W_SMALL, H_SMALL, pose, spheres, boxes, planes)
-        for v in vols:
-            v.integrate(fr.depth, K_SMALL, pose, thickness_m=fr.thickness)
-    for v in vols[1:]:
-        # Cells of another size sum float32 offsets differently: a voxel at a pixel border may round otherwise.
-        differ = (np.abs(vols[0].tsdf - v.tsdf) > 1e-5) | (vols[0].weight != v.weight)
-        assert differ.sum() <= 3, differ.sum()
+def test_auto_and_cpu_select_the_numba_engine_on_every_machine():
+    for kw in ({}, {"device": "auto"}, {"device": "cpu"}):
+        vol = TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06, **kw)
+        assert vol._engine.name == "numba"
+        assert "engine='numba'" in repr(vol)
+    for device in ("cuda", "cuda:0", "numpy", "numba", "torch", "tpu", None):
+        with pytest.raises(ValueError, match=r"device: expected one of \('auto', 'cpu'\).*numba.*no GPU engine"):
+            TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06, device=device)
+    with pytest.raises(ValueError, match="threads"):
+        TSDFVolume((0, 0, 0), (0.4, 0.4, 0.4), 0.02, 0.06, threads=0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -530,9 +505,8 @@ def test_surface_nets_closed_and_outward_on_an_analytic_sdf():
 
 @COLUMN
 @pytest.mark.parametrize("w, h", [(1, 1), (3, 2), (17, 5)])
-@HOST
-def test_tiny_images(w, h, device):
-    vol = column_volume(0.05, device)
+def test_tiny_images(w, h):
+    vol = column_volume(0.05)
     K = np.array([[30.0, 0.0, 0.0], [0.0, 30.0, 0.0], [0.0, 0.0, 1.0]])
     depth = np.full((h, w), 1.0, np.float32)
     vol.integrate(depth, K, np.eye(4), thickness_m=np.full((h, w), 0.3, np.float32))

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from pipelines.tabletop import TabletopConfig, render_sequence
-from xsection.fusion.sequence import evaluate_sequence
+from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
+from xsection_toolkit.experiments.fusion_eval import evaluate_sequence
 
 pytestmark = pytest.mark.blender
 
@@ -14,7 +14,7 @@ pytestmark = pytest.mark.blender
 def test_gt_thickness_doubles_iou_and_recall_of_df(renderer, tmp_path, noise):
     cfg = TabletopConfig(frames=12, width=320, height=240, render_rgb=False, arc_deg=150,
                          depth_noise_m=0.002 if noise else 0.0, hole_fraction=0.3 if noise else 0.0)
-    seq = render_sequence(cfg, tmp_path / "seq", progress=False)
+    seq = render_sequence(cfg, tmp_path / "seq", progress=False, renderer=renderer)
     result = evaluate_sequence(seq, tmp_path / "report", frames=12, progress=False)
     df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
     assert ours["iou"] >= 2 * df["iou"], result["table"]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipelines import procedural
-from pipelines.objects import (
+from xsection_toolkit.pipelines import procedural
+from xsection_toolkit.pipelines.objects import (
     ObjectSourceError,
     embedded_names,
     embedded_objects,

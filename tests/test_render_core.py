@@ -14,9 +14,9 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from dataset_spec.scene import SceneError, load_scene, scene_from_dict
-from xsection.camera import YCBV_K_0000_0059, look_at, project, scale_intrinsics, transform_points
-from xsection.raycast import raycast
+from xsection_toolkit.dataset_spec.scene import SceneError, load_scene, scene_from_dict
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, look_at, project, scale_intrinsics, transform_points
+from xsection_toolkit.dataset_spec.raycast import raycast
 
 pytestmark = pytest.mark.blender
 
@@ -79,7 +79,7 @@ def iou(a, b):
 
 
 def camera_rays_world(crop=None):
-    from xsection.camera import pixel_rays
+    from xsection_toolkit.dataset_spec.camera import pixel_rays
 
     x0, y0, x1, y1 = crop or (0, 0, W, H)
     d = pixel_rays(K, W, H)[y0:y1, x0:x1] @ CAM[:3, :3].T
@@ -309,7 +309,7 @@ def test_render_scene_command_writes_arrays_and_previews_or_nothing(meshes, tmp_
     good = tmp_path / "scene.json"
     good.write_text(json.dumps(scene_dict([(str(meshes / "sphere.ply"), pose(t=(0.0, 0.0, 0.05)))], crop=(40, 30, 120, 90))))
     out = tmp_path / "out.h5"
-    r = subprocess.run([sys.executable, "-m", "xsection.cli", "render-scene", str(good), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "render-scene", str(good), "--out", str(out),
                         "--previews", str(tmp_path / "prev"), "--full-frame"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     import h5py
@@ -323,7 +323,7 @@ def test_render_scene_command_writes_arrays_and_previews_or_nothing(meshes, tmp_
     d = scene_dict([(str(meshes / "sphere.ply"), pose(t=tuple(CAM[:3, 3])))])  # camera inside the sphere
     bad.write_text(json.dumps(d))
     out2 = tmp_path / "never.npz"
-    r = subprocess.run([sys.executable, "-m", "xsection.cli", "render-scene", str(bad), "--out", str(out2)],
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "render-scene", str(bad), "--out", str(out2)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "camera is inside objects[0]" in r.stderr and "bad.json" in r.stderr
     assert not out2.exists() and not list(tmp_path.glob("never*"))

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from dataset_spec import shards as spec
-from pipelines import crop
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import crop
 
 
 def test_spec_md_is_generated_from_the_code():
     from pathlib import Path
 
     doc = (Path(spec.__file__).with_name("SPEC.md")).read_text()
-    assert doc == spec.markdown(), "dataset_spec/SPEC.md is stale: python -m dataset_spec.shards --markdown > dataset_spec/SPEC.md"
+    assert doc == spec.markdown(), "dataset_spec/SPEC.md is stale: python -m xsection_toolkit.dataset_spec.shards --markdown > dataset_spec/SPEC.md"
 
 
 def _sample(**changes):

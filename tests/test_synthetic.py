@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import yaml
 
-from dataset_spec import shards as spec
-from dataset_spec.config import ConfigError, load_config
-from pipelines import synthetic
-from pipelines.crop import crop_and_resize
-from pipelines.validate import validate_dataset
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.config import ConfigError, load_config
+from xsection_toolkit.pipelines import synthetic
+from xsection_toolkit.dataset_spec.crop import crop_and_resize
+from xsection_toolkit.pipelines.validate import validate_dataset
 
 pytestmark = pytest.mark.blender
 
@@ -44,7 +44,7 @@ def write_config(tmp_path: Path, **changes) -> Path:
 
 
 def xsection(*args, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "xsection.cli", *args], capture_output=True, text=True, **kw)
+    return subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", *args], capture_output=True, text=True, **kw)
 
 
 def read_all(root: Path) -> dict:
@@ -59,7 +59,7 @@ def read_all(root: Path) -> dict:
 def small_dataset(tmp_path_factory, renderer):
     root = tmp_path_factory.mktemp("ds")
     config = load_config(write_config(root))
-    report = synthetic.run(config, root / "data", progress=False)
+    report = synthetic.run(config, root / "data", progress=False, renderer=renderer)
     return root / "data", config, report
 
 
@@ -164,7 +164,7 @@ def test_killed_run_leaves_no_final_file_and_rerun_completes(tmp_path):
     # 32 spp makes a shard take several seconds, so the kill lands well inside the second one.
     cfg = write_config(tmp_path, samples_per_shard=12, views_per_object=8, render={"samples": 32, "denoise": False})
     out = tmp_path / "killed"
-    proc = subprocess.Popen([sys.executable, "-m", "xsection.cli", "dataset", "--config", str(cfg), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg), "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     # Wait until the first shard is complete and the second one is being rendered, then SIGKILL.
     deadline = time.time() + 240

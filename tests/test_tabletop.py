@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from pipelines.tabletop import TabletopConfig, load_description, load_frames, render_sequence
-from xsection.raycast import raycast
+from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
+from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
+from xsection_toolkit.dataset_spec.raycast import raycast
 
 pytestmark = pytest.mark.blender
 
@@ -13,7 +14,7 @@ pytestmark = pytest.mark.blender
 def test_sequence_frames_and_description(renderer, tmp_path):
     cfg = TabletopConfig(objects=("tomato_soup_can", "cracker_box"), frames=3, width=160, height=120, samples=2,
                          hole_fraction=0.5, render_rgb=False)
-    out = render_sequence(cfg, tmp_path / "seq", progress=False)
+    out = render_sequence(cfg, tmp_path / "seq", progress=False, renderer=renderer)
     desc = load_description(out)
     frames = list(load_frames(out))
     assert len(frames) == 3 and desc["table_instance"] == 3
@@ -31,5 +32,5 @@ def test_sequence_frames_and_description(renderer, tmp_path):
     assert np.median(np.abs(ref.depth[both] - f["depth_clean"][both])) < 5e-4
     # A rerun keeps the frames already rendered.
     mtime = (out / "frames" / "000001.npz").stat().st_mtime_ns
-    render_sequence(cfg, out, progress=False)
+    render_sequence(cfg, out, progress=False, renderer=renderer)
     assert (out / "frames" / "000001.npz").stat().st_mtime_ns == mtime

@@ -1,7 +1,7 @@
 """Trainer tests (CPU only): architecture, metrics, preprocessing, data loading, training, resume, eval, predict.
 
-Datasets are real shard folders written with ``dataset_spec.shards.write_shard`` from analytic ellipsoid crops
-(``xsection.trainer.toydata``), so thickness ground truth is exact.
+Datasets are real shard folders written with ``xsection_toolkit.dataset_spec.shards.write_shard`` from analytic ellipsoid crops
+(``xsection_toolkit.trainer.toydata``), so thickness ground truth is exact.
 """
 
 from __future__ import annotations
@@ -16,14 +16,14 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("torchvision")
 
-from xsection.trainer import checkpoint as ckpt_io  # noqa: E402
-from xsection.trainer.data import EpochBatchSampler, ShardDataset, concat, make_loader  # noqa: E402
-from xsection.trainer.metrics import ThicknessMetrics, format_table, masked_l2, thickness_metrics  # noqa: E402
-from xsection.trainer.model import XSectionNet  # noqa: E402
-from xsection.trainer.predict import crop_and_resize, paste_crop, predict_frame  # noqa: E402
-from xsection.trainer.preprocess import DEPTH_SCALE, centre_depth, inpaint_depth, preprocess  # noqa: E402
-from xsection.trainer.toydata import write_toy_dataset  # noqa: E402
-from xsection.trainer.train import TrainConfig, seed_everything, train, validate  # noqa: E402
+from xsection_toolkit.trainer import checkpoint as ckpt_io  # noqa: E402
+from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, concat, make_loader  # noqa: E402
+from xsection_toolkit.trainer.metrics import ThicknessMetrics, format_table, masked_l2, thickness_metrics  # noqa: E402
+from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
+from xsection_toolkit.trainer.predict import crop_and_resize, paste_crop, predict_frame  # noqa: E402
+from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, centre_depth, inpaint_depth, preprocess  # noqa: E402
+from xsection_toolkit.trainer.toydata import write_toy_dataset  # noqa: E402
+from xsection_toolkit.trainer.train import TrainConfig, seed_everything, train, validate  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -291,7 +291,7 @@ def test_no_val_split_warns_and_best_follows_last(toy, tmp_path):
 def test_config_file_and_cli_flags(toy, tmp_path):
     import argparse
 
-    from xsection.trainer.cli import train_add_arguments, train_config_from_args
+    from xsection_toolkit.trainer.cli import train_add_arguments, train_config_from_args
 
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text(f"data: {toy['train']}\nepochs: 3\nlr: 0.001\nbackbone: resnet18\n")
@@ -312,7 +312,7 @@ def test_config_file_and_cli_flags(toy, tmp_path):
 def test_eval_cli_table_json_png(toy, trained, tmp_path, capsys):
     import argparse
 
-    from xsection.trainer.cli import evaluate_add_arguments, evaluate_run
+    from xsection_toolkit.trainer.cli import evaluate_add_arguments, evaluate_run
 
     p = argparse.ArgumentParser()
     evaluate_add_arguments(p)
@@ -396,8 +396,8 @@ def test_predict_frame_masks_and_overlaps():
 def test_predict_cli_writes_frames(trained, tmp_path):
     import argparse
 
-    from xsection.trainer.cli import predict_add_arguments, predict_run
-    from xsection.trainer.toydata import ellipsoid_crop
+    from xsection_toolkit.trainer.cli import predict_add_arguments, predict_run
+    from xsection_toolkit.trainer.toydata import ellipsoid_crop
 
     crop = ellipsoid_crop(np.random.default_rng(5), 160, 120)
     inst = crop["mask"].astype(np.int32) * 7

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 import scipy.io
 
-from dataset_spec import shards as spec
-from pipelines.crop import crop_and_resize
-from pipelines.validate import validate_dataset
-from pipelines.ycbv import YCBVideo, YCBVideoError
-from pipelines.ycbv_fixture import write_fixture
-from pipelines.ycbv_pipeline import YCBVConfig, YCBVPipeline, blender_depth_fn
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.crop import crop_and_resize
+from xsection_toolkit.pipelines.validate import validate_dataset
+from xsection_toolkit.pipelines.ycbv import YCBVideo, YCBVideoError
+from xsection_toolkit.pipelines.ycbv_fixture import write_fixture
+from xsection_toolkit.pipelines import ycbv_pipeline
+from xsection_toolkit.pipelines.ycbv_pipeline import YCBVConfig, YCBVPipeline, blender_depth_fn
 
 pytestmark = pytest.mark.blender
 
@@ -22,17 +23,18 @@ WRONG = (60, 2)
 @pytest.fixture(scope="module")
 def fixture_root(tmp_path_factory, renderer):
     root = tmp_path_factory.mktemp("ycbv")
-    info = write_fixture(root, videos=(1, 60), frames_per_video=3, depth_fn=blender_depth_fn,
+    info = write_fixture(root, videos=(1, 60), frames_per_video=3, depth_fn=blender_depth_fn(renderer),
                          wrong_pose_frames={WRONG: {"object": 0, "translation_m": (0.03, 0.0, 0.0)}})
     return root, info
 
 
 @pytest.fixture(scope="module")
-def dataset(fixture_root, tmp_path_factory):
+def dataset(fixture_root, tmp_path_factory, renderer):
     root, _ = fixture_root
     out = tmp_path_factory.mktemp("ycbv-out") / "ds"
-    pipeline = YCBVPipeline(root, YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100))
-    report = pipeline.run(out, progress=False)
+    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100)
+    pipeline = YCBVPipeline(root, config)
+    report = ycbv_pipeline.run(root, config, out, progress=False, renderer=renderer)
     return out, report, pipeline
 
 
@@ -49,7 +51,7 @@ def test_shards_pass_validate_and_carry_real_metadata(dataset):
     out, report, pipeline = dataset
     result = validate_dataset(out)
     assert result.ok, result.problems
-    assert report["complete"] and report["frames_rendered"] == 6
+    assert report["complete"] and report["items_rendered"] == 6
     manifest = spec.read_manifest(out)
     assert manifest["source"] == "real" and manifest["object_names"] == YCBVideo(pipeline.data.root).classes
     rows = load(out)
@@ -73,11 +75,10 @@ def test_alignment_is_submillimetre_and_flags_the_wrong_pose(dataset, fixture_ro
     assert float(bad[0]["align_median_m"]) > 5e-3
 
 
-def test_alignment_threshold_filters_the_wrong_pose(fixture_root, tmp_path):
+def test_alignment_threshold_filters_the_wrong_pose(fixture_root, tmp_path, renderer):
     root, _ = fixture_root
-    pipeline = YCBVPipeline(root, YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100,
-                                             max_align_median_m=0.005))
-    report = pipeline.run(tmp_path / "filtered", progress=False)
+    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100, max_align_median_m=0.005)
+    report = ycbv_pipeline.run(root, config, tmp_path / "filtered", progress=False, renderer=renderer)
     assert report["stats"]["objects_rejected_alignment"] == 1
 
 
@@ -105,16 +106,17 @@ def test_bad_inputs_name_the_file(fixture_root, tmp_path, renderer):
     data = YCBVideo(broken)
     cls = data.read_frame(1, 1).objects[0].class_name
     (broken / "models" / cls / "textured.obj").unlink()
-    pipeline = YCBVPipeline(broken, YCBVConfig(frames_per_video=1, videos=[1]))
     with pytest.raises(YCBVideoError, match=f"{cls}"):
-        pipeline.run(tmp_path / "o1", progress=False)
+        ycbv_pipeline.run(broken, YCBVConfig(frames_per_video=1, videos=[1]), tmp_path / "o1", progress=False,
+                          renderer=renderer)
     assert not list((tmp_path / "o1").rglob("*.h5"))
     meta = broken / "data" / "0060" / "000001-meta.mat"
     m = scipy.io.loadmat(meta)
     m["intrinsic_matrix"] = np.eye(4)
     scipy.io.savemat(meta, {k: v for k, v in m.items() if not k.startswith("__")})
     with pytest.raises(YCBVideoError, match=r"000001-meta.mat.*intrinsic_matrix"):
-        YCBVPipeline(broken, YCBVConfig(frames_per_video=3, videos=[60])).run(tmp_path / "o2", progress=False)
+        ycbv_pipeline.run(broken, YCBVConfig(frames_per_video=3, videos=[60]), tmp_path / "o2", progress=False,
+                          renderer=renderer)
     import cv2
 
     depth = broken / "data" / "0060" / "000002-depth.png"
@@ -123,12 +125,12 @@ def test_bad_inputs_name_the_file(fixture_root, tmp_path, renderer):
         data.read_frame(60, 2)
 
 
-def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_path):
+def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_path, renderer):
     """The paper's multi-frame evaluation through the YCB-Video reader, on the authors' 256^3 grid convention."""
-    from xsection.fusion.sequence import evaluate_ycbv_video
+    from xsection_toolkit.experiments.fusion_eval import evaluate_ycbv_video
 
     root, _ = fixture_root
-    result = evaluate_ycbv_video(root, 1, tmp_path / "fuse", frames=3, progress=False)
+    result = evaluate_ycbv_video(root, 1, tmp_path / "fuse", frames=3, progress=False, renderer=renderer)
     df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
     assert result["settings"]["grid_shape"] == [256, 256, 256]
     assert ours["iou"] >= 2 * df["iou"] and ours["recall"] >= 2 * df["recall"], result["table"]
@@ -139,7 +141,7 @@ def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_pa
 @pytest.mark.torch
 def test_trainer_reads_real_shards_with_holes_for_inpainting(dataset):
     """The fine-tuning path: YCB-Video-aligned shards feed the trainer's dataset like synthetic ones."""
-    from xsection.trainer.data import ShardDataset
+    from xsection_toolkit.trainer.data import ShardDataset
 
     out, _, _ = dataset
     train = ShardDataset(out, "train", "ds", inpaint=True)

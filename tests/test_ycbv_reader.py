@@ -1,4 +1,4 @@
-"""The YCB-Video reader against a fixture written in exactly the real layout (pipelines.ycbv_fixture).
+"""The YCB-Video reader against a fixture written in exactly the real layout (xsection_toolkit.pipelines.ycbv_fixture).
 
 One ray-cast fixture (two videos, both cameras, a single-object frame and a wrong-pose frame) is written
 once per module; layout, split and error tests use a fast stub depth_fn instead.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.io
 
-from pipelines.ycbv import (
+from xsection_toolkit.pipelines.ycbv import (
     VALIDATION_VIDEOS,
     YCBV_CLASSES,
     YCBVideo,
@@ -20,8 +20,8 @@ from pipelines.ycbv import (
     even_spread,
     is_validation_video,
 )
-from pipelines.ycbv_fixture import FACTOR_DEPTH, projected_box, raycast_depth, write_fixture
-from xsection.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, project
+from xsection_toolkit.pipelines.ycbv_fixture import FACTOR_DEPTH, projected_box, raycast_depth, write_fixture
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, project
 
 WRONG = (1, 2)
 QUANT_M = 0.5 / FACTOR_DEPTH + 1e-6  # rounding to uint16 at 10000 units/m, plus float32 slack

@@ -1,4 +1,4 @@
-"""Fuse a rendered tabletop sequence (``pipelines.tabletop``) with three thickness sources and compare them.
+"""Fuse a rendered tabletop sequence (``xsection_toolkit.pipelines.tabletop``) with three thickness sources and compare them.
 
 - **DF**: depth only (the baseline);
 - **Ours (GT thickness)**: the rendered ground-truth thickness, the upper bound of the method;
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection.fusion.groundtruth import voxelize_meshes
-from xsection.fusion.metrics import FusionEvaluator, occupancy_metrics
-from xsection.fusion.volume import VoxelGrid
+from xsection_toolkit.fusion.groundtruth import voxelize_meshes
+from xsection_toolkit.fusion.metrics import FusionEvaluator, occupancy_metrics
+from xsection_toolkit.fusion.volume import VoxelGrid
 
 
 def metrics_table(values: dict) -> list[str]:
@@ -56,8 +56,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
 
     from tqdm import tqdm
 
-    from pipelines.tabletop import load_description, load_frames
-    from xsection.preview import write_png
+    from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
+    from xsection_toolkit.dataset_spec.preview import write_png
 
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -113,7 +113,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
 
 
 def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path | None = None, frames: int = 50,
-                        truncation_voxels: float = 2.0, rule: str = "paper", progress: bool = True) -> dict:
+                        truncation_voxels: float = 2.0, rule: str = "paper", progress: bool = True,
+                        renderer=None) -> dict:
     """The paper's multi-frame evaluation on one YCB-Video video: its first ``frames`` frames fused with DF, with
     thickness rendered from the ground-truth poses (upper bound) and, given a checkpoint, with predicted thickness.
 
@@ -125,11 +126,11 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
 
     from tqdm import tqdm
 
-    from blender_addon.renderer import BlenderRenderer
-    from dataset_spec.scene import ObjectSpec, RenderSettings, Scene
-    from pipelines.ycbv import YCBVideo
-    from xsection.camera import PinholeCamera
-    from xsection.fusion.groundtruth import ycbv_grid
+    from xsection_toolkit.blender_addon.renderer import session
+    from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
+    from xsection_toolkit.pipelines.ycbv import YCBVideo
+    from xsection_toolkit.dataset_spec.camera import PinholeCamera
+    from xsection_toolkit.fusion.groundtruth import ycbv_grid
 
     data = YCBVideo(root)
     out_dir = Path(out_dir)
@@ -152,25 +153,25 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
     with_pred = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01) if checkpoint else None
     model = None
     if checkpoint:
-        from xsection.trainer.checkpoint import load_model
-        from xsection.trainer.predict import masks_from_instance, predict_frame
+        from xsection_toolkit.trainer.checkpoint import load_model
+        from xsection_toolkit.trainer.predict import masks_from_instance, predict_frame
 
         model, _ = load_model(checkpoint, "cpu")
-    renderer = BlenderRenderer.shared()
-    for fid in tqdm(frame_ids, unit="frame", desc=f"fusing {video:04d}", disable=not progress, file=sys.stderr):
-        f = data.read_frame(video, fid)
-        h, w = f.label.shape
-        objects = [ObjectSpec(data.model_path(o.class_name), o.camera_from_object, o.class_name) for o in f.objects]
-        r = renderer.render(Scene(PinholeCamera(f.K, w, h), np.eye(4), objects, [],
-                                  RenderSettings(samples=1, denoise=False, passes=("instance", "thickness")),
-                                  source=str(data.frame_path(video, fid, "meta.mat"))))
-        mask = f.label > 0
-        thickness = np.where(mask, r.thickness, 0.0).astype(np.float32)
-        with_gt.add_frame(f.depth_m, f.K, f.world_from_camera, thickness, mask=mask, frame_id=fid)
-        if with_pred is not None:
-            pred = predict_frame(model, f.rgb, f.depth_m, masks_from_instance(f.label)).thickness
-            with_pred.add_frame(f.depth_m, f.K, f.world_from_camera, np.where(mask, pred, 0.0).astype(np.float32),
-                                mask=mask, frame_id=fid)
+    with session(renderer) as renderer:
+        for fid in tqdm(frame_ids, unit="frame", desc=f"fusing {video:04d}", disable=not progress, file=sys.stderr):
+            f = data.read_frame(video, fid)
+            h, w = f.label.shape
+            objects = [ObjectSpec(data.model_path(o.class_name), o.camera_from_object, o.class_name) for o in f.objects]
+            r = renderer.render(Scene(PinholeCamera(f.K, w, h), np.eye(4), objects, [],
+                                      RenderSettings(samples=1, denoise=False, passes=("instance", "thickness")),
+                                      source=str(data.frame_path(video, fid, "meta.mat"))))
+            mask = f.label > 0
+            thickness = np.where(mask, r.thickness, 0.0).astype(np.float32)
+            with_gt.add_frame(f.depth_m, f.K, f.world_from_camera, thickness, mask=mask, frame_id=fid)
+            if with_pred is not None:
+                pred = predict_frame(model, f.rgb, f.depth_m, masks_from_instance(f.label)).thickness
+                with_pred.add_frame(f.depth_m, f.K, f.world_from_camera, np.where(mask, pred, 0.0).astype(np.float32),
+                                    mask=mask, frame_id=fid)
     methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}
     if with_pred is not None:
         methods["Ours (predicted)"] = (with_pred, "ours")
@@ -209,7 +210,7 @@ def fuse_add_arguments(p) -> None:
 
 def fuse_run(args) -> int:
     if args.ycbv:
-        from pipelines.ycbv import YCBVideo, is_validation_video
+        from xsection_toolkit.pipelines.ycbv import YCBVideo, is_validation_video
 
         videos = args.video or [v for v in YCBVideo(args.ycbv).sequences() if is_validation_video(v)]
         if not videos:

@@ -1,6 +1,6 @@
 """The X-Section trainer: network, shard datasets, preprocessing, training, 2-D evaluation, prediction.
 
-Public API (imported lazily, so ``import xsection.trainer.cli`` does not pull in torch):
+Public API (imported lazily, so ``import xsection_toolkit.trainer.cli`` does not pull in torch):
 
 - :class:`XSectionNet` (``model``); ``preprocess.preprocess`` (a submodule of the same name)
 - :class:`ShardDataset`, :func:`concat` (``data``)

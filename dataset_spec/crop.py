@@ -1,7 +1,7 @@
 """4:3 object crops: the box, the resampling and its inverse (shared by the dataset writer and the predictor).
 
 Boxes are ``(x0, y0, x1, y1)`` floats in full-frame **pixel-corner** coordinates: the frame is
-``[0, 0, W, H]`` and the pixel whose centre is at integer ``(u, v)`` (``xsection.camera`` convention) covers
+``[0, 0, W, H]`` and the pixel whose centre is at integer ``(u, v)`` (``xsection_toolkit.dataset_spec.camera`` convention) covers
 ``[u, u + 1) x [v, v + 1)`` there. A crop of ``cw x ch`` pixels maps its pixel centre ``(a, b)`` to the
 full-frame centre coordinates ``u = x0 + (a + 0.5) * (x1 - x0) / cw - 0.5`` (likewise ``v``).
 """

@@ -1,7 +1,7 @@
 """Full-frame thickness prediction: per-object 4:3 crops -> network -> pasted back into one (H, W) map.
 
 For each object: its mask's bounding box is expanded to 4:3 with the dataset pipeline's own crop functions
-(``pipelines.crop``, the same margin as the training data: stored in the checkpoint), RGB, depth and mask are
+(``xsection_toolkit.dataset_spec.crop``, the same margin as the training data: stored in the checkpoint), RGB, depth and mask are
 cropped and resized to 128x96 exactly as the shards were made (RGB bilinear, depth hole-aware, mask by coverage), preprocessed with the training
 code path, and the predicted crop is mapped back with the inverse of the crop transform, restricted to the object's
 mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
@@ -25,7 +25,7 @@ import torch
 from .preprocess import inpaint_depth, preprocess
 
 # The dataset pipeline's own crop, so prediction crops exactly as the training data was cropped.
-from pipelines.crop import crop_and_resize, crop_box_4x3
+from xsection_toolkit.dataset_spec.crop import crop_and_resize, crop_box_4x3
 
 CROP_SIZE = (128, 96)  # (width, height)
 
@@ -134,7 +134,7 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     inpaint : Telea-inpaint depth holes on the full frame first
     crop_size : (width, height) of the network input
     min_pixels : objects with fewer mask pixels are skipped
-    margin : crop box growth factor of ``pipelines.crop.crop_box_4x3``; use the training data's
+    margin : crop box growth factor of ``xsection_toolkit.dataset_spec.crop.crop_box_4x3``; use the training data's
         (``checkpoint["crop_margin"]``)
 
     Returns

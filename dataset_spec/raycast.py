@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from xsection.camera import pixel_rays
+from xsection_toolkit.dataset_spec.camera import pixel_rays
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Compiled CPU kernels of the per-voxel update (numba): the rule of :mod:`xsection.fusion.volume`, block by block.
+"""Compiled CPU kernels of the per-voxel update (numba): the rule of :mod:`xsection_toolkit.fusion.volume`, block by block.
 
 Per frame, :func:`pyramid_tiles` and :func:`pyramid_levels` reduce the per-pixel update limits into max mip
 pyramids (4x4-pixel tiles and up). :func:`fuse_blocks` then visits the 8^3-voxel blocks of the grid and classifies
@@ -8,7 +8,8 @@ projecting), inside a thickness interior (``phi = -1``), or mixed. Only mixed bl
 the image's edges and the camera plane) run the exact per-voxel rule (float64 projection, nearest pixel). The
 classification is conservative, so the volume is the per-voxel rule on every voxel.
 
-The kernels release the GIL: :meth:`TSDFVolume.integrate` gives each worker thread an interleaved share of the
+The kernels release the GIL: :class:`~xsection_toolkit.fusion.engine.NumbaEngine` (what
+:meth:`TSDFVolume.integrate` dispatches to) gives each worker thread an interleaved share of the
 block rows along x (shares touch disjoint voxels). numba's own ``parallel=True`` is not used, because the only
 threading layer of its PyPI wheels (``workqueue``) aborts the process when two Python threads run parallel code
 at once, and volumes may be fused from several threads.
@@ -23,7 +24,8 @@ import math
 
 import numpy as np
 
-try:  # numba is a required dependency; the guard only lets device="numpy" work where it is missing
+try:  # numba is a required dependency; the guard only lets the rest of the fuser (grid, ground truth, metrics)
+    # import where it is missing: building a TSDFVolume there raises ImportError
     import numba
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     numba = None

@@ -9,7 +9,7 @@ the false positives):
 - ``IoU = TP / (TP + FP + FN)``, ``precision = TP / (TP + FP)``, ``recall = TP / (TP + FN)``;
 - a ratio whose denominator is 0 is ``NaN`` (undefined), never 0 or 1.
 
-"Predicted occupied" is a volume's :meth:`~xsection.fusion.TSDFVolume.occupancy`, so unknown (never observed)
+"Predicted occupied" is a volume's :meth:`~xsection_toolkit.fusion.TSDFVolume.occupancy`, so unknown (never observed)
 voxels count as not occupied: over all voxels of the grid a missed object voxel is a false negative whether it was
 seen as free or never seen at all.
 """
@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection.fusion.volume import OCCUPANCY_RULES, TSDFVolume, VoxelGrid
+from xsection_toolkit.fusion.grid import VoxelGrid
+from xsection_toolkit.fusion.volume import OCCUPANCY_RULES, TSDFVolume
 
 __all__ = ["OccupancyMetrics", "occupancy_metrics", "FusionEvaluator", "RULE_TEXT"]
 
@@ -106,7 +107,7 @@ class FusionEvaluator:
     ----------
     grid : :class:`VoxelGrid` (or a :class:`TSDFVolume`, whose grid is used) shared by both volumes and the GT.
     truncation : ``tau`` in metres.
-    gt : (nx, ny, nz) bool ground-truth occupancy on ``grid`` (e.g. :func:`~xsection.fusion.voxelize_meshes`).
+    gt : (nx, ny, nz) bool ground-truth occupancy on ``grid`` (e.g. :func:`~xsection_toolkit.fusion.voxelize_meshes`).
     rule : occupancy rule, "paper" (default) or "inside" (see :meth:`TSDFVolume.occupancy`).
     region : optional (nx, ny, nz) bool; metrics only over these voxels. Default: all voxels of the grid.
     **volume_kwargs : passed to both :class:`TSDFVolume` (``device``, ``carve_behind``, ``warn_outside``).

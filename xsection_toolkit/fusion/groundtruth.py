@@ -22,8 +22,8 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from xsection.camera import check_pose
-from xsection.fusion.volume import VoxelGrid
+from xsection_toolkit.dataset_spec.camera import check_pose
+from xsection_toolkit.fusion.grid import VoxelGrid
 
 __all__ = [
     "voxelize_mesh",

@@ -1,7 +1,7 @@
 """argparse front ends of ``xsection train | eval | predict``.
 
 Each subcommand is a ``<name>_add_arguments(parser)`` + ``<name>_run(args)`` pair (``train``, ``evaluate``,
-``predict``), as ``xsection.cli`` looks them up; ``COMMANDS`` lists them as ``(help, add_arguments, run)``.
+``predict``), as ``xsection_toolkit.cli`` looks them up; ``COMMANDS`` lists them as ``(help, add_arguments, run)``.
 """
 
 from __future__ import annotations
@@ -188,7 +188,7 @@ COMMANDS = {
 
 
 def main(argv=None) -> int:
-    """Stand-alone entry (``python -m xsection.trainer.cli train ...``) until the main CLI wires these in."""
+    """Stand-alone entry (``python -m xsection_toolkit.trainer.cli train ...``) until the main CLI wires these in."""
     parser = argparse.ArgumentParser(prog="xsection-trainer")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, add, run) in COMMANDS.items():

@@ -16,7 +16,6 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
 
 
 @dataclass
@@ -32,18 +31,27 @@ class DemoConfig:
     progress: bool = True
 
 
-def run_demo(out: Path, cfg: DemoConfig = DemoConfig()) -> dict:
+def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), renderer=None) -> dict:
+    """The whole loop; ``renderer``: an open Blender session to render with (default: one for the call)."""
+    from xsection_toolkit.blender_addon.renderer import session
+
+    with session(renderer) as renderer:
+        return _run_demo(Path(out), cfg, renderer)
+
+
+def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
     import numpy as np
     from tqdm import tqdm
 
-    from dataset_spec.config import load_config
-    from pipelines import synthetic
-    from pipelines.tabletop import TabletopConfig, load_description, load_frames, render_sequence
-    from xsection.fusion.sequence import evaluate_sequence
-    from xsection.trainer.checkpoint import load_model
-    from xsection.trainer.evaluate import evaluate_checkpoint
-    from xsection.trainer.predict import masks_from_instance, predict_frame, save_prediction
-    from xsection.trainer.train import TrainConfig, train
+    from xsection_toolkit.dataset_spec.config import load_config
+    from xsection_toolkit.pipelines import synthetic
+    from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
+    from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
+    from xsection_toolkit.experiments.fusion_eval import evaluate_sequence
+    from xsection_toolkit.trainer.checkpoint import load_model
+    from xsection_toolkit.trainer.evaluate import evaluate_checkpoint
+    from xsection_toolkit.trainer.predict import masks_from_instance, predict_frame, save_prediction
+    from xsection_toolkit.trainer.train import TrainConfig, train
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -51,9 +59,11 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig()) -> dict:
 
     # 1. dataset
     data = out / "dataset"
-    config = load_config(REPO / "configs" / "default.yaml",
-                         {"views_per_object": cfg.views_per_object, "image": size, "samples_per_shard": 32})
-    dataset_report = synthetic.run(config, data, progress=cfg.progress)
+    # The embedded default (configs/default.yaml) with the demo's size; the defaults live in the package.
+    config = load_config(None, {"name": "demo", "views_per_object": cfg.views_per_object, "image": size,
+                                "samples_per_shard": 32,
+                                "background": {"type": "procedural", "count": 32, "holes": True}})
+    dataset_report = synthetic.run(config, data, progress=cfg.progress, renderer=renderer)
 
     # 2. training and 2-D evaluation
     run = out / "run"
@@ -67,7 +77,8 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig()) -> dict:
 
     # 3. tabletop sequence
     seq = render_sequence(TabletopConfig(frames=cfg.frames, width=cfg.image_width, height=cfg.image_height,
-                                         render_rgb=True, samples=8), out / "sequence", progress=cfg.progress)
+                                         render_rgb=True, samples=8), out / "sequence", progress=cfg.progress,
+                         renderer=renderer)
     object_ids = [o["instance"] for o in load_description(seq)["objects"]]
 
     # 4. predictions on every frame (objects only: the table is not an object of the training set)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import shards as spec
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:

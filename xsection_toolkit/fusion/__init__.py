@@ -1,8 +1,8 @@
 """The fuser: thickness-enhanced TSDF fusion (the paper's Section 3.3), the depth-only baseline (DF), solid
 ground-truth voxelisation and the IoU / precision / recall evaluation.
 
-NumPy / SciPy / trimesh, with the CPU fusion kernel compiled by numba; torch (CUDA) is an optional accelerator.
-Never imports ``bpy``.
+NumPy / SciPy / trimesh, with the fusion kernel compiled for the CPU by numba (the one engine; there is no GPU
+engine). Never imports ``bpy``.
 
     vol = TSDFVolume(bounds_min, bounds_max, voxel_size, truncation)       # metres, world frame
     vol.integrate(depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0)
@@ -13,13 +13,17 @@ Never imports ``bpy``.
     occupancy_metrics(vol.occupancy(), gt)                                # IoU / precision / recall
     ev = FusionEvaluator(vol.grid, truncation, gt); ev.add_frame(...)     # DF vs thickness, per frame
 
-Modules: :mod:`~xsection.fusion.volume` (the update rules, documented exactly), :mod:`~xsection.fusion.kernels`
-(the compiled CPU kernel), :mod:`~xsection.fusion.groundtruth` (voxelisation, YCB-Video grid),
-:mod:`~xsection.fusion.metrics`, :mod:`~xsection.fusion.mesh` (Surface Nets), :mod:`~xsection.fusion.synthetic`
-(analytic depth / thickness of spheres, boxes, planes).
+Modules, in layers (each imports only modules listed before it): :mod:`~xsection_toolkit.fusion.grid`
+(:class:`VoxelGrid`, the rigid pose inverse), :mod:`~xsection_toolkit.fusion.kernels` (the compiled CPU kernel),
+:mod:`~xsection_toolkit.fusion.engine` (its dispatch: frame placement, worker threads, ``device`` selection),
+:mod:`~xsection_toolkit.fusion.mesh` (Surface Nets), :mod:`~xsection_toolkit.fusion.volume` (:class:`TSDFVolume`:
+the update rules, documented exactly, input checks, queries, save / load),
+:mod:`~xsection_toolkit.fusion.groundtruth` (voxelisation, YCB-Video grid), :mod:`~xsection_toolkit.fusion.metrics`,
+:mod:`~xsection_toolkit.fusion.synthetic` (analytic depth / thickness of spheres, boxes, planes).
 """
 
-from xsection.fusion.groundtruth import (
+from xsection_toolkit.fusion.grid import VoxelGrid, camera_from_world
+from xsection_toolkit.fusion.groundtruth import (
     voxelize_mesh,
     voxelize_meshes,
     ycbv_grid,
@@ -27,8 +31,8 @@ from xsection.fusion.groundtruth import (
     ycbv_world_from_camera,
     ycbv_world_from_object,
 )
-from xsection.fusion.metrics import FusionEvaluator, OccupancyMetrics, occupancy_metrics
-from xsection.fusion.volume import (
+from xsection_toolkit.fusion.metrics import FusionEvaluator, OccupancyMetrics, occupancy_metrics
+from xsection_toolkit.fusion.volume import (
     FREE,
     OCCUPANCY_RULES,
     OCCUPIED,
@@ -36,8 +40,6 @@ from xsection.fusion.volume import (
     IntegrationStats,
     OutOfBoundsWarning,
     TSDFVolume,
-    VoxelGrid,
-    camera_from_world,
 )
 
 __all__ = [

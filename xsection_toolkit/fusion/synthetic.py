@@ -1,6 +1,6 @@
 """Analytic depth and thickness of spheres, boxes and planes (test scenes and benchmarks, no renderer needed).
 
-Every ray is the pixel-centre ray of :func:`xsection.camera.pixel_rays`, scaled so that its z is 1: the ray
+Every ray is the pixel-centre ray of :func:`xsection_toolkit.dataset_spec.camera.pixel_rays`, scaled so that its z is 1: the ray
 parameter ``s`` of a hit *is* the planar depth of that hit, and a thickness is a difference of two such
 parameters, i.e. ``z_exit - z_entry`` along the same pixel ray, exactly the project's thickness convention.
 
@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xsection.camera import check_intrinsics, check_pose, look_at, pixel_rays
+from xsection_toolkit.dataset_spec.camera import check_intrinsics, check_pose, look_at, pixel_rays
 
 
 @dataclass(frozen=True)

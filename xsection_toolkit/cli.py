@@ -11,9 +11,9 @@ from pathlib import Path
 def _render_scene(args) -> int:
     import numpy as np
 
-    from blender_addon.renderer import BlenderRenderer
-    from dataset_spec.scene import load_scene
-    from xsection.preview import render_previews
+    from xsection_toolkit.blender_addon.renderer import BlenderRenderer
+    from xsection_toolkit.dataset_spec.scene import load_scene
+    from xsection_toolkit.dataset_spec.preview import render_previews
 
     out = Path(args.out)
     if out.suffix not in (".npz", ".h5"):
@@ -83,16 +83,16 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 # name -> (module[:prefix] defining <prefix>_add_arguments / <prefix>_run, one-line help). Only the module of the
 # command being run is imported, so `xsection validate` does not pay for importing torch.
 COMMANDS = {
-    "dataset": ("pipelines.synthetic:cli", "render a synthetic dataset (random views, NYU/procedural backgrounds, 4:3 crops, HDF5 shards)"),
-    "dataset-ycbv": ("pipelines.ycbv_pipeline:cli", "render thickness aligned with YCB-Video frames into shards"),
-    "validate": ("pipelines.validate:cli", "check every shard of a dataset folder against the spec"),
-    "preview": ("pipelines.dataset_preview:cli", "write a contact sheet and statistics of a dataset"),
-    "tabletop": ("pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
-    "train": ("xsection.trainer.cli:train", "train the X-Section network on shards"),
-    "eval": ("xsection.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
-    "predict": ("xsection.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
-    "fuse": ("xsection.fusion.sequence:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
-    "demo": ("xsection.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
+    "dataset": ("xsection_toolkit.pipelines.synthetic:cli", "render a synthetic dataset (random views, NYU/procedural backgrounds, 4:3 crops, HDF5 shards)"),
+    "dataset-ycbv": ("xsection_toolkit.pipelines.ycbv_pipeline:cli", "render thickness aligned with YCB-Video frames into shards"),
+    "validate": ("xsection_toolkit.pipelines.validate:cli", "check every shard of a dataset folder against the spec"),
+    "preview": ("xsection_toolkit.pipelines.dataset_preview:cli", "write a contact sheet and statistics of a dataset"),
+    "tabletop": ("xsection_toolkit.pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
+    "train": ("xsection_toolkit.trainer.cli:train", "train the X-Section network on shards"),
+    "eval": ("xsection_toolkit.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
+    "predict": ("xsection_toolkit.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
+    "fuse": ("xsection_toolkit.experiments.fusion_eval:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
+    "demo": ("xsection_toolkit.experiments.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
 }
 
 
@@ -119,8 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(only=command if command in COMMANDS else "").parse_args(argv)
-    from dataset_spec.scene import SceneError
-    from dataset_spec.shards import SpecError
+    from xsection_toolkit.dataset_spec.scene import SceneError
+    from xsection_toolkit.dataset_spec.shards import SpecError
 
     try:
         return int(args.func(args) or 0)

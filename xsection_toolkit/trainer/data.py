@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import shards as spec
 
 from .preprocess import num_channels, preprocess
 
@@ -58,7 +58,7 @@ class ShardDataset(Dataset):
     ----------
     root : dataset folder (with ``manifest.json``), or a list of them (concatenated in order)
     split : ``"train"``, ``"val"`` or None (all samples)
-    inputs : ``"ds"`` or ``"rgbd"`` (see :mod:`xsection.trainer.preprocess`)
+    inputs : ``"ds"`` or ``"rgbd"`` (see :mod:`xsection_toolkit.trainer.preprocess`)
     inpaint : fill depth holes with Telea inpainting (test-time setting; False for training)
     imagenet_norm : ImageNet-normalise RGB (``rgbd`` only)
 
@@ -86,7 +86,7 @@ class ShardDataset(Dataset):
         if len(sizes) > 1:
             raise spec.SpecError(f"{[str(r) for r in self.roots]}: datasets have different crop sizes {sorted(sizes)}")
         self.crop_size = sizes.pop() if sizes else (96, 128)  # (H, W)
-        # Box growth factor the crops were made with (pipelines.crop.crop_box_4x3); prediction must use the same.
+        # Box growth factor the crops were made with (xsection_toolkit.dataset_spec.crop.crop_box_4x3); prediction must use the same.
         self.crop_margin = margins[0] if margins else 1.0
         if len(set(margins)) > 1:
             warnings.warn(f"{[str(r) for r in self.roots]}: crop margins differ {margins}; prediction will use "

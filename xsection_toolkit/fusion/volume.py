@@ -1,0 +1,476 @@
+"""Thickness-enhanced TSDF fusion (the paper's "Enhanced TSDF Fusion") and the depth-only baseline ("DF").
+
+Grid
+    :class:`~xsection_toolkit.fusion.grid.VoxelGrid`: axis-aligned in the world frame, cubic voxels of
+    ``voxel_size`` metres. Voxel ``(i, j, k)`` is the cube ``[origin + (i, j, k) * voxel_size, origin + (i + 1,
+    j + 1, k + 1) * voxel_size)``; its value lives at the cube's **centre** ``origin + (i + 0.5, j + 0.5, k + 0.5)
+    * voxel_size`` (Open3D's ``UniformTSDFVolume`` uses the same placement). Arrays are indexed ``[i, j, k]`` =
+    ``[x, y, z]``.
+
+Per-frame update (one pixel ray, all quantities planar z in metres, ``tau`` = ``truncation``)
+    A voxel centre ``p`` is moved into the camera frame, ``(x, y, z) = camera_from_world @ p``, and projected
+    with ``u = fx x / z + cx``, ``v = fy y / z + cy``. It takes the **nearest pixel**: column
+    ``floor(u + 0.5)``, row ``floor(v + 0.5)`` (the pixel whose square ``[u - .5, u + .5)`` contains the
+    projection, the convention of :mod:`xsection_toolkit.dataset_spec.camera`); voxels with ``z <= 0`` or outside
+    the image are not updated. With ``d`` the depth and ``t`` the thickness of that pixel:
+
+    - **no measurement**: ``d == 0`` (or ``mask`` false) -> the voxel is not updated;
+    - **DF pixel** (no thickness given, or ``t == 0`` there): ``phi = clip((d - z) / tau, -1, 1)`` for
+      ``z <= d + tau``; voxels with ``z > d + tau`` are **not updated** (standard Curless-Levoy / KinectFusion);
+    - **thickness pixel** (``t > 0``): ``phi = max(clip((d - z) / tau, -1, 1), clip((z - (d + t)) / tau, -1, 1))``
+      for ``z <= d + t + tau``. For ``t >= 2 tau`` this is exactly the paper's equation: ``+1`` up to
+      ``d - tau``, the front ramp ``(d - z) / tau``, ``-1`` on ``[d + tau, d + t - tau]``, the back ramp
+      ``(z - (d + t)) / tau`` (the paper's ``(d + t - z) / -tau``) and ``+1`` at ``d + t + tau``.
+      **Overlap case** ``t < 2 tau`` (the paper leaves it undefined): the two ramps cross, and the larger of the
+      two wins, so the profile is a "V" with zero crossings exactly at the front surface ``d`` and the back
+      surface ``d + t`` and its minimum ``-t / (2 tau)`` at the object's centre ``d + t / 2``.
+    - **behind the object** (``z > d + t + tau``): the paper's ``phi`` is ``+1`` there, but by default such
+      voxels are **not updated**, the thickness counterpart of DF's ``z > d + tau`` rule: thickness describes
+      only the first object along the ray ("later surfaces are ignored by design"), so writing ``+1`` further
+      back would carve occluded space (e.g. the table behind an object). ``carve_behind=True`` writes the
+      literal ``+1`` for every ``z > d + t + tau`` in the frustum.
+
+    Frames are fused by the weighted running average ``tsdf = (w tsdf + w_new phi) / (w + w_new)``,
+    ``w += w_new`` on every updated voxel, kept as its two sums ``sum(w_new phi)`` and ``sum(w_new)`` (one update =
+    two additions; ``tsdf`` = their ratio, formed when read). ``tsdf`` is normalised by ``tau`` (so in
+    ``[-1, 1]``); a voxel that was never updated has weight 0, reads as **unknown** (neither free nor occupied) and
+    shows ``tsdf = 1``. A voxel only ever seen as free space stays exactly 1 (the two sums stay equal).
+
+Occupancy
+    The paper: "we classify voxels as occupied if the TSDF values are less than the truncation value tau".
+    In metric units the TSDF lies in ``[-tau, tau]``, so normalised by ``tau`` this is ``tsdf < 1``:
+    ``rule="paper"`` = ``weight > 0 & tsdf < 1``, i.e. every observed voxel that is inside the object **or within
+    one truncation band of a surface** (the front ramp counts, so the occupied set extends up to ``tau`` in front
+    of each surface). ``rule="inside"`` = ``weight > 0 & tsdf < 0`` (the Voxlets convention, surface-accurate).
+    Under "paper" the front bands of all views accumulate (a ``+1`` from another view averages a ramp value to
+    something still below 1), so with more views the occupied set grows towards a full shell up to ``tau`` thick
+    around each object and precision falls; "inside" has no such drift.
+
+Speed
+    The grid is split into blocks of 8^3 voxels. Per frame each block is classified from its 8 corners and
+    min/max image pyramids of the per-pixel limits: outside the frustum or behind every update limit (skipped),
+    entirely in front of every surface band (``phi = +1`` everywhere), entirely inside a thickness interior
+    (``phi = -1``), or mixed. Uniform blocks are updated without projecting a single voxel; only mixed blocks
+    (near surfaces, silhouettes, the frustum's sides and the camera plane) run the per-voxel projection. The
+    classification is conservative, so the result is the per-voxel rule above on every voxel.
+
+    Engine (``device``): one is built in, the numba kernels of :mod:`xsection_toolkit.fusion.kernels` (float64
+    projection) on worker threads, dispatched by :mod:`xsection_toolkit.fusion.engine`. ``device="auto"`` (the
+    default) and ``"cpu"`` both select it on every machine; there is no GPU engine, and any other value is a
+    ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from xsection_toolkit.dataset_spec.camera import check_intrinsics
+from xsection_toolkit.fusion.engine import make_engine
+from xsection_toolkit.fusion.grid import VoxelGrid, camera_from_world
+
+__all__ = [
+    "OCCUPANCY_RULES",
+    "UNKNOWN",
+    "FREE",
+    "OCCUPIED",
+    "TSDFVolume",
+    "IntegrationStats",
+    "OutOfBoundsWarning",
+]
+
+OCCUPANCY_RULES = ("paper", "inside")
+UNKNOWN, FREE, OCCUPIED = -1, 0, 1
+FILE_FORMAT = "xsection-tsdf"
+FILE_VERSION = 1
+
+
+class OutOfBoundsWarning(UserWarning):
+    """A frame's measured surface lies (mostly) outside the volume: bounds that do not contain the object."""
+
+
+@dataclass
+class IntegrationStats:
+    """What one :meth:`TSDFVolume.integrate` call did.
+
+    - ``voxels_updated``: voxels whose weight grew.
+    - ``blocks_uniform`` / ``blocks_mixed``: 8^3 blocks updated as slabs / projected voxel by voxel.
+    - ``fraction_outside``: share of the frame's measured surface points (a pixel grid subsample) outside the grid.
+    - ``seconds``: wall time of the call.
+    """
+
+    voxels_updated: int
+    blocks_uniform: int
+    blocks_mixed: int
+    fraction_outside: float
+    seconds: float
+
+
+class TSDFVolume:
+    """Dense TSDF volume with the paper's thickness update (see the module docstring for the exact rules).
+
+    Parameters
+    ----------
+    bounds_min, bounds_max : (3,) metres, world frame; the grid starts at ``bounds_min`` (see
+        :meth:`VoxelGrid.from_bounds` for how the shape is rounded).
+    voxel_size : metres.
+    truncation : ``tau`` in metres (> 0); a few voxels is typical (the Voxlets data: 25 mm at 5 mm voxels).
+    carve_behind : also write ``phi = +1`` behind ``d + t + tau`` on thickness pixels (the literal paper reading).
+    device : "auto" (default) or "cpu": both run the compiled numba CPU kernel
+        (:mod:`xsection_toolkit.fusion.kernels`), the only engine built in, on every machine. Any other value (e.g.
+        "cuda", "numpy") raises ``ValueError``: there is no GPU engine.
+    threads : worker threads of the kernel. ``None`` (default): one per CPU this process may use. Threads work on
+        disjoint voxels, so the volume is the same for any count.
+    warn_outside : share (0-1) of a frame's measured surface points outside the bounds above which
+        :meth:`integrate` warns :class:`OutOfBoundsWarning`. The default 0.9 flags frames that hardly touch the
+        volume (bounds that miss the scene) without nagging about background beyond a tabletop grid; for
+        object-only (masked) fusion a small value such as 0.02 catches bounds that clip the object.
+
+    Attributes
+    ----------
+    tsdf : (nx, ny, nz) float32, read-only: the normalised TSDF in [-1, 1], i.e. the weighted mean of ``phi``
+        over the frames (1 where never observed). Formed from the stored sums on first read after an update.
+    weight : (nx, ny, nz) float32, read-only: accumulated weight (0 = unknown).
+    grid : :class:`VoxelGrid`.
+    """
+
+    def __init__(self, bounds_min, bounds_max, voxel_size, truncation, *, carve_behind=False, device="auto",
+                 warn_outside=0.9, threads=None):
+        self.grid = VoxelGrid.from_bounds(bounds_min, bounds_max, voxel_size)
+        tau = float(truncation)
+        if not (math.isfinite(tau) and tau > 0):
+            raise ValueError(f"truncation: must be a finite number > 0 (metres), got {truncation!r}")
+        if tau < self.grid.voxel_size:
+            warnings.warn(
+                f"truncation {tau} m is below one voxel ({self.grid.voxel_size} m): the ramps fall between voxel "
+                "centres and surfaces may alias",
+                stacklevel=2,
+            )
+        self.truncation = tau
+        self.carve_behind = bool(carve_behind)
+        self.warn_outside = float(warn_outside)
+        self.device = device
+        self._engine = make_engine(device, self.grid, threads)
+        self.frames_integrated = 0
+        self._alloc()
+
+    @classmethod
+    def from_grid(cls, grid: VoxelGrid, truncation, **kwargs) -> "TSDFVolume":
+        """A volume on exactly ``grid`` (same origin, voxel size and shape)."""
+        vol = cls(grid.origin, grid.bounds_max, grid.voxel_size, truncation, **kwargs)
+        if vol.grid.shape != grid.shape:  # cannot happen with integral bounds, but never fuse onto a shifted grid
+            raise ValueError(f"grid: shape {grid.shape} did not round-trip (got {vol.grid.shape})")
+        return vol
+
+    # --- storage ------------------------------------------------------------------------------------------------
+
+    def _alloc(self):
+        # Storage is padded to whole blocks so that flat voxel indices need no bounds arithmetic; the padding is
+        # never updated and never exposed. The running average is kept as its two sums, sum(w * phi) and sum(w),
+        # so that an update is two additions; tsdf = sum / weight is formed when read.
+        self._S = self._engine.empty_storage()
+        self._W = self._engine.empty_storage()
+        self._invalidate()
+
+    def _invalidate(self):
+        self._tsdf_cache = None
+        self._host_cache = None
+
+    def reset(self) -> None:
+        """Forget every frame (all voxels unknown again)."""
+        self._alloc()
+        self.frames_integrated = 0
+
+    def _view(self, name):
+        """Read-only (nx, ny, nz) view of a storage array (without the block padding)."""
+        nx, ny, nz = self.grid.shape
+        if self._host_cache is None:
+            self._host_cache = {}
+        if name not in self._host_cache:
+            a = getattr(self, name)[:nx, :ny, :nz]
+            a.flags.writeable = False  # writes would silently desynchronise the two sums
+            self._host_cache[name] = a
+        return self._host_cache[name]
+
+    @property
+    def tsdf(self) -> np.ndarray:
+        if self._tsdf_cache is None:
+            w = self.weight
+            t = np.ones(w.shape, np.float32)
+            np.divide(self._view("_S"), w, out=t, where=w > 0)
+            t.flags.writeable = False
+            self._tsdf_cache = t
+        return self._tsdf_cache
+
+    @property
+    def weight(self) -> np.ndarray:
+        return self._view("_W")
+
+    @property
+    def shape(self) -> tuple:
+        return self.grid.shape
+
+    @property
+    def voxel_size(self) -> float:
+        return self.grid.voxel_size
+
+    @property
+    def bounds_min(self) -> np.ndarray:
+        return self.grid.bounds_min
+
+    @property
+    def bounds_max(self) -> np.ndarray:
+        return self.grid.bounds_max
+
+    # --- queries ------------------------------------------------------------------------------------------------
+
+    def observed(self) -> np.ndarray:
+        """(nx, ny, nz) bool: voxels updated by at least one frame (weight > 0)."""
+        return self.weight > 0
+
+    def occupancy(self, rule: str = "paper") -> np.ndarray:
+        """(nx, ny, nz) bool, True = occupied; False covers both free and unknown (see :meth:`classify`).
+
+        ``rule="paper"``: ``weight > 0 & tsdf < 1`` (TSDF below the truncation value ``tau``, normalised);
+        ``rule="inside"``: ``weight > 0 & tsdf < 0``.
+        """
+        if rule == "paper":
+            return (self.weight > 0) & (self.tsdf < 1.0)
+        if rule == "inside":
+            return (self.weight > 0) & (self.tsdf < 0.0)
+        raise ValueError(f"rule: expected one of {OCCUPANCY_RULES}, got {rule!r}")
+
+    def classify(self, rule: str = "paper") -> np.ndarray:
+        """(nx, ny, nz) int8: ``UNKNOWN`` (-1, weight 0), ``FREE`` (0) or ``OCCUPIED`` (1) under ``rule``."""
+        out = np.where(self.occupancy(rule), np.int8(OCCUPIED), np.int8(FREE))
+        out[~self.observed()] = UNKNOWN
+        return out
+
+    def extract_mesh(self, level: float = 0.0):
+        """The ``tsdf == level`` surface as a ``trimesh.Trimesh`` in world coordinates (metres).
+
+        Naive Surface Nets (Gibson 1998): one vertex per 2x2x2 cell of voxel centres that changes sign, at the
+        mean of its edge crossings (linear interpolation), and one quad (two triangles) per sign-changing voxel
+        edge. Only cells whose 8 voxels are all observed take part, so unknown space never makes a surface.
+        Faces wind counter-clockwise seen from outside (normals point from ``tsdf < level`` towards
+        ``tsdf > level``). Export with ``mesh.export("out.ply")`` or ``"out.obj"``.
+        """
+        from xsection_toolkit.fusion.mesh import surface_nets
+
+        import trimesh
+
+        verts, faces = surface_nets(self.tsdf, self.observed(), float(level))
+        verts = self.grid.origin + (verts + 0.5) * self.grid.voxel_size
+        mesh = trimesh.Trimesh(vertices=verts, faces=faces, process=False)
+        mesh.remove_unreferenced_vertices()  # cells on the edge of the observed region that no quad closes
+        return mesh
+
+    # --- integration --------------------------------------------------------------------------------------------
+
+    def integrate(self, depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0) -> IntegrationStats:
+        """Fuse one frame.
+
+        Parameters
+        ----------
+        depth_m : (H, W) float, planar depth in metres; 0 = no measurement (skipped). NaN, infinite or negative
+            values are an error.
+        K : (3, 3) intrinsics, pixels, pixel centres at integer coordinates.
+        world_from_camera : (4, 4) rigid pose, OpenCV camera axes.
+        thickness_m : optional (H, W) float metres (``z_exit - z_entry``); 0 where there is none (DF update there).
+        mask : optional (H, W) bool; only pixels where it is true contribute (e.g. object-only fusion).
+        weight : weight ``w_new`` of this frame (> 0).
+
+        Returns :class:`IntegrationStats`. Warns :class:`OutOfBoundsWarning` when more than ``warn_outside`` of
+        the frame's measured points (a pixel grid subsample of the valid, masked depth) fall outside the grid.
+        """
+        t0 = time.perf_counter()
+        depth, thick, mask, valid = self._check_frame(depth_m, thickness_m, mask)
+        H, W = depth.shape
+        K = np.asarray(K, dtype=np.float64)
+        check_intrinsics(K, W, H, where="K")
+        cam_T_world = camera_from_world(world_from_camera)
+        wn = float(weight)
+        if not (math.isfinite(wn) and wn > 0):
+            raise ValueError(f"weight: must be a finite number > 0, got {weight!r}")
+
+        frac = self._fraction_outside(depth, valid, K, world_from_camera)
+        if frac > self.warn_outside:
+            warnings.warn(
+                f"{frac:.0%} of the frame's measured surface points lie outside the volume bounds "
+                f"[{self.bounds_min.tolist()}, {self.bounds_max.tolist()}]: the bounds do not contain the scene",
+                OutOfBoundsWarning,
+                stacklevel=2,
+            )
+        stats = IntegrationStats(0, 0, 0, frac, 0.0)
+        if valid.any():
+            voxels, uniform, mixed = self._engine.fuse(self._S, self._W, depth, thick, mask, K, cam_T_world,
+                                                       self.truncation, wn, self.carve_behind)
+            stats.voxels_updated += voxels
+            stats.blocks_uniform += uniform
+            stats.blocks_mixed += mixed
+            self.frames_integrated += 1
+            self._invalidate()
+        stats.seconds = time.perf_counter() - t0
+        return stats
+
+    def _check_frame(self, depth_m, thickness_m, mask):
+        depth = np.asarray(depth_m)
+        if depth.ndim != 2:
+            raise ValueError(f"depth_m: expected an (H, W) image, got shape {depth.shape}")
+        depth = depth.astype(np.float32, copy=False)
+        ok = _finite_nonnegative(depth)  # fast path; the exact checks below only name what is wrong
+        if not ok and not np.all(np.isfinite(depth)):
+            raise ValueError(
+                f"depth_m: {int(np.count_nonzero(~np.isfinite(depth)))} NaN or infinite values "
+                "(use 0 for 'no measurement')"
+            )
+        if not ok and np.any(depth < 0):
+            raise ValueError(f"depth_m: {int(np.count_nonzero(depth < 0))} negative values (depth is planar z >= 0)")
+        valid = depth > 0
+        thick = None
+        if thickness_m is not None:
+            thick = np.asarray(thickness_m)
+            if thick.shape != depth.shape:
+                raise ValueError(f"thickness_m: shape {thick.shape} does not match depth_m {depth.shape}")
+            thick = thick.astype(np.float32, copy=False)
+            ok = _finite_nonnegative(thick)
+            if not ok and not np.all(np.isfinite(thick)):
+                raise ValueError(f"thickness_m: {int(np.count_nonzero(~np.isfinite(thick)))} NaN or infinite values")
+            if not ok and np.any(thick < 0):
+                raise ValueError(f"thickness_m: {int(np.count_nonzero(thick < 0))} negative values")
+        m = None
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.shape != depth.shape:
+                raise ValueError(f"mask: shape {m.shape} does not match depth_m {depth.shape}")
+            if m.dtype != bool:
+                if not np.issubdtype(m.dtype, np.integer):
+                    raise ValueError(f"mask: expected a bool (or integer 0/1) image, got dtype {m.dtype}")
+                m = m != 0
+            valid &= m
+        return depth, thick, m, valid
+
+    def _fraction_outside(self, depth, valid, K, world_from_camera) -> float:
+        H, W = depth.shape
+        step = max(1, int(math.sqrt(H * W / 1024)))  # about a thousand samples whatever the resolution
+        v, u = np.nonzero(valid[::step, ::step])
+        if v.size == 0:
+            return 0.0
+        v, u = v * step, u * step
+        z = depth[v, u].astype(np.float64)
+        pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        T = np.asarray(world_from_camera, dtype=np.float64)
+        pw = pc @ T[:3, :3].T + T[:3, 3]
+        return float(1.0 - self.grid.contains(pw).mean())
+
+    # --- persistence --------------------------------------------------------------------------------------------
+
+    def save(self, path) -> None:
+        """Write the volume to ``path``: ``.npz`` (compressed NumPy) or ``.h5`` / ``.hdf5`` (HDF5, LZF).
+
+        Stored: ``tsdf`` and ``weight`` (nx, ny, nz) float32, ``bounds_min``/``bounds_max`` (3,) float64 metres,
+        ``voxel_size``, ``truncation`` (metres), ``carve_behind``, ``frames_integrated``, and the format name and
+        version. Written to a temporary file in the same folder, then renamed (never half-written).
+        """
+        path = Path(path)
+        kind = _file_kind(path)
+        meta = dict(
+            format=FILE_FORMAT,
+            version=FILE_VERSION,
+            bounds_min=self.grid.origin,
+            bounds_max=self.grid.bounds_max,
+            voxel_size=self.grid.voxel_size,
+            truncation=self.truncation,
+            carve_behind=self.carve_behind,
+            frames_integrated=self.frames_integrated,
+        )
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                if kind == "npz":
+                    tsdf, weight = np.ascontiguousarray(self.tsdf), np.ascontiguousarray(self.weight)
+                    np.savez_compressed(fh, tsdf=tsdf, weight=weight, **meta)
+                else:
+                    import h5py
+
+                    with h5py.File(fh, "w") as h:
+                        h.create_dataset("tsdf", data=self.tsdf, compression="lzf", chunks=True)
+                        h.create_dataset("weight", data=self.weight, compression="lzf", chunks=True)
+                        for k, val in meta.items():
+                            h.attrs[k] = val
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    @classmethod
+    def load(cls, path, device="auto") -> "TSDFVolume":
+        """Read a volume written by :meth:`save` (raises ``ValueError`` naming the file and field if malformed)."""
+        path = Path(path)
+        kind = _file_kind(path)
+        if kind == "npz":
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        else:
+            import h5py
+
+            with h5py.File(path, "r") as h:
+                data = {k: h[k][()] for k in ("tsdf", "weight") if k in h}
+                data.update({k: h.attrs[k] for k in h.attrs})
+        for key in ("format", "version", "tsdf", "weight", "bounds_min", "bounds_max", "voxel_size", "truncation"):
+            if key not in data:
+                raise ValueError(f"{path}: missing field {key!r} (not an {FILE_FORMAT} file)")
+        fmt = data["format"]
+        fmt = fmt.decode() if isinstance(fmt, bytes) else str(fmt)
+        if fmt != FILE_FORMAT:
+            raise ValueError(f"{path}: field 'format' is {fmt!r}, expected {FILE_FORMAT!r}")
+        if int(data["version"]) > FILE_VERSION:
+            raise ValueError(f"{path}: field 'version' is {int(data['version'])}, this reader knows <= {FILE_VERSION}")
+        vol = cls(
+            data["bounds_min"], data["bounds_max"], float(data["voxel_size"]), float(data["truncation"]),
+            carve_behind=bool(data.get("carve_behind", False)), device=device,
+        )
+        for key in ("tsdf", "weight"):
+            if data[key].shape != vol.grid.shape:
+                raise ValueError(f"{path}: field {key!r} has shape {data[key].shape}, the bounds give {vol.grid.shape}")
+        nx, ny, nz = vol.grid.shape
+        w = data["weight"].astype(np.float32)
+        sums = np.where(w > 0, data["tsdf"].astype(np.float32) * w, np.float32(0)).astype(np.float32)
+        vol._S[:nx, :ny, :nz] = sums
+        vol._W[:nx, :ny, :nz] = w
+        vol._invalidate()
+        vol.frames_integrated = int(data.get("frames_integrated", 0))
+        return vol
+
+    def __repr__(self) -> str:
+        return (
+            f"TSDFVolume(shape={self.grid.shape}, voxel_size={self.grid.voxel_size:g}, truncation={self.truncation:g}, "
+            f"bounds_min={self.bounds_min.tolist()}, bounds_max={self.bounds_max.tolist()}, "
+            f"engine={self._engine.name!r}, frames={self.frames_integrated})"
+        )
+
+
+def _finite_nonnegative(a: np.ndarray) -> bool:
+    """True if every value of ``a`` is finite and >= 0 (two reductions: min and max propagate NaN)."""
+    if a.size == 0:
+        return True
+    lo, hi = a.min(), a.max()
+    return bool(np.isfinite(lo) and np.isfinite(hi) and lo >= 0)
+
+
+def _file_kind(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        return "npz"
+    if suffix in (".h5", ".hdf5"):
+        return "h5"
+    raise ValueError(f"path: {path} must end in .npz, .h5 or .hdf5")
