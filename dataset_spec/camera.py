@@ -11,7 +11,10 @@ Everything in this project uses the OpenCV pinhole convention:
   (a point in the camera frame maps to the world by ``world_from_camera @ p``);
 - depth is planar z along the optical axis in metres.
 
-Blender's camera looks down its local -Z with +Y up; ``blender_from_opencv`` is the only conversion.
+Blender's camera looks down its local -Z with +Y up; ``BLENDER_FROM_OPENCV`` is the only conversion.
+
+This module is the one home of the camera geometry: rigid transforms (:func:`check_rigid`,
+:func:`invert_rigid`), intrinsics scaling, projection, pixel rays and the projected box of points.
 """
 
 from __future__ import annotations
@@ -26,6 +29,11 @@ BLENDER_FROM_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 YCBV_K_0000_0059 = ((1066.778, 0.0, 312.9869), (0.0, 1067.487, 241.3109), (0.0, 0.0, 1.0))
 YCBV_K_0060_ON = ((1077.836, 0.0, 323.7872), (0.0, 1078.189, 279.6921), (0.0, 0.0, 1.0))
 NYU_K = ((518.8579, 0.0, 325.5824), (0.0, 519.4696, 253.7362), (0.0, 0.0, 1.0))
+
+#: Largest element of ``|R^T R - I|`` for which a rotation block counts as a rotation. Loose enough for matrices
+#: written by hand with four significant digits, tight enough to reject any scale or shear worth the name
+#: (a 0.1 % scale already gives 2e-3).
+ROTATION_ATOL = 1e-3
 
 
 class CameraError(ValueError):
@@ -47,18 +55,22 @@ class PinholeCamera:
 
     @property
     def fx(self) -> float:
+        """Horizontal focal length in pixels."""
         return float(self.K[0, 0])
 
     @property
     def fy(self) -> float:
+        """Vertical focal length in pixels."""
         return float(self.K[1, 1])
 
     @property
     def cx(self) -> float:
+        """Principal point column in pixels (integer pixel-centre convention)."""
         return float(self.K[0, 2])
 
     @property
     def cy(self) -> float:
+        """Principal point row in pixels (integer pixel-centre convention)."""
         return float(self.K[1, 2])
 
     def scaled(self, factor: float) -> "PinholeCamera":
@@ -103,13 +115,47 @@ def check_pose(T: np.ndarray, where: str) -> np.ndarray:
     return T
 
 
-def scale_intrinsics(K: np.ndarray, factor: float) -> np.ndarray:
-    """Intrinsics for an image resized by ``factor`` with integer pixel centres kept consistent."""
+def check_rigid(T: np.ndarray, where: str) -> np.ndarray:
+    """Return ``T`` as (4, 4) float64 after checking it is a rigid transform (rotation and translation only).
+
+    On top of :func:`check_pose`, the rotation block ``R`` must satisfy ``|R^T R - I| <= ROTATION_ATOL``
+    element-wise and ``det R > 0``; raises :class:`CameraError` naming ``where`` otherwise.
+    """
+    T = check_pose(T, where)
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > ROTATION_ATOL or np.linalg.det(R) < 0:
+        raise CameraError(f"{where}: rotation block is not a proper rotation (R^T R != I within {ROTATION_ATOL} "
+                          "or det < 0); a rigid transform is required")
+    return T
+
+
+def invert_rigid(T: np.ndarray, where: str = "transform") -> np.ndarray:
+    """(4, 4) float64 inverse ``[R^T | -R^T t]`` of a rigid transform ``T`` (checked by :func:`check_rigid`).
+
+    Exact for an orthonormal ``R``; for a block within :data:`ROTATION_ATOL` of a rotation it is accurate to
+    about that tolerance.
+    """
+    T = check_rigid(T, where)
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def scale_intrinsics(K: np.ndarray, factor: float | tuple[float, float]) -> np.ndarray:
+    """(3, 3) float64 intrinsics for an image resized by ``factor`` (one number, or ``(sx, sy)`` per axis).
+
+    Pixel centres sit at integer coordinates, so it is the pixel *corners* (``u + 0.5``) that scale:
+    ``fx' = sx fx`` and ``cx' = (cx + 0.5) sx - 0.5`` (likewise ``fy``, ``cy`` with ``sy``). Halving a 640-wide
+    image whose ``cx = 319.5`` (its centre) gives ``cx' = 159.5``, the centre of the 320-wide image.
+    """
+    sx, sy = (factor, factor) if np.isscalar(factor) else factor
     K = np.array(K, dtype=np.float64)
-    K[0, 0] *= factor
-    K[1, 1] *= factor
-    K[0, 2] = (K[0, 2] + 0.5) * factor - 0.5
-    K[1, 2] = (K[1, 2] + 0.5) * factor - 0.5
+    K[0, 0] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return K
 
 
@@ -120,10 +166,38 @@ def project(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
     return np.stack([K[0, 0] * p[:, 0] / z + K[0, 2], K[1, 1] * p[:, 1] / z + K[1, 2]], axis=1)
 
 
+def unproject(K: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel coordinates ``(u, v)`` at planar depths ``z`` (N,) metres -> (N, 3) float64 camera-frame points."""
+    uv = np.asarray(uv, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+
+
 def pixel_rays(K: np.ndarray, width: int, height: int) -> np.ndarray:
     """(H, W, 3) float64 camera-frame directions through pixel centres, normalised to z = 1."""
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     return np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+
+
+def projected_box(K: np.ndarray, points_cam: np.ndarray, width: int, height: int, pad: int = 1,
+                  near: float = 1e-6) -> tuple[int, int, int, int] | None:
+    """Integer pixel region ``(x0, y0, x1, y1)`` that holds the projection of ``points_cam``.
+
+    ``points_cam``: (N, 3) camera-frame points in metres (e.g. a mesh's vertices or a box's corners). The region
+    is in pixel-corner coordinates with ``x1``/``y1`` exclusive (pixel columns ``x0 .. x1 - 1``): the bounding
+    box ``[min u + 0.5, max u + 0.5] x [min v + 0.5, max v + 0.5]`` of the projected points, grown by ``pad``
+    pixels, rounded outwards and clipped to the ``width`` x ``height`` frame. Every pixel whose centre ray meets
+    the convex hull of the points lies inside. A point at ``z <= near`` makes the projection unbounded: the whole
+    frame is returned. None if the region misses the frame.
+    """
+    p = np.asarray(points_cam, dtype=np.float64)
+    if np.any(p[:, 2] <= near):
+        return 0, 0, int(width), int(height)
+    corner = project(K, p) + 0.5
+    x0, y0 = np.floor(corner.min(axis=0)).astype(int) - pad
+    x1, y1 = np.ceil(corner.max(axis=0)).astype(int) + pad
+    x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), int(width)), min(int(y1), int(height))
+    return (x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None
 
 
 def backproject(depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -25,8 +25,23 @@ class RaycastResult:
 
 
 def raycast(meshes_world: list[trimesh.Trimesh], K: np.ndarray, width: int, height: int,
-            world_from_camera: np.ndarray, crop: tuple | None = None) -> RaycastResult:
-    """Ray-cast pixel centres of ``crop`` (x0, y0, x1, y1; default the whole frame) against world-frame meshes."""
+            world_from_camera: np.ndarray, crop: tuple | None = None, thickness: bool = True) -> RaycastResult:
+    """Ray-cast pixel centres of ``crop`` against world-frame meshes.
+
+    Parameters
+    ----------
+    meshes_world : list of trimesh.Trimesh
+        Closed meshes in the world frame, metres; mesh ``i`` gets instance id ``i + 1``.
+    K : (3, 3) float64
+        Intrinsics of the full ``width`` x ``height`` frame (pixels).
+    world_from_camera : (4, 4) float64
+        Rigid camera pose, OpenCV axes.
+    crop : (x0, y0, x1, y1) ints or None
+        Pixel-corner region (``x1``/``y1`` exclusive, as :func:`~xsection_toolkit.dataset_spec.camera.projected_box`
+        returns); default the whole frame.
+    thickness : bool
+        False casts for first hits only (depth and instance; ``thickness`` stays 0), which is several times faster.
+    """
     x0, y0, x1, y1 = crop or (0, 0, width, height)
     dirs_cam = pixel_rays(K, width, height)[y0:y1, x0:x1].reshape(-1, 3)
     R, origin = world_from_camera[:3, :3], world_from_camera[:3, 3]
@@ -35,7 +50,7 @@ def raycast(meshes_world: list[trimesh.Trimesh], K: np.ndarray, width: int, heig
     n = len(unit)
     hits_z, hits_back, hits_id, hits_ray = [], [], [], []
     for idx, mesh in enumerate(meshes_world):
-        loc, ray, tri = mesh.ray.intersects_location(np.repeat(origin[None], n, 0), unit, multiple_hits=True)
+        loc, ray, tri = mesh.ray.intersects_location(np.repeat(origin[None], n, 0), unit, multiple_hits=thickness)
         if len(ray) == 0:
             continue
         z = (loc - origin) @ R[:, 2]  # planar depth: projection on the optical axis

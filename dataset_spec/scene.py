@@ -8,14 +8,14 @@ are written by other tools: keep them exactly. ``scene.schema.json`` beside this
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, check_intrinsics, check_pose, check_rigid
 from xsection_toolkit.dataset_spec.schema import first_error
-from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
 PASSES = ("rgb", "depth", "instance", "thickness")
@@ -28,8 +28,27 @@ class SceneError(ValueError):
 
 @dataclass
 class ObjectSpec:
+    """One object of a scene: a mesh file placed in the world.
+
+    Attributes
+    ----------
+    mesh : Path
+        Mesh file (OBJ, PLY, STL, GLB/glTF), units metres, in the object's own frame.
+    world_from_object : (4, 4) float64
+        Pose of the object frame in the world frame (metres); a uniform or per-axis scale is allowed.
+    name : str
+        Label used in error messages and outputs; default the mesh file's stem.
+    texture : Path or None
+        Colour image mapped with the mesh's UVs (it overrides the mesh's own material); None: none.
+    material : dict
+        Per-object appearance, the keys ``scene.schema.json`` allows, each optional: ``color`` (3,) float linear
+        RGB multiplier (default 1), ``roughness`` and ``metallic`` floats in [0, 1] (defaults 0.5, 0),
+        ``hue_shift`` float in [-0.5, 0.5] (fraction of the colour wheel, default 0) and ``value_scale``
+        float >= 0 (brightness factor, default 1).
+    """
+
     mesh: Path
-    world_from_object: np.ndarray  # (4, 4) float64
+    world_from_object: np.ndarray
     name: str = ""
     texture: Path | None = None
     material: dict = field(default_factory=dict)
@@ -37,7 +56,26 @@ class ObjectSpec:
 
 @dataclass
 class LightSpec:
-    position: np.ndarray  # (3,) float64, world metres
+    """One light of a scene.
+
+    Attributes
+    ----------
+    position : (3,) float64
+        Light position in the world frame, metres.
+    type : str
+        ``"point"``, ``"sun"``, ``"spot"`` or ``"area"``.
+    color : (3,) tuple of float
+        Linear RGB, each >= 0.
+    intensity : float
+        Watts (point, spot, area) or W/m^2 (sun).
+    radius : float
+        Emitter size in metres: the radius of a point or spot light, half the edge of a square area light
+        (it softens shadows; ignored for sun).
+    target : (3,) float64 or None
+        World point, metres, that a sun, spot or area light faces; None: the world origin.
+    """
+
+    position: np.ndarray
     type: str = "point"
     color: tuple = (1.0, 1.0, 1.0)
     intensity: float = 100.0
@@ -47,10 +85,31 @@ class LightSpec:
 
 @dataclass
 class RenderSettings:
+    """How a scene is rendered.
+
+    Attributes
+    ----------
+    samples : int
+        Path-tracing samples per pixel of the RGB pass (>= 1).
+    seed : int
+        Sampling seed; the same scene and seed give the same image.
+    denoise : bool
+        Denoise the RGB pass.
+    crop : (x0, y0, x1, y1) tuple of int or None
+        Render region in pixel-corner coordinates (``x1``/``y1`` exclusive, inside the frame); None renders the
+        full frame. Outputs are still full-frame arrays, zero outside the region.
+    passes : tuple of str
+        Passes to render, a subset of ``PASSES`` (``"rgb"``, ``"depth"``, ``"instance"``, ``"thickness"``).
+    world_color : (3,) tuple of float
+        Linear RGB of the uniform world (environment) light.
+    world_strength : float
+        Strength of the world light (Blender's background strength, dimensionless).
+    """
+
     samples: int = 16
     seed: int = 0
     denoise: bool = True
-    crop: tuple | None = None  # (x0, y0, x1, y1), pixel-corner coordinates
+    crop: tuple | None = None
     passes: tuple = PASSES
     world_color: tuple = (0.05, 0.05, 0.05)
     world_strength: float = 1.0
@@ -58,31 +117,34 @@ class RenderSettings:
 
 @dataclass
 class Scene:
+    """Everything the renderer needs for one frame: camera, objects, lights and settings.
+
+    Attributes
+    ----------
+    camera : PinholeCamera
+        Intrinsics ``K`` (3, 3) float64 in pixels and the image size (``width`` x ``height`` pixels).
+    world_from_camera : (4, 4) float64
+        Rigid camera pose in the world frame, OpenCV axes (x right, y down, z forward), metres.
+    objects : list of ObjectSpec
+        The objects; object ``i`` gets instance id ``i + 1`` in the instance pass (0 = background).
+    lights : list of LightSpec
+        The lights, besides the uniform world light of ``render``.
+    render : RenderSettings
+        Samples, seed, region and passes.
+    clip_start, clip_end : float
+        Near and far clip distances in metres (``clip_end > clip_start``).
+    source : str
+        Where the scene came from (a file name or a sample label); error messages start with it.
+    """
+
     camera: PinholeCamera
-    world_from_camera: np.ndarray  # (4, 4) float64, OpenCV axes
+    world_from_camera: np.ndarray
     objects: list[ObjectSpec]
     lights: list[LightSpec] = field(default_factory=list)
     render: RenderSettings = field(default_factory=RenderSettings)
     clip_start: float = 0.01
     clip_end: float = 100.0
     source: str = "<scene>"
-
-    def to_dict(self) -> dict:
-        """The JSON-ready form (paths as strings, matrices as nested lists)."""
-        return {
-            "camera": {"K": self.camera.K.tolist(), "width": self.camera.width, "height": self.camera.height,
-                       "world_from_camera": np.asarray(self.world_from_camera).tolist(),
-                       "clip_start": self.clip_start, "clip_end": self.clip_end},
-            "objects": [{"mesh": str(o.mesh), "world_from_object": np.asarray(o.world_from_object).tolist(),
-                         "name": o.name, **({"texture": str(o.texture)} if o.texture else {}),
-                         **({"material": o.material} if o.material else {})} for o in self.objects],
-            "lights": [{"type": l.type, "position": np.asarray(l.position).tolist(), "color": list(l.color),
-                        "intensity": l.intensity, "radius": l.radius,
-                        **({"target": np.asarray(l.target).tolist()} if l.target is not None else {})}
-                       for l in self.lights],
-            "render": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.render).items()
-                       if v is not None},
-        }
 
 
 def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene>") -> Scene:
@@ -95,13 +157,10 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
     try:
         camera = PinholeCamera(np.array(cam["K"], dtype=np.float64), cam["width"], cam["height"])
         check_intrinsics(camera.K, camera.width, camera.height, where=f"{source}: field 'camera'")
-        world_from_camera = check_pose(cam["world_from_camera"], f"{source}: field 'camera.world_from_camera'")
+        world_from_camera = check_rigid(cam["world_from_camera"], f"{source}: field 'camera.world_from_camera'")
     except CameraError as exc:
         raise SceneError(str(exc) if str(exc).startswith(source) else f"{source}: field 'camera': {exc}") from exc
     rot = world_from_camera[:3, :3]
-    if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
-        raise SceneError(f"{source}: field 'camera.world_from_camera': rotation is not a proper rotation "
-                         f"(R^T R != I or det < 0)")
     # Hand-written matrices carry a few digits; snap to the nearest rotation so Blender sees no shear.
     u, _, vt = np.linalg.svd(rot)
     world_from_camera[:3, :3] = u @ vt
@@ -123,9 +182,9 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
             raise SceneError(f"{where}.texture': file not found: {texture}")
         objects.append(ObjectSpec(mesh, pose, o.get("name") or mesh.stem, texture, dict(o.get("material", {}))))
 
-    lights = [LightSpec(np.array(l["position"], float), l.get("type", "point"), tuple(l.get("color", (1, 1, 1))),
-                        float(l.get("intensity", 100.0)), float(l.get("radius", 0.05)),
-                        np.array(l["target"], float) if "target" in l else None) for l in data.get("lights", [])]
+    lights = [LightSpec(np.array(li["position"], float), li.get("type", "point"), tuple(li.get("color", (1, 1, 1))),
+                        float(li.get("intensity", 100.0)), float(li.get("radius", 0.05)),
+                        np.array(li["target"], float) if "target" in li else None) for li in data.get("lights", [])]
     r = data.get("render", {})
     render = RenderSettings(
         samples=r.get("samples", 16), seed=r.get("seed", 0), denoise=r.get("denoise", True),

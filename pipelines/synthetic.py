@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec import crop
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.camera import PinholeCamera, invert_rigid, projected_box, transform_points
 from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
 from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
-from xsection_toolkit.dataset_spec.camera import PinholeCamera, project, transform_points
-
-from xsection_toolkit.dataset_spec import crop
 
 from . import compose, engine, plan
 
@@ -79,13 +78,16 @@ class SyntheticDataset:
 
     @property
     def num_samples(self) -> int:
+        """Samples in the whole dataset (objects x views per object)."""
         return plan.num_samples(self.config, len(self.objects))
 
     @property
     def num_shards(self) -> int:
+        """Shards the samples fill, ``samples_per_shard`` each (the last one may hold fewer)."""
         return plan.num_shards(self.config, len(self.objects))
 
     def plan(self, index: int, attempt: int = 0) -> plan.SamplePlan:
+        """The pure-Python plan of sample ``index``; ``attempt`` > 0 re-draws a view that showed too little."""
         return plan.plan_sample(self.config, index, len(self.objects), len(self.backgrounds or ()), self.K, attempt)
 
     def _mesh_info(self, object_id: int):
@@ -106,21 +108,14 @@ class SyntheticDataset:
         world_from_object = p.world_from_object @ centring
         region = None
         if self.config["render"]["region"] == "crop":
-            cam_pts = transform_points(np.linalg.inv(p.world_from_camera) @ world_from_object, verts)
-            if np.any(cam_pts[:, 2] <= 0):
-                region = (0, 0, self.width, self.height)
-            else:
-                uv = project(self.K, cam_pts)
-                # The silhouette lies inside the projected vertices' box; +1 px covers pixel-centre rounding.
-                region = crop.render_region((uv[:, 0].min() + 0.5, uv[:, 1].min() + 0.5,
-                                             uv[:, 0].max() + 0.5, uv[:, 1].max() + 0.5),
-                                            self.width, self.height, pad=1)
-                region = region or (0, 0, 1, 1)
+            cam_pts = transform_points(invert_rigid(p.world_from_camera, "world_from_camera") @ world_from_object, verts)
+            # The silhouette lies inside the projected vertices' box; +1 px covers pixel-centre rounding.
+            region = projected_box(self.K, cam_pts, self.width, self.height, pad=1) or (0, 0, 1, 1)
         r = self.config["render"]
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=region,
                                   world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength)
-        lights = [LightSpec(np.array(l["position"]), l["type"], tuple(l["color"]), l["intensity"], l["radius"],
-                            np.array(l["target"])) for l in p.lights]
+        lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
+                            np.array(li["target"])) for li in p.lights]
         obj = ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)
         return Scene(self.camera, p.world_from_camera, [obj], lights, settings, source=f"sample {p.index}")
 
@@ -130,6 +125,7 @@ class SyntheticDataset:
 
     @property
     def threads(self) -> int | None:
+        """Render threads from the config (None: Blender's default)."""
         return self.config["render"]["threads"]
 
     def shard_items(self, shard: int) -> range:
@@ -137,12 +133,15 @@ class SyntheticDataset:
         return plan.shard_indices(self.config, len(self.objects), shard)
 
     def render_item(self, renderer, index: int, stats: dict) -> list[dict]:
+        """The one shard record of sample ``index`` (see :func:`render_sample`)."""
         return [render_sample(self, renderer, index, stats)]
 
     def shard_attrs(self, shard: int) -> dict:
+        """HDF5 attributes of every shard: the object names, as JSON."""
         return {"object_names": json.dumps([o.name for o in self.objects])}
 
     def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
+        """Manifest fields of this pipeline: its name, the config, the objects and the planned sample count."""
         return {"name": self.config["name"], "config": self.config, "object_names": [o.name for o in self.objects],
                 "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight}
                             for o in self.objects],
@@ -216,6 +215,7 @@ def run(config: dict, out: Path, shards: list[int] | None = None, workers: int =
 
 
 def cli_add_arguments(p) -> None:
+    """Add the ``xsection dataset`` options to the argparse parser ``p``."""
     p.add_argument("--config", help="YAML or JSON config (dataset_spec/config.schema.json); "
                                     "default: the embedded default objects and backgrounds")
     p.add_argument("--views-per-object", type=int, help="override views_per_object")
@@ -226,6 +226,7 @@ def cli_add_arguments(p) -> None:
 
 
 def config_from_args(args) -> dict:
+    """The validated config of ``--config`` with the command-line overrides applied."""
     overrides: dict = {}
     if args.views_per_object:
         overrides["views_per_object"] = args.views_per_object
@@ -237,6 +238,7 @@ def config_from_args(args) -> dict:
 
 
 def cli_run(args) -> int:
+    """Run ``xsection dataset`` with parsed ``args`` and print a summary; returns the exit status."""
     config = config_from_args(args)
     report = engine.run_from_args(job(config), args, name=f"xsection-{config['name']}")
     stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards")}

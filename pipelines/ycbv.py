@@ -28,7 +28,14 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, CameraError, check_intrinsics, check_pose
+from xsection_toolkit.dataset_spec.camera import (
+    YCBV_K_0000_0059,
+    YCBV_K_0060_ON,
+    CameraError,
+    check_intrinsics,
+    check_pose,
+    invert_rigid,
+)
 
 IMAGE_WIDTH = 640
 IMAGE_HEIGHT = 480
@@ -250,15 +257,6 @@ def _rigid(Rt: np.ndarray) -> np.ndarray:
     return T
 
 
-def rigid_inverse(T: np.ndarray) -> np.ndarray:
-    """Inverse of a (4, 4) rigid transform, exact for orthonormal rotation blocks."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
-
-
 def parse_meta(meta: dict, path: Path, n_classes: int) -> dict:
     """Validate the fields of a loaded ``-meta.mat`` and return them in canonical shapes.
 
@@ -316,7 +314,7 @@ def parse_meta(meta: dict, path: Path, n_classes: int) -> dict:
     Rt = _field(meta, path, "rotation_translation_matrix")
     if Rt.shape != (3, 4):
         raise _shape_error(path, "rotation_translation_matrix", "(3, 4)", Rt)
-    camera_from_world = check_pose(
+    world_from_camera = invert_rigid(
         _rigid(_as_float(Rt, path, "rotation_translation_matrix")), f"{path}: field 'rotation_translation_matrix'"
     )
     return {
@@ -325,7 +323,7 @@ def parse_meta(meta: dict, path: Path, n_classes: int) -> dict:
         "K": K,
         "camera_from_object": camera_from_object,
         "center": center,
-        "world_from_camera": rigid_inverse(camera_from_world),
+        "world_from_camera": world_from_camera,
     }
 
 

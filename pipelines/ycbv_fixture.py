@@ -12,19 +12,29 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec.camera import (
+    backproject,
+    invert_rigid,
+    look_at,
+    project,
+    projected_box,
+    transform_points,
+)
+from xsection_toolkit.dataset_spec.raycast import raycast
 from xsection_toolkit.pipelines.ycbv import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     YCBV_CLASSES,
     default_intrinsics,
     is_validation_video,
-    rigid_inverse,
 )
-from xsection_toolkit.dataset_spec.camera import backproject, look_at, project, transform_points
+
+if TYPE_CHECKING:
+    import trimesh
 
 FACTOR_DEPTH = 10000
 #: Largest depth a uint16 PNG holds at ``FACTOR_DEPTH``; farther surfaces are written as missing (0).
@@ -91,28 +101,10 @@ def write_models(root: Path, models: Mapping[str, "trimesh.Trimesh"], seed: int 
 # ----------------------------------------------------------------------------------------------- depth
 
 
-def projected_box(mesh, K: np.ndarray, width: int, height: int) -> tuple[int, int, int, int] | None:
-    """Integer pixel box ``(u0, v0, u1, v1)`` (inclusive) covering a camera-frame mesh, None if off-image.
-
-    A mesh reaching behind the camera gets the whole image, since its projection is unbounded.
-    """
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    if np.any(v[:, 2] <= 1e-6):
-        return 0, 0, width - 1, height - 1
-    uv = project(K, v)
-    # One pixel of margin: a pixel whose centre lies inside the silhouette can sit just past a vertex's floor.
-    u0, v0 = np.floor(uv.min(axis=0)).astype(int) - 1
-    u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 1
-    u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, width - 1), min(v1, height - 1)
-    if u0 > u1 or v0 > v1:
-        return None
-    return int(u0), int(v0), int(u1), int(v1)
-
-
 def raycast_depth(
     meshes_in_camera_frame: Sequence, class_indexes: Sequence[int], K: np.ndarray, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Default ``depth_fn``: first-hit trimesh ray-cast through every pixel centre.
+    """Default ``depth_fn``: first-hit ray-cast (:func:`xsection_toolkit.dataset_spec.raycast.raycast`).
 
     ``meshes_in_camera_frame``: trimesh meshes already in the OpenCV camera frame (metres);
     ``class_indexes``: one class index (1..255) per mesh; ``K``: (3, 3) intrinsics.
@@ -120,29 +112,21 @@ def raycast_depth(
     of the first hit, 0 = none). Only pixels inside each mesh's projected box are cast, to stay fast.
     """
     K = np.asarray(K, dtype=np.float64)
-    depth = np.zeros((height, width), dtype=np.float64)
+    depth = np.zeros((height, width), dtype=np.float32)
     label = np.zeros((height, width), dtype=np.uint8)
     for mesh, cls in zip(meshes_in_camera_frame, class_indexes):
-        box = projected_box(mesh, K, width, height)
+        box = projected_box(K, mesh.vertices, width, height)
         if box is None:
             continue
-        u0, v0, u1, v1 = box
-        u, v = np.meshgrid(np.arange(u0, u1 + 1, dtype=np.float64), np.arange(v0, v1 + 1, dtype=np.float64))
-        dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        locations, index_ray, _ = mesh.ray.intersects_location(
-            np.zeros_like(dirs), dirs, multiple_hits=False
-        )
-        z = np.zeros(len(dirs))
-        z[index_ray] = locations[:, 2]
-        patch_d = depth[v0 : v1 + 1, u0 : u1 + 1]
-        patch_l = label[v0 : v1 + 1, u0 : u1 + 1]
-        z = z.reshape(patch_d.shape)
+        x0, y0, x1, y1 = box
+        hit = raycast([mesh], K, width, height, np.eye(4), crop=box, thickness=False)
+        patch_d = depth[y0:y1, x0:x1]
+        patch_l = label[y0:y1, x0:x1]
         # Along one ray the nearest hit has the smallest z, so a z-buffer composites the meshes correctly.
-        nearer = (z > 0) & ((patch_d == 0) | (z < patch_d))
-        patch_d[nearer] = z[nearer]
+        nearer = (hit.depth > 0) & ((patch_d == 0) | (hit.depth < patch_d))
+        patch_d[nearer] = hit.depth[nearer]
         patch_l[nearer] = cls
-    return depth.astype(np.float32), label
+    return depth, label
 
 
 def table_depth(K: np.ndarray, world_from_camera: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -295,7 +279,7 @@ def vertmap(depth_m: np.ndarray, label: np.ndarray, K: np.ndarray, cls: Sequence
     out = np.zeros(pts.shape, dtype=np.float32)
     for c, T in zip(cls, camera_from_object):
         m = label == c
-        out[m] = transform_points(rigid_inverse(T), pts[m])
+        out[m] = transform_points(invert_rigid(T, "camera_from_object"), pts[m])
     return out
 
 
@@ -344,7 +328,7 @@ def meta_fields(
         "intrinsic_matrix": np.asarray(K, dtype=np.float64),
         "poses": poses.astype(np.float64),
         "center": centers.astype(np.float64),
-        "rotation_translation_matrix": rigid_inverse(world_from_camera)[:3, :4].astype(np.float64),
+        "rotation_translation_matrix": invert_rigid(world_from_camera, "world_from_camera")[:3, :4].astype(np.float64),
         "vertmap": vmap.astype(np.float32),
     }
 
@@ -451,7 +435,7 @@ def _write_frame(folder, seq, frame, models, names, world_from_object, world_fro
                  rng, report) -> None:
     """Render and write the five files of one frame, recording what was written in ``report``."""
     cls = [YCBV_CLASSES.index(n) + 1 for n in names]
-    camera_from_world = rigid_inverse(world_from_camera)
+    camera_from_world = invert_rigid(world_from_camera, "world_from_camera")
     true_poses = np.stack([camera_from_world @ T for T in world_from_object])
     written = true_poses.copy()
     if wrong is not None:
@@ -513,6 +497,6 @@ def write_image_sets(root: Path, frames: Mapping[int, Sequence[int]]) -> dict[st
 
 
 __all__ = [
-    "FACTOR_DEPTH", "default_models", "write_models", "raycast_depth", "projected_box",
+    "FACTOR_DEPTH", "default_models", "write_models", "raycast_depth",
     "table_depth", "perturbation_matrix", "write_fixture", "write_image_sets",
 ]

@@ -12,17 +12,16 @@ import numpy as np
 import pytest
 import trimesh
 
+from xsection_toolkit.dataset_spec.camera import NYU_K, backproject, transform_points
 from xsection_toolkit.pipelines.backgrounds import (
-    FLOOR,
     Background,
     BackgroundError,
     BackgroundSource,
     FolderBackgrounds,
     NYUBackgrounds,
-    ProceduralBackgrounds,
     load_background_source,
 )
-from xsection_toolkit.dataset_spec.camera import NYU_K, backproject, transform_points
+from xsection_toolkit.pipelines.rooms import FLOOR, ProceduralBackgrounds
 
 H, W = 480, 640
 

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import scipy.io
 
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, project, projected_box
 from xsection_toolkit.pipelines.ycbv import (
     VALIDATION_VIDEOS,
     YCBV_CLASSES,
@@ -20,8 +21,7 @@ from xsection_toolkit.pipelines.ycbv import (
     even_spread,
     is_validation_video,
 )
-from xsection_toolkit.pipelines.ycbv_fixture import FACTOR_DEPTH, projected_box, raycast_depth, write_fixture
-from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, YCBV_K_0060_ON, project
+from xsection_toolkit.pipelines.ycbv_fixture import FACTOR_DEPTH, raycast_depth, write_fixture
 
 WRONG = (1, 2)
 QUANT_M = 0.5 / FACTOR_DEPTH + 1e-6  # rounding to uint16 at 10000 units/m, plus float32 slack
@@ -39,14 +39,14 @@ def splat_depth(meshes, class_indexes, K, width, height):
     depth = np.zeros((height, width), np.float32)
     label = np.zeros((height, width), np.uint8)
     for mesh, c in zip(meshes, class_indexes):
-        box = projected_box(mesh, K, width, height)
+        box = projected_box(K, mesh.vertices, width, height)
         if box is None:
             continue
-        u0, v0, u1, v1 = box
+        x0, y0, x1, y1 = box
         z = np.float32(mesh.vertices[:, 2].min())
-        d, l = depth[v0 : v1 + 1, u0 : u1 + 1], label[v0 : v1 + 1, u0 : u1 + 1]
+        d, lab = depth[y0:y1, x0:x1], label[y0:y1, x0:x1]
         nearer = (d == 0) | (z < d)
-        d[nearer], l[nearer] = z, c
+        d[nearer], lab[nearer] = z, c
     return depth, label
 
 

@@ -22,7 +22,7 @@ the update rules, documented exactly, input checks, queries, save / load),
 :mod:`~xsection_toolkit.fusion.synthetic` (analytic depth / thickness of spheres, boxes, planes).
 """
 
-from xsection_toolkit.fusion.grid import VoxelGrid, camera_from_world
+from xsection_toolkit.fusion.grid import VoxelGrid
 from xsection_toolkit.fusion.groundtruth import (
     voxelize_mesh,
     voxelize_meshes,
@@ -60,5 +60,4 @@ __all__ = [
     "OutOfBoundsWarning",
     "TSDFVolume",
     "VoxelGrid",
-    "camera_from_world",
 ]

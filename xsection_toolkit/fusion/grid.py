@@ -1,4 +1,4 @@
-"""The voxel grid of the fuser, and the rigid camera-pose inverse it is projected through.
+"""The voxel grid of the fuser.
 
 :class:`VoxelGrid`: axis-aligned in the world frame, cubic voxels of ``voxel_size`` metres. Voxel ``(i, j, k)`` is
 the cube ``[origin + (i, j, k) * voxel_size, origin + (i + 1, j + 1, k + 1) * voxel_size)``; its value lives at
@@ -13,23 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import CameraError, check_pose
-
-__all__ = ["VoxelGrid", "camera_from_world", "MAX_VOXELS"]
+__all__ = ["VoxelGrid", "MAX_VOXELS"]
 
 MAX_VOXELS = 1 << 31  # flat indices stay well inside int64 and memory stays bounded
-
-
-def camera_from_world(world_from_camera) -> np.ndarray:
-    """(4, 4) float64 inverse of a rigid ``world_from_camera`` (raises :class:`CameraError` if not rigid)."""
-    T = check_pose(world_from_camera, "world_from_camera")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) < 0:
-        raise CameraError("world_from_camera: rotation block is not a proper rotation (a camera pose must be rigid)")
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -98,10 +84,12 @@ class VoxelGrid:
 
     @property
     def bounds_min(self) -> np.ndarray:
+        """(3,) float64 minimum corner of the grid, metres."""
         return self.origin.copy()
 
     @property
     def bounds_max(self) -> np.ndarray:
+        """(3,) float64 maximum corner of the grid, metres."""
         return self.origin + np.asarray(self.shape) * self.voxel_size
 
     def axis_centers(self, axis: int) -> np.ndarray:

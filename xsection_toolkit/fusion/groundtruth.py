@@ -22,7 +22,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import check_pose
+from xsection_toolkit.dataset_spec.camera import check_pose, invert_rigid
 from xsection_toolkit.fusion.grid import VoxelGrid
 
 __all__ = [
@@ -202,7 +202,7 @@ def ycbv_world_from_camera(rotation_translation_matrix) -> np.ndarray:
     ``rotation_translation_matrix``: the frame's (3, 4) world-to-camera transform from ``-meta.mat``.
     """
     T = _as_pose(rotation_translation_matrix, "rotation_translation_matrix")
-    return np.linalg.inv(T)
+    return invert_rigid(T, "rotation_translation_matrix")
 
 
 def ycbv_world_from_object(rotation_translation_matrix, pose) -> np.ndarray:

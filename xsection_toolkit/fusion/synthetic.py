@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import check_intrinsics, check_pose, look_at, pixel_rays
+from xsection_toolkit.dataset_spec.camera import check_intrinsics, check_pose, invert_rigid, look_at, pixel_rays
 
 
 @dataclass(frozen=True)
@@ -28,7 +28,7 @@ class Sphere:
 
 @dataclass(frozen=True)
 class Box:
-    """A solid box: ``half_extents`` (3,) metres along its own axes, placed by ``world_from_box`` (4, 4)."""
+    """A solid box: ``half_extents`` (3,) metres along its own axes, placed by a rigid ``world_from_box`` (4, 4)."""
 
     half_extents: tuple
     world_from_box: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -77,8 +77,7 @@ def _sphere_hits(o, d, sphere):
 
 def _box_hits(o, d, box):
     """Slab-method ray parameters (entry, exit) through an oriented box; NaN where missed."""
-    T = check_pose(box.world_from_box, "Box.world_from_box")
-    Ti = np.linalg.inv(T)
+    Ti = invert_rigid(box.world_from_box, "Box.world_from_box")
     ob = Ti[:3, :3] @ o + Ti[:3, 3]
     db = d @ Ti[:3, :3].T
     h = np.asarray(box.half_extents, dtype=np.float64)

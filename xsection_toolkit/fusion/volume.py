@@ -72,9 +72,9 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import check_intrinsics
+from xsection_toolkit.dataset_spec.camera import check_intrinsics, invert_rigid, unproject
 from xsection_toolkit.fusion.engine import make_engine
-from xsection_toolkit.fusion.grid import VoxelGrid, camera_from_world
+from xsection_toolkit.fusion.grid import VoxelGrid
 
 __all__ = [
     "OCCUPANCY_RULES",
@@ -201,6 +201,7 @@ class TSDFVolume:
 
     @property
     def tsdf(self) -> np.ndarray:
+        """(nx, ny, nz) float32 read-only normalised TSDF in [-1, 1]; 1 where no frame has observed a voxel."""
         if self._tsdf_cache is None:
             w = self.weight
             t = np.ones(w.shape, np.float32)
@@ -211,22 +212,27 @@ class TSDFVolume:
 
     @property
     def weight(self) -> np.ndarray:
+        """(nx, ny, nz) float32 read-only accumulated weight per voxel (0 = never observed)."""
         return self._view("_W")
 
     @property
     def shape(self) -> tuple:
+        """Grid shape ``(nx, ny, nz)`` in voxels."""
         return self.grid.shape
 
     @property
     def voxel_size(self) -> float:
+        """Voxel edge in metres."""
         return self.grid.voxel_size
 
     @property
     def bounds_min(self) -> np.ndarray:
+        """(3,) float64 minimum corner of the grid, metres."""
         return self.grid.bounds_min
 
     @property
     def bounds_max(self) -> np.ndarray:
+        """(3,) float64 maximum corner of the grid, metres."""
         return self.grid.bounds_max
 
     # --- queries ------------------------------------------------------------------------------------------------
@@ -262,9 +268,9 @@ class TSDFVolume:
         Faces wind counter-clockwise seen from outside (normals point from ``tsdf < level`` towards
         ``tsdf > level``). Export with ``mesh.export("out.ply")`` or ``"out.obj"``.
         """
-        from xsection_toolkit.fusion.mesh import surface_nets
-
         import trimesh
+
+        from xsection_toolkit.fusion.mesh import surface_nets
 
         verts, faces = surface_nets(self.tsdf, self.observed(), float(level))
         verts = self.grid.origin + (verts + 0.5) * self.grid.voxel_size
@@ -295,7 +301,7 @@ class TSDFVolume:
         H, W = depth.shape
         K = np.asarray(K, dtype=np.float64)
         check_intrinsics(K, W, H, where="K")
-        cam_T_world = camera_from_world(world_from_camera)
+        cam_T_world = invert_rigid(world_from_camera, "world_from_camera")
         wn = float(weight)
         if not (math.isfinite(wn) and wn > 0):
             raise ValueError(f"weight: must be a finite number > 0, got {weight!r}")
@@ -365,7 +371,7 @@ class TSDFVolume:
             return 0.0
         v, u = v * step, u * step
         z = depth[v, u].astype(np.float64)
-        pc = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        pc = unproject(K, np.stack([u, v], axis=1), z)
         T = np.asarray(world_from_camera, dtype=np.float64)
         pw = pc @ T[:3, :3].T + T[:3, 3]
         return float(1.0 - self.grid.contains(pw).mean())
