@@ -10,17 +10,16 @@ to the objects as in the paper's evaluation. Optional Kinect-like depth noise an
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
 from xsection_toolkit.dataset_spec import sequence
-from xsection_toolkit.dataset_spec.shards import write_json_atomic
 from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
+from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.shards import write_json_atomic
 
 from .compose import corrupt_depth
 
@@ -29,6 +28,32 @@ SLOTS = ((-0.12, -0.06), (0.10, -0.08), (0.0, 0.10), (-0.16, 0.12), (0.17, 0.08)
 
 @dataclass
 class TabletopConfig:
+    """A tabletop sequence: embedded objects on a table seen from a camera orbit.
+
+    Attributes
+    ----------
+    objects : tuple of str
+        Embedded object names, one per table slot (at most six).
+    frames : int
+        Frames on the orbit.
+    width, height : int
+        Image size in pixels (YCB-Video intrinsics scaled by ``width / 640``).
+    radius_m, height_m : float
+        Orbit radius around the table centre and camera height above the table top, metres.
+    arc_deg : float
+        Orbit arc in degrees, from a seeded random start angle.
+    samples : int
+        RGB samples per pixel.
+    seed : int
+        Object yaws, orbit start and render seeds (frame ``i`` renders with ``seed + i``).
+    depth_noise_m : float
+        Depth noise standard deviation at 1 m, metres (0: clean depth).
+    hole_fraction : float
+        Fraction of silhouette-edge pixels that lose their depth, in [0, 1].
+    render_rgb : bool
+        Render the RGB pass too (False: depth, instance and thickness only).
+    """
+
     objects: tuple = ("master_chef_can", "cracker_box", "bowl", "mustard_bottle")
     frames: int = 50  # the paper fuses the first 50 frames of each sequence
     width: int = 640
@@ -132,6 +157,7 @@ def _render_frames(config: TabletopConfig, out: Path, progress: bool, renderer) 
 
 
 def cli_add_arguments(p) -> None:
+    """Add the ``xsection tabletop`` options to the argparse parser ``p``."""
     d = TabletopConfig()
     p.add_argument("--out", required=True, help="sequence folder (frames/*.npz, sequence.json)")
     p.add_argument("--objects", nargs="+", default=list(d.objects), help=f"embedded objects (default {' '.join(d.objects)})")
@@ -148,6 +174,7 @@ def cli_add_arguments(p) -> None:
 
 
 def cli_run(args) -> int:
+    """Run ``xsection tabletop`` with parsed ``args``; returns the exit status."""
     cfg = TabletopConfig(tuple(args.objects), args.frames, args.width, args.height, arc_deg=args.arc_deg,
                          samples=args.samples, seed=args.seed, depth_noise_m=args.depth_noise,
                          hole_fraction=args.holes, render_rgb=not args.no_rgb)

@@ -40,7 +40,6 @@ def run_demo(out: Path, cfg: DemoConfig = DemoConfig(), renderer=None) -> dict:
 
 
 def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
-    import numpy as np
     from tqdm import tqdm
 
     from xsection_toolkit.dataset_spec.config import load_config

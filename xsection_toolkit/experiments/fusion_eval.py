@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec.camera import transform_points
+from xsection_toolkit.fusion import VoxelGrid
 from xsection_toolkit.fusion.groundtruth import voxelize_meshes
 from xsection_toolkit.fusion.metrics import FusionEvaluator, occupancy_metrics
-from xsection_toolkit.fusion.volume import VoxelGrid
 
 
 def metrics_table(values: dict) -> list[str]:
@@ -43,7 +44,7 @@ def sequence_grid(description: dict, voxel_size: float, margin_m: float = 0.03) 
         meshes.append(m)
         poses.append(T)
         c = trimesh.bounds.corners(m.bounds)
-        corners.append(c @ T[:3, :3].T + T[:3, 3])
+        corners.append(transform_points(T, c))
     pts = np.concatenate(corners)
     return VoxelGrid.from_bounds(pts.min(0) - margin_m, pts.max(0) + margin_m, voxel_size), meshes, poses
 
@@ -57,7 +58,6 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     from tqdm import tqdm
 
     from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
-    from xsection_toolkit.dataset_spec.preview import write_png
 
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -93,7 +93,7 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
               f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
               f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
               f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
-              f"- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
+              "- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
     (out_dir / "report.md").write_text("\n".join(report))
     with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
     with_gt.to_json(out_dir / "metrics_gt_thickness.json")
@@ -127,10 +127,10 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
     from tqdm import tqdm
 
     from xsection_toolkit.blender_addon.renderer import session
-    from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
-    from xsection_toolkit.pipelines.ycbv import YCBVideo
     from xsection_toolkit.dataset_spec.camera import PinholeCamera
+    from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
     from xsection_toolkit.fusion.groundtruth import ycbv_grid
+    from xsection_toolkit.pipelines.ycbv import YCBVideo
 
     data = YCBVideo(root)
     out_dir = Path(out_dir)
@@ -193,6 +193,7 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
 
 
 def fuse_add_arguments(p) -> None:
+    """Add the ``xsection fuse`` options to the argparse parser ``p``."""
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--sequence", help="a rendered tabletop sequence (xsection tabletop)")
     src.add_argument("--ycbv", metavar="ROOT", help="a YCB-Video root; fuse --video's first --frames frames")
@@ -209,6 +210,7 @@ def fuse_add_arguments(p) -> None:
 
 
 def fuse_run(args) -> int:
+    """Run ``xsection fuse`` with parsed ``args`` and print the report; returns the exit status."""
     if args.ycbv:
         from xsection_toolkit.pipelines.ycbv import YCBVideo, is_validation_video
 

@@ -72,7 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import check_intrinsics, invert_rigid, unproject
+from xsection_toolkit.dataset_spec.camera import check_intrinsics, invert_rigid, transform_points, unproject
 from xsection_toolkit.fusion.engine import make_engine
 from xsection_toolkit.fusion.grid import VoxelGrid
 
@@ -372,8 +372,7 @@ class TSDFVolume:
         v, u = v * step, u * step
         z = depth[v, u].astype(np.float64)
         pc = unproject(K, np.stack([u, v], axis=1), z)
-        T = np.asarray(world_from_camera, dtype=np.float64)
-        pw = pc @ T[:3, :3].T + T[:3, 3]
+        pw = transform_points(np.asarray(world_from_camera, dtype=np.float64), pc)
         return float(1.0 - self.grid.contains(pw).mean())
 
     # --- persistence --------------------------------------------------------------------------------------------
