@@ -6,11 +6,12 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv test test-fast bench demo validate preview clean
+.PHONY: help setup dataset dataset-ycbv lint test test-fast bench demo validate preview clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
 	@echo "make test          run the test suite (real Blender renders, CPU)"
+	@echo "make lint          ruff: pyflakes, import order, docstrings (config in pyproject.toml)"
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
@@ -33,6 +34,9 @@ YCBV_ROOT ?=
 dataset-ycbv: $(STAMP)
 	$(BIN)/xsection dataset-ycbv $(if $(YCBV_ROOT),--root $(YCBV_ROOT),--fixture $(OUT)/ycbv-fixture) --out $(OUT)/dataset-ycbv --preview
 	$(BIN)/xsection validate $(OUT)/dataset-ycbv
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
 
 test: $(STAMP)
 	$(BIN)/pytest -q

@@ -43,6 +43,7 @@ def disable_compositing(scene) -> None:
 
 
 def light_camera_invisible(light_obj) -> None:
+    """Hide a light object from camera rays (where this Blender version has the property)."""
     if hasattr(light_obj, "visible_camera"):
         light_obj.visible_camera = False
 

@@ -63,6 +63,7 @@ class RenderResult:
     warnings: list = field(default_factory=list)
 
     def arrays(self) -> dict:
+        """The rendered (h, w) arrays of the region by name, leaving out passes that were not rendered."""
         return {k: getattr(self, k) for k in ("rgb", "alpha", "depth", "instance", "thickness")
                 if getattr(self, k) is not None}
 
@@ -112,6 +113,7 @@ class BlenderRenderer:
         return bpy.app.version_string
 
     def set_threads(self, threads: int | None) -> None:
+        """Render with ``threads`` CPU threads (None: as many as Blender detects)."""
         self.threads = threads
         self.scene.render.threads_mode = "FIXED" if threads else "AUTO"
         if threads:
@@ -163,6 +165,7 @@ class BlenderRenderer:
         self._world_background = compat.world_background_node(sc.world)
 
     def close(self) -> None:
+        """Remove this session's objects and temporary files; the process can then open a new session."""
         if not BlenderRenderer._instance_alive:
             return
         self._clear_scene_objects()

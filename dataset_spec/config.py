@@ -42,6 +42,7 @@ class ConfigError(ValueError):
 
 
 def merge(base: dict, override: dict) -> dict:
+    """``override`` merged into a deep copy of ``base``, mapping by mapping (``objects`` and ``background`` are replaced whole)."""
     out = copy.deepcopy(base)
     for k, v in override.items():
         out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("objects", "background") else copy.deepcopy(v)
@@ -49,6 +50,7 @@ def merge(base: dict, override: dict) -> dict:
 
 
 def validate(data: Any, source: str = "<config>") -> None:
+    """Raise :class:`ConfigError` naming ``source`` and the field if ``data`` breaks ``config.schema.json``."""
     problem = first_error(SCHEMA_PATH, data)
     if problem:
         raise ConfigError(f"{source}: {problem}")

@@ -35,10 +35,12 @@ def instance_overlay(rgb: np.ndarray, instance: np.ndarray, opacity: float = 0.5
 
 
 def mask_image(mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 white-on-black image of a (H, W) mask (non-zero = white)."""
     return np.repeat((mask > 0).astype(np.uint8)[..., None] * 255, 3, axis=2)
 
 
 def hstack(images: list[np.ndarray], pad: int = 2) -> np.ndarray:
+    """Images (H_i, W_i, 3) uint8 side by side, resized to the tallest height, ``pad`` white pixels apart."""
     h = max(i.shape[0] for i in images)
     cols = []
     for img in images:
@@ -49,6 +51,7 @@ def hstack(images: list[np.ndarray], pad: int = 2) -> np.ndarray:
 
 
 def vstack(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
+    """Rows (H_i, W_i, 3) uint8 stacked top to bottom, padded white to the widest, ``pad`` pixels apart."""
     w = max(r.shape[1] for r in rows)
     out = []
     for r in rows:
@@ -58,6 +61,7 @@ def vstack(rows: list[np.ndarray], pad: int = 2) -> np.ndarray:
 
 
 def label(img: np.ndarray, text: str) -> np.ndarray:
+    """A copy of ``img`` (H, W, 3) uint8 with ``text`` written in its top-left corner."""
     out = img.copy()
     cv2.putText(out, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
     return out

@@ -87,14 +87,17 @@ class SpecError(ValueError):
 
 
 def field_shape(field: Field, crop_width: int, crop_height: int) -> tuple[int, ...]:
+    """Concrete array shape of ``field`` for one sample, with ``H``/``W`` replaced by the crop size in pixels."""
     return tuple(crop_height if s == "H" else crop_width if s == "W" else s for s in field.shape)
 
 
 def shard_name(index: int) -> str:
+    """File name of shard ``index`` inside the shard folder."""
     return f"shard-{index:05d}.h5"
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes, read in ``chunk``-byte blocks."""
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while block := fh.read(chunk):
@@ -103,6 +106,7 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
 
 
 def config_hash(config: Mapping[str, Any]) -> str:
+    """Hex SHA-256 of ``config`` as canonical JSON (sorted keys): equal configs hash equal."""
     return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -189,6 +193,7 @@ def manifest_entry(path: Path) -> dict:
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
+    """Write ``obj`` as indented, key-sorted JSON to ``path`` through a temporary name and a rename."""
     path = Path(path)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
@@ -217,6 +222,7 @@ def read_manifest(root: Path) -> dict:
 
 
 def shard_paths(root: Path, manifest: dict | None = None) -> list[Path]:
+    """Paths of the shards the manifest of ``root`` lists (read from disk unless ``manifest`` is given)."""
     manifest = manifest or read_manifest(root)
     return [Path(root) / SHARD_DIR / e["file"] for e in manifest["shards"]]
 

@@ -96,6 +96,7 @@ def _histogram_image(hist: np.ndarray, edges: list, width: int = 480, height: in
 
 
 def cli_add_arguments(p) -> None:
+    """Add the ``xsection preview`` options to the argparse parser ``p``."""
     p.add_argument("dataset", help="dataset folder (with manifest.json)")
     p.add_argument("--count", type=int, default=12, help="samples on the contact sheet (default 12)")
     p.add_argument("--seed", type=int, default=0, help="which random samples (default 0)")
@@ -103,6 +104,7 @@ def cli_add_arguments(p) -> None:
 
 
 def cli_run(args) -> int:
+    """Run ``xsection preview`` with parsed ``args`` and print what was written; returns the exit status."""
     for path in write_preview(Path(args.dataset), args.count, args.seed, Path(args.out) if args.out else None):
         print(f"wrote {path}")
     stats = json.loads((Path(args.out) if args.out else Path(args.dataset) / "previews").joinpath("stats.json").read_text())

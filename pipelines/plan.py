@@ -19,6 +19,32 @@ STREAM_SAMPLE, STREAM_SPLIT = 1, 2
 
 @dataclass
 class SamplePlan:
+    """Everything random about one sample, drawn before rendering (a pure function of config and index).
+
+    Attributes
+    ----------
+    index, object_id, view : int
+        Global sample index, the object it shows and the view number of that object.
+    seed : int
+        The sample's own seed (depth corruption draws from it).
+    split : str
+        ``"train"`` or ``"val"``.
+    world_from_object : (4, 4) float64
+        Object pose, rotation times uniform scale, the object's bounding-box centre at the world origin.
+    world_from_camera : (4, 4) float64
+        Rigid camera pose, OpenCV axes, metres.
+    lights : list of dict
+        Scene-JSON light records (see :class:`~xsection_toolkit.dataset_spec.scene.LightSpec`).
+    material : dict
+        Per-object appearance (``hue_shift``, ``value_scale``, ``roughness``, ``metallic``).
+    world_strength : float
+        Strength of the uniform world light.
+    background_id : int
+        Index into the background source, -1 without backgrounds.
+    render_seed : int
+        Cycles sampling seed.
+    """
+
     index: int
     object_id: int
     view: int
@@ -39,15 +65,18 @@ class SamplePlan:
 
 
 def num_samples(config: dict, num_objects: int) -> int:
+    """Samples of the dataset: ``num_objects`` x ``views_per_object``."""
     return num_objects * config["views_per_object"]
 
 
 def num_shards(config: dict, num_objects: int) -> int:
+    """Shards the samples fill, ``samples_per_shard`` each (the last may hold fewer)."""
     n = num_samples(config, num_objects)
     return (n + config["samples_per_shard"] - 1) // config["samples_per_shard"]
 
 
 def shard_indices(config: dict, num_objects: int, shard: int) -> range:
+    """Global sample indices of shard ``shard``."""
     per = config["samples_per_shard"]
     return range(shard * per, min((shard + 1) * per, num_samples(config, num_objects)))
 

@@ -57,6 +57,7 @@ class ProceduralMesh:
 
     @property
     def extent_m(self) -> tuple[float, float, float]:
+        """Axis-aligned size (x, y, z) of the mesh in metres."""
         e = self.vertices.max(axis=0) - self.vertices.min(axis=0)
         return (float(e[0]), float(e[1]), float(e[2]))
 
@@ -356,36 +357,43 @@ def _can(name: str, diameter: float, height: float, segments: int, tex: Callable
 
 
 def master_chef_can() -> ProceduralMesh:
+    """A 102 x 139 mm coffee can (YCB 002)."""
     return _can("master_chef_can", 0.102, 0.139, 64,
                 lambda vs: _can_texture(vs, (30, 70, 170), (230, 200, 40), "COFFEE", (245, 245, 245), 11))
 
 
 def tomato_soup_can() -> ProceduralMesh:
+    """A 66 x 101 mm soup can (YCB 005)."""
     return _can("tomato_soup_can", 0.066, 0.101, 48,
                 lambda vs: _can_texture(vs, (190, 30, 35), (220, 190, 60), "SOUP", (250, 250, 250), 12,
                                         split=(235, 235, 230)))
 
 
 def tuna_fish_can() -> ProceduralMesh:
+    """An 85 x 33 mm tuna can (YCB 007)."""
     return _can("tuna_fish_can", 0.085, 0.033, 48,
                 lambda vs: _can_texture(vs, (40, 120, 80), (240, 240, 240), "TUNA", (250, 230, 80), 13))
 
 
 def cracker_box() -> ProceduralMesh:
+    """A 60 x 158 x 210 mm cracker box (YCB 003)."""
     return finalise("cracker_box", box_mesh((0.060, 0.158, 0.210)),
                     _box_texture((200, 40, 35), (245, 215, 60), "CRACK", (40, 40, 40), 21))
 
 
 def sugar_box() -> ProceduralMesh:
+    """A 38 x 89 x 175 mm sugar box (YCB 004)."""
     return finalise("sugar_box", box_mesh((0.038, 0.089, 0.175)),
                     _box_texture((240, 230, 190), (60, 90, 180), "SUGAR", (30, 60, 150), 22))
 
 
 def wood_block() -> ProceduralMesh:
+    """An 85 x 85 x 200 mm wooden block (YCB 036)."""
     return finalise("wood_block", box_mesh((0.085, 0.085, 0.200)), _wood_texture(23))
 
 
 def foam_brick() -> ProceduralMesh:
+    """A foam brick (YCB 061) with a porous texture."""
     rng = np.random.default_rng(24)
     foam = _noise(rng, TEXTURE_SIZE, 128, 25) + _noise(rng, TEXTURE_SIZE, 16, 10)
     img = np.array([215, 70, 50], np.float32) + foam[..., None]

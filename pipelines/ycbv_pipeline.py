@@ -37,6 +37,8 @@ SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
 
 @dataclass
 class YCBVConfig:
+    """Which YCB-Video frames become crops, and how (field comments give the defaults' reasons)."""
+
     frames_per_video: int = 100  # the paper: 100 frames of each training video
     videos: list | None = None  # default: every video found
     frame_mode: str = "even"  # or "image_set"
@@ -61,6 +63,8 @@ def alignment(rendered_depth: np.ndarray, rendered_instance: np.ndarray, instanc
 
 
 class YCBVPipeline:
+    """The YCB-Video-aligned dataset as a shard job: real RGB-D frames, thickness rendered from the annotated poses."""
+
     def __init__(self, root: Path, config: YCBVConfig):
         self.data = YCBVideo(root)
         self.config = config
@@ -75,6 +79,7 @@ class YCBVPipeline:
 
     @property
     def num_shards(self) -> int:
+        """Shards the selected frames fill, ``frames_per_shard`` each (the last may hold fewer)."""
         return (len(self.frames) + self.config.frames_per_shard - 1) // self.config.frames_per_shard
 
     # -- the engine's job protocol (pipelines.engine.ShardJob) ---------------------------------------
@@ -84,6 +89,7 @@ class YCBVPipeline:
 
     @property
     def crop_size(self) -> tuple[int, int]:
+        """Crop size ``(width, height)`` in pixels."""
         return self.config.crop_width, self.config.crop_height
 
     def shard_items(self, shard: int) -> list[tuple[int, int, int]]:
@@ -92,6 +98,7 @@ class YCBVPipeline:
         return [(i, *self.frames[i]) for i in range(shard * per, min((shard + 1) * per, len(self.frames)))]
 
     def render_item(self, renderer, item: tuple[int, int, int], stats: dict) -> list[dict]:
+        """The shard records of frame ``item`` (one per visible, well-aligned object), timing into ``stats``."""
         t = time.perf_counter()
         samples = self.render_frame(renderer, item[1], item[2], stats)
         for j, s in enumerate(samples):
@@ -100,9 +107,11 @@ class YCBVPipeline:
         return samples
 
     def shard_attrs(self, shard: int) -> dict:
+        """HDF5 attributes of every shard: the YCB-Video class names, as JSON."""
         return {"object_names": json.dumps(self.data.classes)}
 
     def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
+        """Manifest fields of this pipeline: the source, the config and the depth-alignment statistics."""
         import h5py
 
         align = []
@@ -194,6 +203,7 @@ def _render_fixture_depth(renderer, meshes_in_camera_frame, class_indexes, K, wi
 
 
 def cli_add_arguments(p) -> None:
+    """Add the ``xsection dataset-ycbv`` options to the argparse parser ``p``."""
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--root", help="YCB-Video root (data/, models/, image_sets/, classes.txt)")
     src.add_argument("--fixture", metavar="DIR", help="write a small fixture in the real layout to DIR and use it")
@@ -207,6 +217,7 @@ def cli_add_arguments(p) -> None:
 
 
 def cli_run(args) -> int:
+    """Run ``xsection dataset-ycbv`` with parsed ``args`` and print a summary; returns the exit status."""
     root = args.root
     if args.fixture:
         from xsection_toolkit.blender_addon.renderer import BlenderRenderer

@@ -33,8 +33,9 @@ def test_slurm_array_job_renders_the_same_shards_as_a_local_run(tmp_path):
     cfg.write_text(yaml.safe_dump({"objects": {"type": "embedded", "names": ["sugar_box", "tuna_fish_can"]},
                                    "views_per_object": 3, "samples_per_shard": 2, "image": {"width": 320, "height": 240},
                                    "render": {"samples": 2, "denoise": False}, "background": {"type": "procedural", "count": 3}}))
-    run = lambda *a: subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg), *a],
-                                    capture_output=True, text=True, timeout=600)
+    def run(*a):
+        return subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg), *a],
+                              capture_output=True, text=True, timeout=600)
     r = run("--out", str(tmp_path / "cluster"), "--slurm", "--slurm-tasks", "2", "--slurm-cpus", "1", "--quiet")
     assert r.returncode == 0, r.stderr
     assert "submitted SLURM array job" in r.stderr

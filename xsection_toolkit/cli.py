@@ -116,6 +116,7 @@ def _add_lazy(sub, name: str, target: str, help_text: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``xsection`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(only=command if command in COMMANDS else "").parse_args(argv)

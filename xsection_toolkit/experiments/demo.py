@@ -20,6 +20,9 @@ from pathlib import Path
 
 @dataclass
 class DemoConfig:
+    """Sizes of the demo: views per object, image size (pixels), training steps, batch size, learning rate,
+    tabletop frames, render threads (None: all) and whether to show progress bars."""
+
     views_per_object: int = 16
     image_width: int = 640
     image_height: int = 480
@@ -116,6 +119,7 @@ def _steps_done(run: Path) -> int:
 
 
 def add_arguments(p) -> None:
+    """Add the ``xsection demo`` options to the argparse parser ``p``."""
     d = DemoConfig()
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--views-per-object", type=int, default=d.views_per_object)
@@ -127,6 +131,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
+    """Run ``xsection demo`` with parsed ``args``; returns the exit status."""
     cfg = DemoConfig(views_per_object=args.views_per_object, train_steps=args.train_steps, frames=args.frames,
                      threads=args.threads, progress=not args.quiet)
     if args.small:
