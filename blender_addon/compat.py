@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import bpy
 
-VERSION = tuple(bpy.app.version)
-
 
 def set_float_exr(image_settings) -> None:
     """Single-layer float32 RGBA EXR output.

@@ -51,13 +51,11 @@ YCBV_CLASSES: tuple[str, ...] = (
 #: Videos 0048-0059 hold the keyframe test set; the paper held them out for validation and fine-tuned on
 #: the other 80 videos, 100 frames each.
 VALIDATION_VIDEOS: tuple[int, ...] = tuple(range(48, 60))
-PAPER_TRAINING_VIDEOS = 80
 PAPER_FRAMES_PER_VIDEO = 100
 
 #: The camera changed at video 0060 (see ``xsection_toolkit.dataset_spec.camera.YCBV_K_0000_0059`` / ``YCBV_K_0060_ON``).
 CAMERA_CHANGE_VIDEO = 60
 
-FRAME_SUFFIXES = ("color.png", "depth.png", "label.png", "meta.mat", "box.txt")
 _META_FIELDS = ("cls_indexes", "factor_depth", "intrinsic_matrix", "poses", "center", "rotation_translation_matrix")
 
 

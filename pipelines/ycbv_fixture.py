@@ -37,8 +37,6 @@ if TYPE_CHECKING:
     import trimesh
 
 FACTOR_DEPTH = 10000
-#: Largest depth a uint16 PNG holds at ``FACTOR_DEPTH``; farther surfaces are written as missing (0).
-MAX_DEPTH_M = np.iinfo(np.uint16).max / FACTOR_DEPTH
 
 #: depth_fn(meshes_in_camera_frame, class_indexes, K, width, height) -> (depth_m (H, W) float32, label (H, W) uint8)
 DepthFn = Callable[[list, Sequence[int], np.ndarray, int, int], tuple[np.ndarray, np.ndarray]]
