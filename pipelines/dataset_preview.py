@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec import preview
+from xsection_toolkit.dataset_spec import shards as spec
 
 
 def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | None = None) -> list[Path]:

@@ -21,11 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec import shards as spec
-from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
-from xsection_toolkit.dataset_spec.camera import PinholeCamera
-
 from xsection_toolkit.dataset_spec import crop
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.camera import PinholeCamera
+from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
 
 from . import engine
 from .ycbv import YCBVideo, YCBVideoError, is_validation_video

@@ -12,8 +12,8 @@ def _render_scene(args) -> int:
     import numpy as np
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
-    from xsection_toolkit.dataset_spec.scene import load_scene
     from xsection_toolkit.dataset_spec.preview import render_previews
+    from xsection_toolkit.dataset_spec.scene import load_scene
 
     out = Path(args.out)
     if out.suffix not in (".npz", ".h5"):

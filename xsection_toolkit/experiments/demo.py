@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
-
 @dataclass
 class DemoConfig:
     """Sizes of the demo: views per object, image size (pixels), training steps, batch size, learning rate,
@@ -46,10 +45,10 @@ def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
     from tqdm import tqdm
 
     from xsection_toolkit.dataset_spec.config import load_config
-    from xsection_toolkit.pipelines import synthetic
     from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
-    from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
     from xsection_toolkit.experiments.fusion_eval import evaluate_sequence
+    from xsection_toolkit.pipelines import synthetic
+    from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
     from xsection_toolkit.trainer.checkpoint import load_model
     from xsection_toolkit.trainer.evaluate import evaluate_checkpoint
     from xsection_toolkit.trainer.predict import masks_from_instance, predict_frame, save_prediction
