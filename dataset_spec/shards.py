@@ -79,6 +79,9 @@ FILE_ATTRS = {
     "crop_width": "int",
     "crop_height": "int",
     "object_names": "JSON list of object names; object_id indexes it",
+    "content_sha256": "sha256 of the per-field digests in FIELDS order, computed by write_shard from the arrays it "
+                      "wrote; a rerun re-renders a shard whose stored data no longer matches it",
+    "field_sha256": "JSON object: field name -> sha256 of that field's data (names the field that changed)",
 }
 
 
@@ -121,9 +124,50 @@ def check_sample(sample: Mapping[str, Any], crop_width: int, crop_height: int, w
             raise SpecError(f"{where}: field '{f.name}' contains NaN or infinity")
 
 
+def field_digest(field: Field, data: np.ndarray) -> str:
+    """sha256 of one field's data for all samples, as written (numbers) or as stored (JSON strings).
+
+    Numbers hash their shape and their bytes in the spec dtype; JSON fields hash each UTF-8 string followed by
+    a NUL byte, so the digest is the same for the ``str`` objects written and the ``bytes`` h5py reads back.
+    """
+    h = hashlib.sha256(field.name.encode() + b"\0")
+    if field.dtype == "json":
+        for s in data:
+            h.update((s.encode() if isinstance(s, str) else bytes(s)) + b"\0")
+    else:
+        arr = np.ascontiguousarray(data, dtype=field.dtype)
+        h.update(repr(arr.shape).encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def content_digest(field_digests: Mapping[str, str]) -> str:
+    """The shard's ``content_sha256``: sha256 over the per-field digests in :data:`FIELDS` order."""
+    return hashlib.sha256("".join(field_digests[f.name] for f in FIELDS).encode()).hexdigest()
+
+
+def content_mismatches(h5) -> list[str]:
+    """Fields of an open shard whose stored data differ from the digests written with it.
+
+    ``["content_sha256"]`` if the shard carries no content checksum (written by an older writer) or the
+    per-field digests themselves were altered; ``[]`` for an intact shard. Unreadable data raises ``OSError``.
+    """
+    stored, per_field = h5.attrs.get("content_sha256"), h5.attrs.get("field_sha256")
+    if stored is None or per_field is None:
+        return ["content_sha256"]
+    per_field = json.loads(per_field)
+    if set(per_field) != set(FIELD_BY_NAME) or content_digest(per_field) != stored:
+        return ["content_sha256"]
+    return [f.name for f in FIELDS if f.name not in h5 or field_digest(f, h5[f.name][()]) != per_field[f.name]]
+
+
 def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str, Any],
                 crop_width: int, crop_height: int) -> str:
-    """Write ``samples`` to ``path`` atomically (temporary name, fsync, rename); return its sha256."""
+    """Write ``samples`` to ``path`` atomically (temporary name, fsync, rename); return its sha256.
+
+    The content checksum (``content_sha256``, ``field_sha256``) is computed from the arrays handed to HDF5,
+    not read back from the file, so it certifies the data this call wrote.
+    """
     import h5py
 
     path = Path(path)
@@ -132,6 +176,7 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     n = len(samples)
+    digests: dict[str, str] = {}
     try:
         with h5py.File(tmp, "w") as h5:
             for key, value in attrs.items():
@@ -143,12 +188,16 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
             for f in FIELDS:
                 if f.dtype == "json":
                     data = [json.dumps(s[f.name], sort_keys=True) for s in samples]
+                    digests[f.name] = field_digest(f, data)
                     h5.create_dataset(f.name, data=np.array(data, dtype=object), dtype=h5py.string_dtype())
                     continue
                 shape = field_shape(f, crop_width, crop_height)
                 data = np.stack([np.asarray(s[f.name], dtype=f.dtype) for s in samples]) if n else np.zeros((0, *shape), f.dtype)
                 kwargs = {"chunks": (1, *shape), "compression": "lzf"} if f.image and n else {}
+                digests[f.name] = field_digest(f, data)
                 h5.create_dataset(f.name, data=data, **kwargs)
+            h5.attrs["field_sha256"] = json.dumps(digests, sort_keys=True)
+            h5.attrs["content_sha256"] = content_digest(digests)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         digest = sha256_file(tmp)
@@ -159,10 +208,11 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     return digest
 
 
-def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: int) -> bool:
-    """True for a complete shard (final name) of this config: same ``config_hash`` and ``count_attr == expected``.
+def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: int, verify: bool = False) -> bool:
+    """True for a complete shard (final name) of this config: same ``config_hash`` and ``count_attr == expected``,
+    and with ``verify`` its data still match the content checksum written with it (every byte is read).
 
-    Anything else (missing, unreadable, another config, another size) is to be rendered again.
+    Anything else (missing, unreadable, another config, another size, changed data) is to be rendered again.
     """
     import h5py
 
@@ -171,17 +221,26 @@ def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: in
         return False
     try:
         with h5py.File(path, "r") as h5:
-            return h5.attrs.get("config_hash") == config_hash and int(h5.attrs.get(count_attr, -1)) == expected
-    except OSError:
+            if h5.attrs.get("config_hash") != config_hash or int(h5.attrs.get(count_attr, -1)) != expected:
+                return False
+            return not verify or not content_mismatches(h5)
+    except (OSError, KeyError, ValueError):  # unreadable, truncated or damaged beyond HDF5's own checks
         return False
 
 
 def manifest_entry(path: Path) -> dict:
-    """The manifest's record of one complete shard: file name, sample count, sha256 and split counts."""
+    """The manifest's record of one complete shard: file name, sample count, sha256 and split counts.
+
+    The file's sha256 is adopted only after its data are verified against the content checksum written with
+    them; a shard that fails raises :class:`SpecError` naming the file and the fields.
+    """
     import h5py
 
     path = Path(path)
     with h5py.File(path, "r") as h5:
+        bad = content_mismatches(h5)
+        if bad:
+            raise SpecError(f"{path}: data differ from the content checksum written with them (fields {bad})")
         splits = h5["split"][()]
         n = int(h5.attrs["num_samples"])
     return {"file": path.name, "num_samples": n, "sha256": sha256_file(path),

@@ -57,9 +57,11 @@ def shard_path(out: Path, shard: int) -> Path:
     return Path(out) / spec.SHARD_DIR / spec.shard_name(shard)
 
 
-def shard_is_complete(job: ShardJob, out: Path, shard: int) -> bool:
-    """A shard under its final name, of this job's config, with all of its planned items."""
-    return spec.shard_is_current(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(job.shard_items(shard)))
+def shard_is_complete(job: ShardJob, out: Path, shard: int, verify: bool = True) -> bool:
+    """A shard under its final name, of this job's config, with all of its planned items and (``verify``) data
+    that still match the content checksum written with them, so a damaged shard is rendered again."""
+    return spec.shard_is_current(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(job.shard_items(shard)),
+                                 verify=verify)
 
 
 def pending_shards(job: ShardJob, out: Path, shards: Sequence[int] | None = None) -> list[int]:
@@ -112,9 +114,14 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
 
 
 def write_manifest(job: ShardJob, out: Path) -> dict:
-    """The manifest of every complete shard under ``out``, written atomically; returns it."""
+    """The manifest of every complete shard under ``out``, written atomically; returns it.
+
+    ``manifest_entry`` verifies each shard's data against its content checksum before taking the file's sha256,
+    so the manifest never certifies data the engine did not write.
+    """
     out = Path(out)
-    entries = [spec.manifest_entry(shard_path(out, k)) for k in range(job.num_shards) if shard_is_complete(job, out, k)]
+    entries = [spec.manifest_entry(shard_path(out, k)) for k in range(job.num_shards)
+               if shard_is_complete(job, out, k, verify=False)]
     manifest = {
         "spec_version": spec.SPEC_VERSION, "source": job.source, "config_hash": job.config_hash,
         "tool_version": __version__, "crop_width": job.crop_size[0], "crop_height": job.crop_size[1],

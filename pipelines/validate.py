@@ -1,4 +1,5 @@
-"""Check a dataset folder against the shard spec: manifest, checksums, shapes, dtypes, value ranges, NaNs."""
+"""Check a dataset folder against the shard spec: manifest, file and content checksums, shapes, dtypes, value ranges,
+NaNs."""
 
 from __future__ import annotations
 
@@ -45,7 +46,6 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
             continue
         if checksums and spec.sha256_file(path) != entry["sha256"]:
             report.problems.append(f"{where}: sha256 differs from the manifest (file changed or corrupt)")
-            continue
         try:
             h5 = h5py.File(path, "r")
         except OSError as exc:
@@ -53,6 +53,8 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
             continue
         with h5:
             report.shards += 1
+            if checksums:
+                _check_content(h5, where, report)
             n = int(h5.attrs.get("num_samples", -1))
             if n != entry["num_samples"]:
                 report.problems.append(f"{where}: attribute num_samples={n}, manifest says {entry['num_samples']}")
@@ -79,6 +81,22 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
         report.warnings.append(f"{root / spec.MANIFEST}: dataset incomplete "
                                f"({manifest['num_samples']} of {manifest.get('planned_samples')} samples)")
     return report
+
+
+def _check_content(h5, where: str, report: Report) -> None:
+    """Compare each field's data with the digest ``write_shard`` stored from the arrays it wrote."""
+    try:
+        bad = spec.content_mismatches(h5)
+    except (OSError, KeyError, ValueError) as exc:
+        report.problems.append(f"{where}: data unreadable ({exc})")
+        return
+    for name in bad:
+        if name == "content_sha256":
+            report.problems.append(f"{where}: 'content_sha256' missing or inconsistent with 'field_sha256' "
+                                   f"(not written by this writer, or attributes changed)")
+        else:
+            report.problems.append(f"{where}: '{name}': data differ from the content checksum written with the "
+                                   f"shard (changed or corrupt)")
 
 
 def _check_field(h5, f: spec.Field, n: int, cw: int, ch: int, n_objects: int, where: str, report: Report) -> None:
