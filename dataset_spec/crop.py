@@ -1,5 +1,10 @@
 """4:3 object crops: the box, the resampling and its inverse (shared by the dataset writer and the predictor).
 
+The crop rule (every pipeline and the predictor's paste-back follow it): the mask is bilinear coverage >= 0.5;
+thickness is resampled over object pixels only and is exactly 0 where the mask is 0; depth is resampled per
+region (object pixels from object pixels, background from background, holes never blended in), so no crop
+pixel takes a depth between the object's and the background's that neither has; RGB is plain bilinear.
+
 Boxes are ``(x0, y0, x1, y1)`` floats in full-frame **pixel-corner** coordinates: the frame is
 ``[0, 0, W, H]`` and the pixel whose centre is at integer ``(u, v)`` (``xsection_toolkit.dataset_spec.camera`` convention) covers
 ``[u, u + 1) x [v, v + 1)`` there. A crop of ``cw x ch`` pixels maps its pixel centre ``(a, b)`` to the
@@ -74,13 +79,130 @@ def crop_and_resize(image: np.ndarray, box, size: tuple[int, int], interpolation
     return out
 
 
-def paste_back(crop: np.ndarray, box, frame_size: tuple[int, int], interpolation: str = "linear") -> np.ndarray:
-    """Inverse of :func:`crop_and_resize`: resample a crop into a (H, W) frame (``frame_size`` = (W, H)); 0 outside."""
-    ch, cw = crop.shape[:2]
-    M = crop_to_frame_matrix(box, (cw, ch))
-    flags = cv2.INTER_NEAREST if interpolation == "nearest" else cv2.INTER_LINEAR
-    # warpAffine without WARP_INVERSE_MAP inverts M itself: frame pixel -> crop pixel.
-    return cv2.warpAffine(crop, M, frame_size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+def frame_to_crop_matrix(box, size: tuple[int, int]) -> np.ndarray:
+    """(2, 3) affine from full-frame pixel centres ``(u, v)`` to crop pixel centres ``(a, b)``: the inverse of
+    :func:`crop_to_frame_matrix`, ``a = (u + 0.5 - x0) / sx - 0.5`` with ``sx = (x1 - x0) / cw``."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    sx, sy = (x1 - x0) / size[0], (y1 - y0) / size[1]
+    return np.array([[1 / sx, 0, (0.5 - x0) / sx - 0.5], [0, 1 / sy, (0.5 - y0) / sy - 0.5]], dtype=np.float64)
+
+
+def paste_back(crop_map: np.ndarray, box, frame_shape: tuple[int, int], crop_mask: np.ndarray | None = None
+               ) -> tuple[np.ndarray, tuple[slice, slice]]:
+    """Inverse of the crop: resample a crop-space map onto the frame pixels its box covers (bilinear).
+
+    Parameters
+    ----------
+    crop_map : (ch, cw) float32 values in crop space (e.g. predicted thickness, metres)
+    box : (x0, y0, x1, y1) pixel-corner crop box in the frame
+    frame_shape : (H, W) of the frame
+    crop_mask : optional (ch, cw) silhouette in crop space; interpolation then uses only its pixels (the crop
+        rule: object values come from object pixels), falling back to the nearest crop pixel where none is near
+
+    Returns
+    -------
+    values : (Hw, Ww) float32 for the frame window ``window``; frame pixels whose centre lies outside the box are NaN
+    window : (rows, cols) slices of the frame that ``values`` covers (empty if the box misses the frame)
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    H, W = frame_shape
+    ua, ub = max(int(np.floor(x0)), 0), min(int(np.ceil(x1)), W)
+    va, vb = max(int(np.floor(y0)), 0), min(int(np.ceil(y1)), H)
+    window = (slice(va, max(vb, va)), slice(ua, max(ub, ua)))
+    if ub <= ua or vb <= va:
+        return np.zeros((0, 0), np.float32), window
+    h, w = crop_map.shape
+    M = frame_to_crop_matrix(box, (w, h))
+    M[:, 2] += M[:, :2] @ np.array([ua, va], dtype=np.float64)  # window pixel (0, 0) is frame pixel (ua, va)
+    size = (ub - ua, vb - va)
+
+    def warp(img, interp):
+        return cv2.warpAffine(np.ascontiguousarray(img, dtype=np.float32), M, size,
+                              flags=interp | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+
+    if crop_mask is None:
+        values = warp(crop_map, cv2.INTER_LINEAR)
+    else:
+        cm = np.asarray(crop_mask, dtype=np.float32)
+        num, den = warp(crop_map * cm, cv2.INTER_LINEAR), warp(cm, cv2.INTER_LINEAR)
+        values = np.where(den > 1e-3, num / np.maximum(den, 1e-3), warp(crop_map, cv2.INTER_NEAREST))
+    uu = np.arange(ua, ub) + 0.5
+    vv = np.arange(va, vb) + 0.5
+    inside = ((vv >= y0) & (vv < y1))[:, None] & ((uu >= x0) & (uu < x1))[None, :]
+    return np.where(inside, values, np.nan).astype(np.float32), window
+
+
+def resample_over(values: np.ndarray, region: np.ndarray, box, size: tuple[int, int],
+                  min_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear resample of ``values`` that uses only the pixels of ``region`` (normalised by their weight).
+
+    values : (H, W) float; region : (H, W) bool. Returns ``(out, weight)``, both (ch, cw) float32: ``weight``
+    is the bilinear weight of the region's taps (1 inside it, 0 away from it) and ``out`` the weighted mean of
+    the region's values, 0 where ``weight <= min_weight``. No value from outside ``region`` ever enters.
+    """
+    r = np.asarray(region, dtype=np.float32)
+    num = crop_and_resize(np.where(region, values, 0).astype(np.float32), box, size, "linear")
+    den = crop_and_resize(r, box, size, "linear")
+    ok = den > max(min_weight, 1e-6)
+    return np.where(ok, num / np.maximum(den, 1e-6), 0.0).astype(np.float32), den
+
+
+def crop_thickness(thickness: np.ndarray, silhouette: np.ndarray, box, size: tuple[int, int],
+                   crop_mask: np.ndarray | None = None) -> np.ndarray:
+    """(ch, cw) float32 m thickness crop that respects the silhouette.
+
+    thickness : (H, W) float32 m full frame; silhouette : (H, W) bool of the object. Resampled over object
+    pixels only, so edge pixels keep the object's thickness instead of blending with the zeros around it, and
+    exactly 0 wherever the crop's mask (``crop_mask``, default :func:`crop_mask` of ``silhouette``) is 0.
+    """
+    m = crop_mask_of(silhouette, box, size) if crop_mask is None else crop_mask
+    out, _ = resample_over(thickness, silhouette, box, size)
+    return np.where(m > 0, out, 0.0).astype(np.float32)
+
+
+def crop_depth(depth: np.ndarray, silhouette: np.ndarray, box, size: tuple[int, int],
+               crop_mask: np.ndarray | None = None) -> np.ndarray:
+    """(ch, cw) float32 m depth crop resampled per region: no pixel mixes the object's and the background's depth.
+
+    depth : (H, W) float32 m, 0 = missing; silhouette : (H, W) bool of the object. Crop pixels inside the crop
+    mask take the hole-aware bilinear mean of the object's valid pixels, the others that of the background's
+    valid pixels; a crop pixel whose taps in its own region are mostly holes stays 0 (as in the
+    ``"depth"`` mode of :func:`crop_and_resize`), so holes never blend into fake depths either.
+    """
+    m = crop_mask_of(silhouette, box, size) if crop_mask is None else crop_mask
+    valid = depth > 0
+    out = np.zeros(m.shape, np.float32)
+    for region, sel in ((silhouette, m > 0), (~silhouette, m == 0)):
+        mean, w_valid = resample_over(depth, region & valid, box, size)
+        w_region = crop_and_resize(np.asarray(region, np.float32), box, size, "linear")
+        keep = sel & (w_valid >= 0.5 * w_region) & (w_valid > 0)
+        out[keep] = mean[keep]
+    return out
+
+
+def crop_mask_of(silhouette: np.ndarray, box, size: tuple[int, int]) -> np.ndarray:
+    """(ch, cw) uint8 crop mask of an (H, W) bool silhouette: bilinear coverage >= 0.5."""
+    return crop_and_resize(np.asarray(silhouette, bool), box, size, "mask")
+
+
+def crop_object(box, size: tuple[int, int], silhouette: np.ndarray, rgb: np.ndarray | None = None,
+                depth: np.ndarray | None = None, thickness: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The image fields of one object crop, by the one rule every pipeline (and prediction) uses.
+
+    silhouette : (H, W) bool; rgb : (H, W, 3) uint8 (bilinear); depth : (H, W) float32 m (per region,
+    :func:`crop_depth`); thickness : (H, W) float32 m (object pixels only, :func:`crop_thickness`).
+    Returns ``mask`` (ch, cw) uint8 and those of ``rgb`` (ch, cw, 3) uint8, ``depth``, ``thickness`` (ch, cw)
+    float32 that were given.
+    """
+    silhouette = np.asarray(silhouette, bool)
+    out = {"mask": crop_mask_of(silhouette, box, size)}
+    if rgb is not None:
+        out["rgb"] = crop_and_resize(rgb, box, size, "linear")
+    if depth is not None:
+        out["depth"] = crop_depth(depth, silhouette, box, size, out["mask"])
+    if thickness is not None:
+        out["thickness"] = crop_thickness(thickness, silhouette, box, size, out["mask"])
+    return out
 
 
 def crop_intrinsics(K: np.ndarray, box, size: tuple[int, int]) -> np.ndarray:

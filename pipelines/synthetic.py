@@ -187,10 +187,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     t = time.perf_counter()
     size = ds.crop_size
     sample = {
-        "rgb": crop.crop_and_resize(rgb, box, size, "linear"),
-        "depth": crop.crop_and_resize(depth, box, size, "depth"),
-        "mask": crop.crop_and_resize(silhouette, box, size, "mask"),
-        "thickness": crop.crop_and_resize(full["thickness"], box, size, "linear"),
+        **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"]),
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,
         "world_from_object": scene.objects[0].world_from_object, "background_id": p.background_id,

@@ -145,10 +145,7 @@ class YCBVPipeline:
             size = (c.crop_width, c.crop_height)
             own_thickness = np.where(result.instance == i + 1, result.thickness, 0.0).astype(np.float32)
             samples.append({
-                "rgb": crop.crop_and_resize(frame.rgb, box, size, "linear"),
-                "depth": crop.crop_and_resize(frame.depth_m, box, size, "depth"),
-                "mask": crop.crop_and_resize(silhouette, box, size, "mask"),
-                "thickness": crop.crop_and_resize(own_thickness, box, size, "linear"),
+                **crop.crop_object(box, size, silhouette, rgb=frame.rgb, depth=frame.depth_m, thickness=own_thickness),
                 "object_id": obj.class_index - 1, "crop_box": np.array(box), "K": frame.K,
                 "image_size": np.array([w, h]), "world_from_camera": frame.world_from_camera,
                 "world_from_object": frame.world_from_object(i), "background_id": -1, "seed": 0,

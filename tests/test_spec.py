@@ -44,9 +44,9 @@ def test_crop_box_is_4x3_and_crop_paste_round_trips():
     box2 = (16.0, 8.0, 48.0, 32.0)  # 32 x 24 -> 32 x 24 crop (identity scale)
     c = crop.crop_and_resize(img, box2, (32, 24))
     np.testing.assert_array_equal(c, img[8:32, 16:48])
-    back = crop.paste_back(c, box2, (80, 60))
-    np.testing.assert_array_equal(back[8:32, 16:48], img[8:32, 16:48])
-    assert back[:8].max() == 0 and back[:, :16].max() == 0
+    back, window = crop.paste_back(c, box2, (60, 80))
+    assert window == (slice(8, 32), slice(16, 48))
+    np.testing.assert_array_equal(back, img[8:32, 16:48])
 
 
 def test_crop_intrinsics_project_consistently():

@@ -18,7 +18,7 @@ import yaml
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.config import ConfigError, load_config
 from xsection_toolkit.pipelines import synthetic
-from xsection_toolkit.dataset_spec.crop import crop_and_resize
+from xsection_toolkit.dataset_spec.crop import crop_object
 from xsection_toolkit.pipelines.validate import validate_dataset
 
 pytestmark = pytest.mark.blender
@@ -86,13 +86,10 @@ def test_composited_depth_is_in_front_of_the_background(small_dataset, renderer)
     for index in (0, 5, 9):
         s = synthetic.render_sample(ds, renderer, index)
         m = s["mask"] == 1
-        edge_free = m & np.roll(m, 1, 0) & np.roll(m, -1, 0) & np.roll(m, 1, 1) & np.roll(m, -1, 1)
-        from scipy import ndimage
-
-        # Bilinear resizing blends depth across the silhouette edge (as the paper's crops do): judge the
-        # background away from it.
-        bg = ~ndimage.binary_dilation(m, iterations=2) & (s["depth"] > 0)
-        obj_far = s["depth"][edge_free].max()
+        # Depth is resampled per region (dataset_spec/crop.py), so even the pixels next to the silhouette
+        # keep the background's depth.
+        bg = ~m & (s["depth"] > 0)
+        obj_far = s["depth"][m].max()
         assert s["depth"][bg].min() >= obj_far + config["compose"]["min_gap_m"] - 1e-3
         assert s["params"]["background"] is not None
 
@@ -114,7 +111,8 @@ def test_crops_match_full_frame_renders_at_the_stored_box(small_dataset, rendere
         # And the stored box reproduces the crop from a full-frame render of the same scene.
         p = ds_full.plan(index, a["params"]["attempt"])
         full = renderer.render(ds_full.scene(p)).full_frame()
-        np.testing.assert_allclose(crop_and_resize(full["thickness"], a["crop_box"], (128, 96)), a["thickness"], atol=1e-5)
+        c = crop_object(a["crop_box"], (128, 96), full["instance"] == 1, thickness=full["thickness"])
+        np.testing.assert_allclose(c["thickness"], a["thickness"], atol=1e-5)
 
 
 def test_plan_is_a_pure_function_of_config_and_index(small_dataset):

@@ -20,7 +20,7 @@ from xsection_toolkit.trainer import checkpoint as ckpt_io  # noqa: E402
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, concat, make_loader  # noqa: E402
 from xsection_toolkit.trainer.metrics import ThicknessMetrics, format_table, masked_l2, thickness_metrics  # noqa: E402
 from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
-from xsection_toolkit.trainer.predict import crop_and_resize, paste_crop, predict_frame  # noqa: E402
+from xsection_toolkit.trainer.predict import predict_frame  # noqa: E402
 from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, centre_depth, inpaint_depth, preprocess  # noqa: E402
 from xsection_toolkit.trainer.toydata import write_toy_dataset  # noqa: E402
 from xsection_toolkit.trainer.train import TrainConfig, seed_everything, train, validate  # noqa: E402
@@ -332,33 +332,6 @@ def test_eval_cli_table_json_png(toy, trained, tmp_path, capsys):
 
 
 # -- prediction --------------------------------------------------------------------------------------------
-def test_paste_crop_identity_at_scale_one():
-    rng = np.random.default_rng(0)
-    crop = rng.random((96, 128)).astype(np.float32)
-    box = (37.0, 20.0, 37.0 + 128, 20.0 + 96)
-    values, (rs, cs) = paste_crop(crop, box, (240, 320))
-    assert (rs, cs) == (slice(20, 116), slice(37, 165))
-    np.testing.assert_array_equal(values, crop)
-    # ... and through the crop function itself: crop a frame and paste it back to exactly its pixels.
-    frame = rng.random((240, 320)).astype(np.float32)
-    back, (rs, cs) = paste_crop(crop_and_resize(frame, box, (128, 96), "linear"), box, frame.shape)
-    np.testing.assert_allclose(back, frame[rs, cs], atol=1e-6)
-
-
-def test_paste_crop_inverts_a_scaled_crop():
-    H, W = 480, 640
-    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
-    frame = 0.001 * u - 0.0007 * v + 0.5                 # linear: bilinear resampling reproduces it exactly
-    box = (101.3, 57.8, 101.3 + 213.0, 57.8 + 159.75)    # 4:3, fractional, 1.66x downscale
-    values, (rs, cs) = paste_crop(crop_and_resize(frame, box, (128, 96), "linear"), box, (H, W))
-    uu, vv = u[rs, cs] + 0.5, v[rs, cs] + 0.5
-    inside = (uu >= box[0]) & (uu < box[2]) & (vv >= box[1]) & (vv < box[3])
-    np.testing.assert_array_equal(np.isfinite(values), inside)     # exactly the box's pixels, NaN elsewhere
-    interior = inside & (uu > box[0] + 2) & (uu < box[2] - 2) & (vv > box[1] + 2) & (vv < box[3] - 2)
-    # cv2 interpolates on a 1/32-pixel grid: errors up to slope x 1/32 px per resampling, twice.
-    np.testing.assert_allclose(values[interior], frame[rs, cs][interior], atol=1e-4)
-
-
 class _StubModel(torch.nn.Module):
     """Predicts ``0.01 * (k + 1)`` for the k-th crop of a batch: which object a pixel came from is then visible."""
 

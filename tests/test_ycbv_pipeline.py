@@ -91,9 +91,8 @@ def test_crops_are_pixel_aligned_with_the_label_mask(dataset, fixture_root):
         expected = crop_and_resize(frame.label == cls, r["crop_box"], (128, 96), "mask")
         np.testing.assert_array_equal(r["mask"], expected)
         np.testing.assert_array_equal(r["rgb"], crop_and_resize(frame.rgb, r["crop_box"], (128, 96), "linear"))
-        # Rendered thickness lives on the object: almost all of it inside the real silhouette.
-        t = r["thickness"] > 0
-        assert (t & (r["mask"] == 1)).sum() >= 0.9 * t.sum()
+        # Rendered thickness lives on the object: none of it outside the real silhouette (the crop rule).
+        assert np.count_nonzero(r["thickness"][r["mask"] == 0]) == 0
         assert r["thickness"][r["mask"] == 1].mean() > 0.01
 
 

@@ -6,14 +6,14 @@ Public API (imported lazily, so ``import xsection_toolkit.trainer.cli`` does not
 - :class:`ShardDataset`, :func:`concat` (``data``)
 - :class:`TrainConfig` and ``train.train`` (a submodule of the same name); :func:`evaluate_checkpoint` (``evaluate``)
 - :func:`thickness_metrics`, :class:`ThicknessMetrics`, :func:`masked_l2` (``metrics``)
-- :func:`predict_frame`, :func:`paste_crop`, :func:`predict_crops` (``predict``); :func:`load_model` (``checkpoint``)
+- :func:`predict_frame`, :func:`paste_back` (the crop inverse of ``dataset_spec.crop``), :func:`predict_crops` (``predict``); :func:`load_model` (``checkpoint``)
 """
 
 from importlib import import_module
 
 _WHERE = {
     "XSectionNet": "model", "ShardDataset": "data", "concat": "data", "TrainConfig": "train",
-    "evaluate_checkpoint": "evaluate", "thickness_metrics": "metrics", "ThicknessMetrics": "metrics", "masked_l2": "metrics", "predict_frame": "predict", "paste_crop": "predict",
+    "evaluate_checkpoint": "evaluate", "thickness_metrics": "metrics", "ThicknessMetrics": "metrics", "masked_l2": "metrics", "predict_frame": "predict", "paste_back": "predict",
     "predict_crops": "predict", "load_model": "checkpoint",
 }
 __all__ = sorted(_WHERE)

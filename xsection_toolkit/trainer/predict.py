@@ -2,9 +2,9 @@
 
 For each object: its mask's bounding box is expanded to 4:3 with the dataset pipeline's own crop functions
 (``xsection_toolkit.dataset_spec.crop``, the same margin as the training data: stored in the checkpoint), RGB, depth and mask are
-cropped and resized to 128x96 exactly as the shards were made (RGB bilinear, depth hole-aware, mask by coverage), preprocessed with the training
-code path, and the predicted crop is mapped back with the inverse of the crop transform, restricted to the object's
-mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
+cropped and resized to 128x96 exactly as the shards were made (``crop_object``: RGB bilinear, depth per region and
+hole-aware, mask by coverage), preprocessed with the training code path, and the predicted crop is mapped back
+with the crop's inverse (``paste_back``, interpolating over the crop's mask only), restricted to the object's mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
 the full frame before cropping (``inpaint=True``): inpainting after a bilinear resize would start from values
 already blended with the zeros of the holes.
 """
@@ -18,71 +18,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping
 
-import cv2
 import numpy as np
 import torch
 
 from .preprocess import inpaint_depth, preprocess
 
-# The dataset pipeline's own crop, so prediction crops exactly as the training data was cropped.
-from xsection_toolkit.dataset_spec.crop import crop_and_resize, crop_box_4x3
+# The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
+from xsection_toolkit.dataset_spec.crop import crop_box_4x3, crop_object, paste_back
 
 CROP_SIZE = (128, 96)  # (width, height)
-
-
-def crop_from_frame(box, size: tuple[int, int] = CROP_SIZE) -> np.ndarray:
-    """(2, 3) affine taking frame pixel-centre coordinates ``(u, v)`` to crop pixel-centre coordinates ``(j, i)``.
-
-    ``box`` is ``(x0, y0, x1, y1)`` in pixel-corner coordinates, mapped linearly onto the crop's ``[0, w] x [0, h]``
-    (the shard convention), so ``j = (u + 0.5 - x0) / sx - 0.5`` with ``sx = (x1 - x0) / w``.
-    """
-    x0, y0, x1, y1 = (float(v) for v in box)
-    sx, sy = (x1 - x0) / size[0], (y1 - y0) / size[1]
-    return np.array([[1 / sx, 0, (0.5 - x0) / sx - 0.5], [0, 1 / sy, (0.5 - y0) / sy - 0.5]], dtype=np.float64)
-
-
-def paste_crop(crop_map: np.ndarray, box, frame_shape: tuple[int, int], crop_mask: np.ndarray | None = None
-               ) -> tuple[np.ndarray, tuple[slice, slice]]:
-    """Resample a crop-space map back onto the frame pixels its box covers (bilinear, the inverse of the crop).
-
-    Parameters
-    ----------
-    crop_map : (h, w) float32 values in crop space (e.g. predicted thickness, metres)
-    box : (x0, y0, x1, y1) pixel-corner crop box in the frame
-    frame_shape : (H, W) of the frame
-    crop_mask : optional (h, w) silhouette in crop space; interpolation then uses only its pixels, so background
-        predictions never bleed into the object's border (falls back to the nearest crop pixel where none is near)
-
-    Returns
-    -------
-    values : (Hw, Ww) float32 for the frame window ``window``; frame pixels whose centre lies outside the box are NaN
-    window : (rows, cols) slices of the frame that ``values`` covers (empty if the box misses the frame)
-    """
-    x0, y0, x1, y1 = (float(v) for v in box)
-    H, W = frame_shape
-    ua, ub = max(int(math.floor(x0)), 0), min(int(math.ceil(x1)), W)
-    va, vb = max(int(math.floor(y0)), 0), min(int(math.ceil(y1)), H)
-    window = (slice(va, max(vb, va)), slice(ua, max(ub, ua)))
-    if ub <= ua or vb <= va:
-        return np.zeros((0, 0), np.float32), window
-    h, w = crop_map.shape
-    M = crop_from_frame(box, (w, h))
-    M[:, 2] += M[:, :2] @ np.array([ua, va], dtype=np.float64)  # window pixel (0, 0) is frame pixel (ua, va)
-    size = (ub - ua, vb - va)
-
-    def warp(img, interp):
-        return cv2.warpAffine(np.ascontiguousarray(img, dtype=np.float32), M, size,
-                              flags=interp | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
-
-    values = warp(crop_map, cv2.INTER_LINEAR)
-    if crop_mask is not None:
-        cm = np.asarray(crop_mask, dtype=np.float32)
-        num, den = warp(crop_map * cm, cv2.INTER_LINEAR), warp(cm, cv2.INTER_LINEAR)
-        values = np.where(den > 1e-3, num / np.maximum(den, 1e-3), warp(crop_map, cv2.INTER_NEAREST))
-    uu = np.arange(ua, ub) + 0.5
-    vv = np.arange(va, vb) + 0.5
-    inside = ((vv >= y0) & (vv < y1))[:, None] & ((uu >= x0) & (uu < x1))[None, :]
-    return np.where(inside, values, np.nan).astype(np.float32), window
 
 
 @torch.no_grad()
@@ -163,10 +107,11 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         box = crop_box_4x3(m if boxes is None or i not in boxes else tuple(float(v) for v in boxes[i]), margin)
         crop_boxes[i] = tuple(float(v) for v in box)
         ids.append(i)
-        crops_d.append(crop_and_resize(filled, box, crop_size, "depth"))
-        crops_m.append(crop_and_resize(m, box, crop_size, "mask"))
+        c = crop_object(box, crop_size, m, rgb=None if rgb is None else np.asarray(rgb, np.uint8), depth=filled)
+        crops_d.append(c["depth"])
+        crops_m.append(c["mask"])
         if rgb is not None:
-            crops_c.append(crop_and_resize(np.asarray(rgb, np.uint8), box, crop_size, "linear"))
+            crops_c.append(c["rgb"])
         valid = m & (filled > 0)
         keys.append(float(np.median(filled[valid])) if valid.any() else math.inf)
     thickness, owner = np.zeros((H, W), np.float32), np.zeros((H, W), np.int32)
@@ -179,7 +124,7 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     # Far to near, so nearer objects overwrite farther ones where masks overlap.
     for k in sorted(range(len(ids)), key=lambda k: -keys[k]):
         i = ids[k]
-        values, (rs, cs) = paste_crop(pred[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
+        values, (rs, cs) = paste_back(pred[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
         sel = np.asarray(masks[i], bool)[rs, cs] & np.isfinite(values)
         thickness[rs, cs][sel] = np.maximum(values[sel], 0)
         owner[rs, cs][sel] = i
