@@ -11,6 +11,15 @@ import numpy as np
 from xsection_toolkit.dataset_spec import shards as spec
 
 
+#: A sample whose mask has more than this fraction of pixels with thickness 0 is reported: thickness is
+#: resampled over object pixels only, so a closed, aligned object has thickness on all of its mask (open
+#: meshes, inside-out meshes and misaligned real poses leave gaps).
+MAX_THICKNESS_GAP = 0.10
+#: A synthetic sample needs depth > 0 on at least this fraction of its mask (edge holes are simulated, a
+#: missing object is not).
+MIN_DEPTH_ON_OBJECT = 0.5
+
+
 @dataclass
 class Report:
     problems: list[str] = field(default_factory=list)
@@ -64,8 +73,11 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 if name not in h5.attrs:
                     report.problems.append(f"{where}: missing file attribute '{name}'")
             report.samples += max(n, 0)
+            before = len(report.problems)
             for f in spec.FIELDS:
                 _check_field(h5, f, n, cw, ch, n_objects, where, report)
+            if len(report.problems) == before and n > 0:  # per-sample checks need well-formed fields
+                _check_samples(h5, manifest.get("source"), where, report)
             if "split" in h5:
                 splits = h5["split"][()]
                 counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
@@ -132,12 +144,35 @@ def _check_field(h5, f: spec.Field, n: int, cw: int, ch: int, n_objects: int, wh
         report.problems.append(f"{where}: '{f.name}' above {f.high} in samples {rows} (max {data.max()})")
     if f.name == "object_id" and data.size and data.max() >= n_objects:
         report.problems.append(f"{where}: 'object_id' {data.max()} but the manifest lists {n_objects} objects")
-    if f.name == "thickness" and "mask" in h5:
-        mask = h5["mask"][()] > 0
-        outside = (data > 0) & ~mask
-        if outside.mean() > 0.05:
-            report.warnings.append(f"{where}: 'thickness' non-zero on {100 * outside.mean():.1f}% of pixels outside "
-                                   f"the mask (bilinear edges expected, not this many)")
+
+
+def _rows(bad: np.ndarray) -> list[int]:
+    return np.flatnonzero(bad)[:5].tolist()
+
+
+def _check_samples(h5, source: str | None, where: str, report: Report) -> None:
+    """Per-sample agreement of thickness and depth with the mask (the crop rule of the shard spec)."""
+    mask = h5["mask"][()] > 0
+    thick = h5["thickness"][()]
+    area = mask.sum(axis=(1, 2))
+    empty = area == 0
+    if empty.any():
+        report.problems.append(f"{where}: 'mask' empty in samples {_rows(empty)}")
+    outside = ((thick != 0) & ~mask).sum(axis=(1, 2))
+    if outside.any():
+        report.problems.append(f"{where}: 'thickness' non-zero outside the mask in samples {_rows(outside > 0)} "
+                               f"({int(outside.sum())} px)")
+    gap = ((thick == 0) & mask).sum(axis=(1, 2)) / np.maximum(area, 1)
+    bad = ~empty & (gap > MAX_THICKNESS_GAP)
+    if bad.any():
+        report.problems.append(f"{where}: 'thickness' 0 on more than {MAX_THICKNESS_GAP:.0%} of the mask in samples "
+                               f"{_rows(bad)} (worst {gap.max():.0%})")
+    if source == "synthetic":
+        covered = ((h5["depth"][()] > 0) & mask).sum(axis=(1, 2)) / np.maximum(area, 1)
+        bad = ~empty & (covered < MIN_DEPTH_ON_OBJECT)
+        if bad.any():
+            report.problems.append(f"{where}: 'depth' 0 on more than {1 - MIN_DEPTH_ON_OBJECT:.0%} of the mask in "
+                                   f"samples {_rows(bad)} (worst {1 - covered[~empty].min():.0%})")
 
 
 def cli_add_arguments(p) -> None:

@@ -114,3 +114,83 @@ def test_manifest_refuses_a_shard_whose_data_changed(tiny, tmp_path):
     flip_pixel(copy / "shards" / "shard-00000.h5", "rgb", (0, 10, 10, 1))
     with pytest.raises(spec.SpecError, match=r"shard-00000.h5: data differ .*\['rgb'\]"):
         spec.manifest_entry(copy / "shards" / "shard-00000.h5")
+
+
+# -- crops that respect the silhouette -----------------------------------------------------------------------
+
+
+def test_synthetic_crops_keep_thickness_and_depth_on_their_side_of_the_silhouette(tiny):
+    root, config = tiny
+    for path in spec.shard_paths(root):
+        f = read_fields(path)
+        for i in range(len(f["mask"])):
+            m = f["mask"][i] == 1
+            assert np.count_nonzero(f["thickness"][i][~m]) == 0, f"{path.name} sample {i}: thickness off the mask"
+            depth = f["depth"][i]
+            obj_far = depth[m].max()
+            bg = depth[~m]
+            # The composite puts the background at least min_gap_m behind the object; a blended edge pixel
+            # would sit between the two.
+            halo = (bg > 0) & (bg < obj_far + config["compose"]["min_gap_m"] - 1e-4)
+            assert not halo.any(), f"{path.name} sample {i}: {halo.sum()} background pixels at mixed depths"
+
+
+# -- validate per sample ---------------------------------------------------------------------------------
+
+
+def rewrite_shard(root: Path, shard: int, change) -> Path:
+    """Write a shard again through ``write_shard`` with ``change(samples)`` applied and the manifest updated:
+    a pipeline bug that writes bad data with valid checksums, which only the per-sample checks can catch."""
+    path = spec.shard_paths(root)[shard]
+    with h5py.File(path, "r") as h5:
+        samples = [spec.read_sample(h5, r) for r in range(int(h5.attrs["num_samples"]))]
+        attrs = {k: v for k, v in h5.attrs.items() if k not in ("content_sha256", "field_sha256")}
+        cw, ch = int(h5.attrs["crop_width"]), int(h5.attrs["crop_height"])
+    change(samples)
+    digest = spec.write_shard(path, samples, attrs, cw, ch)
+    manifest = json.loads((root / spec.MANIFEST).read_text())
+    manifest["shards"][shard]["sha256"] = digest
+    (root / spec.MANIFEST).write_text(json.dumps(manifest))
+    return path
+
+
+@pytest.fixture
+def copy_of_tiny(tiny, tmp_path):
+    root, _ = tiny
+    shutil.copytree(root, tmp_path / "copy")
+    return tmp_path / "copy"
+
+
+def test_validate_reports_thickness_outside_the_mask(copy_of_tiny):
+    def ring(samples):
+        m = samples[0]["mask"]
+        ys, xs = np.nonzero(m == 0)
+        samples[0]["thickness"][ys[:3], xs[:3]] = 0.02
+
+    path = rewrite_shard(copy_of_tiny, 1, ring)
+    report = validate_dataset(copy_of_tiny)
+    assert report.problems == [f"{path}: 'thickness' non-zero outside the mask in samples [0] (3 px)"]
+
+
+def test_validate_reports_a_mask_without_thickness(copy_of_tiny):
+    gaps = []
+
+    def open_mesh(samples):  # what an open mesh leaves: the far side of the ray finds no exit
+        m = samples[0]["mask"] == 1
+        ys, xs = np.nonzero(m)
+        samples[0]["thickness"][ys[: len(ys) // 2], xs[: len(ys) // 2]] = 0.0
+        gaps.append(((samples[0]["thickness"] == 0) & m).sum() / m.sum())
+
+    path = rewrite_shard(copy_of_tiny, 0, open_mesh)
+    report = validate_dataset(copy_of_tiny)
+    assert report.problems == [f"{path}: 'thickness' 0 on more than 10% of the mask in samples [0] "
+                               f"(worst {gaps[0]:.0%})"]
+
+
+def test_validate_reports_an_object_without_depth(copy_of_tiny):
+    def no_depth(samples):
+        samples[0]["depth"][samples[0]["mask"] == 1] = 0.0
+
+    path = rewrite_shard(copy_of_tiny, 0, no_depth)
+    report = validate_dataset(copy_of_tiny)
+    assert report.problems == [f"{path}: 'depth' 0 on more than 50% of the mask in samples [0] (worst 100%)"]
