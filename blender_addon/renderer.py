@@ -28,6 +28,7 @@ import numpy as np
 import OpenEXR
 import trimesh
 
+from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import PASSES, Scene, SceneError
 from xsection_toolkit.shaders import ID_STRIDE, THICKNESS_GRAPH
 from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
@@ -95,6 +96,8 @@ class _CachedMesh:
     watertight: bool
     trimesh: trimesh.Trimesh
     last_used: float
+    notes: tuple = ()  # what was fixed when the mesh was loaded (inside-out faces flipped)
+    problem: str = ""  # what is wrong with it (dataset_spec.meshes.SolidCheck.describe), empty for a solid
 
 
 class BlenderRenderer:
@@ -187,11 +190,17 @@ class BlenderRenderer:
             oldest = min(self._meshes, key=lambda k: self._meshes[k].last_used)
             self._drop_mesh(oldest)
         tm, image = _load_trimesh(path, where)
+        check = check_solid(tm)
+        notes = ()
+        if check.inside_out:
+            # A closed mesh wound inwards makes every ray meet a back face first: no depth, no thickness.
+            tm = flip_inside_out(tm)
+            notes = ("mesh is closed but inside-out (normals point inwards); its faces were flipped",)
         data = _blender_mesh(tm, Path(path).stem)
         material = self._surface_material(Path(path).stem, texture, image)
         data.materials.append(material)
         data.use_fake_user = True
-        cached = _CachedMesh(data, material, _is_closed(tm), tm, time.monotonic())
+        cached = _CachedMesh(data, material, check.closed, tm, time.monotonic(), notes, check.describe())
         self._meshes[key] = cached
         return cached
 
@@ -404,6 +413,7 @@ class BlenderRenderer:
         exit_id = (ids // ID_STRIDE).astype(np.int32)
         hit = (z_entry > 0) & (entry_id > 0)
         has_exit = hit & (z_exit > z_entry)
+        backface_first = (z_entry == 0) & (z_exit > 0)
         if "depth" in passes:
             result.depth = np.where(hit, z_entry, 0.0).astype(np.float32)
         if "instance" in passes:
@@ -416,13 +426,20 @@ class BlenderRenderer:
             info = {"name": spec.name, "watertight": cached.watertight, "pixels": int(own.sum()),
                     "pixels_without_exit": int((own & ~has_exit).sum()),
                     "pixels_exit_other_object": int((own & has_exit & (exit_id != i + 1)).sum())}
+            backface = backface_first & (exit_id == i + 1)
+            info["backface_first_px"] = int(backface.sum())
             per_object.append(info)
+            result.warnings.extend(f"objects[{i}] ({spec.mesh}): {note}" for note in cached.notes)
             if not cached.watertight and "thickness" in passes:
-                result.warnings.append(f"objects[{i}] ({spec.mesh}): mesh is not watertight; thickness is "
-                                       f"undefined on it ({info['pixels_without_exit']} of {info['pixels']} "
-                                       f"visible pixels found no exit)")
+                result.warnings.append(f"objects[{i}] ({spec.mesh}): mesh is not watertight ({cached.problem}); "
+                                       f"thickness is undefined on it ({info['pixels_without_exit']} of "
+                                       f"{info['pixels']} visible pixels found no exit)")
+            if info["backface_first_px"]:
+                result.warnings.append(f"objects[{i}] ({spec.mesh}): {info['backface_first_px']} pixels see a back "
+                                       f"face first (open or inside-out mesh, or the camera inside it); depth, "
+                                       f"instance and thickness are 0 there")
         result.stats["objects"] = per_object
-        result.stats["backface_first_px"] = int(((z_entry == 0) & (z_exit > 0)).sum())
+        result.stats["backface_first_px"] = int(backface_first.sum())
 
 
 # -- helpers -----------------------------------------------------------------------------------------
@@ -460,25 +477,16 @@ def _look_from(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def _load_trimesh(path: Path, where: str):
-    """(mesh, texture image or None) read with trimesh: the same vertices the ray-cast oracle sees."""
+    """(mesh, texture image or None) read by the shared reader: the same vertices the ray-cast oracle sees."""
     try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as exc:  # trimesh raises many types for unreadable files
-        raise SceneError(f"{where}: cannot read mesh {path}: {exc}") from exc
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise SceneError(f"{where}: {path} holds no triangles")
+        loaded = read_mesh(path)
+    except MeshError as exc:
+        raise SceneError(f"{where}: {exc}") from exc
     image = None
     visual = loaded.visual
     if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None:
         image = getattr(visual.material, "image", None) or getattr(visual.material, "baseColorTexture", None)
     return loaded, image
-
-
-def _is_closed(tm: trimesh.Trimesh) -> bool:
-    # UV seams duplicate vertices in OBJ files; closedness is a property of positions only.
-    welded = tm.copy()
-    welded.merge_vertices(merge_tex=True, merge_norm=True)
-    return bool(welded.is_watertight)
 
 
 def _blender_mesh(tm: trimesh.Trimesh, name: str):

@@ -87,6 +87,10 @@ def check_intrinsics(K: np.ndarray, width: int, height: int, where: str = "camer
         raise CameraError(f"{where}.K: expected [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew), got {K.tolist()}")
     if int(width) != width or int(height) != height or width < 1 or height < 1:
         raise CameraError(f"{where}.width/height: must be positive integers, got {width}x{height}")
+    # Pixel centres sit at integers, so the image spans [-0.5, W - 0.5] x [-0.5, H - 0.5].
+    if not (-0.5 <= K[0, 2] <= width - 0.5 and -0.5 <= K[1, 2] <= height - 0.5):
+        raise CameraError(f"{where}.K: principal point (cx, cy) = ({K[0, 2]}, {K[1, 2]}) lies outside the "
+                          f"{width}x{height} image")
 
 
 def check_pose(T: np.ndarray, where: str) -> np.ndarray:

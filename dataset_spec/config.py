@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.schema import first_error
-from xsection_toolkit.dataset_spec.camera import NYU_K, YCBV_K_0000_0059, scale_intrinsics
+from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
+from xsection_toolkit.dataset_spec.camera import NYU_K, YCBV_K_0000_0059, CameraError, check_intrinsics, scale_intrinsics
 
 SCHEMA_PATH = Path(__file__).with_name("config.schema.json")
 
@@ -27,7 +27,7 @@ DEFAULTS: dict[str, Any] = {
     "lights": {"count": [1, 4], "intensity_w": [10.0, 150.0], "distance_m": [0.6, 2.5], "saturation": [0.0, 0.6],
                "types": ["point", "area", "spot"], "world_strength": [0.05, 0.6]},
     "material": {"hue_shift": [-0.5, 0.5], "value_scale": [0.5, 1.5], "roughness": [0.2, 1.0], "metallic": [0.0, 0.3]},
-    "background": {"type": "procedural", "count": 64, "holes": True},
+    "background": {"type": "procedural", "count": 64, "holes": True},  # + "resize": False (a smaller frame is an error)
     "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
     "crop": {"width": 128, "height": 96, "margin": 1.0},
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None},
@@ -86,16 +86,25 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
     if overrides:
         config = merge(config, overrides)
     validate(config, source)
-    for name in ("distance_m", "elevation_deg", "roll_deg"):
-        lo, hi = config["camera"][name]
+    bad = first_non_finite(config)
+    if bad:
+        raise ConfigError(f"{source}: field '{bad[0]}': {bad[1]} is not a finite number")
+    for section, name in RANGES:
+        lo, hi = config[section][name]
         if lo > hi:
-            raise ConfigError(f"{source}: field 'camera.{name}': low {lo} exceeds high {hi}")
-    if config["lights"]["count"][0] > config["lights"]["count"][1]:
-        raise ConfigError(f"{source}: field 'lights.count': low exceeds high")
+            raise ConfigError(f"{source}: field '{section}.{name}': low {lo} exceeds high {hi}")
+    intrinsics(config, source)
     return config
 
 
-def intrinsics(config: dict) -> np.ndarray:
+#: The ``[low, high]`` fields drawn uniformly per sample; low must not exceed high.
+RANGES = (("camera", "distance_m"), ("camera", "elevation_deg"), ("camera", "roll_deg"),
+          ("object_pose", "scale"), ("lights", "count"), ("lights", "intensity_w"), ("lights", "distance_m"),
+          ("lights", "saturation"), ("lights", "world_strength"), ("material", "hue_shift"),
+          ("material", "value_scale"), ("material", "roughness"), ("material", "metallic"))
+
+
+def intrinsics(config: dict, source: str = "<config>") -> np.ndarray:
     """(3, 3) float64 full-frame K of the configured image size (named cameras scaled from 640x480)."""
     image = config["image"]
     w, h, spec = image["width"], image["height"], image["intrinsics"]
@@ -106,4 +115,9 @@ def intrinsics(config: dict) -> np.ndarray:
                 raise ConfigError(f"field 'image': a named camera needs a 4:3 image, got {w}x{h}")
             K = scale_intrinsics(K, w / 640)
         return K
-    return np.array(spec, dtype=np.float64)
+    K = np.array(spec, dtype=np.float64)
+    try:
+        check_intrinsics(K, w, h, where=f"{source}: field 'image.intrinsics'")
+    except CameraError as exc:
+        raise ConfigError(str(exc)) from exc
+    return K

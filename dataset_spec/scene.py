@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.schema import first_error
+from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
 from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, check_intrinsics, check_pose
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
@@ -90,6 +90,9 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
     problem = first_error(SCHEMA_PATH, data)
     if problem:
         raise SceneError(f"{source}: {problem}")
+    bad = first_non_finite(data)
+    if bad:  # JSON's NaN passes the schema's "number"; a light at NaN silently vanishes
+        raise SceneError(f"{source}: field '{bad[0]}': {bad[1]} is not a finite number")
     base_dir = Path(base_dir)
     cam = data["camera"]
     try:

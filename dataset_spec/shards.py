@@ -62,7 +62,7 @@ FIELDS: tuple[Field, ...] = (
     Field("visible_px", "int32", (), "px", "object pixels in the full frame before cropping", 0),
     Field("sequence", "int32", (), "", "source video (real data), -1 for synthetic", -1),
     Field("frame", "int32", (), "", "source frame (real data), -1 for synthetic", -1),
-    Field("align_median_m", "float32", (), "m", "median |rendered - real depth| on label pixels (real data), NaN for synthetic"),
+    Field("align_median_m", "float32", (), "m", "median |rendered - real depth| over the union of the rendered object and its label, a render miss counting as the real depth (real data), NaN for synthetic"),
     Field("align_p90_m", "float32", (), "m", "90th percentile of the same, NaN for synthetic"),
     Field("params", "json", (), "", "per-sample parameters as JSON: lights, materials, background, ..."),
 )
@@ -322,7 +322,8 @@ def markdown() -> str:
              "DIR/previews/                contact_sheet.png, thickness_histogram.png, stats.json (xsection preview)", "```", "",
              "Manifest fields: `spec_version`, `source` (`synthetic` | `real`), `config`, `config_hash`, `object_names`",
              "(`object_id` indexes it), `crop_width`, `crop_height`, `planned_shards`, `complete`, `num_samples`,",
-             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}}`.", "",
+             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}}`, `warnings` (mesh repairs and renderer",
+             "warnings of the run, also kept per shard in its `warnings` attribute).", "",
              "## Datasets (leading axis N = samples in the shard)", "",
              "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]

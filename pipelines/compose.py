@@ -18,8 +18,17 @@ import numpy as np
 from scipy import ndimage
 
 
-def fit_background(rgb: np.ndarray, depth_m: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """Resize a background frame to the render size (bilinear RGB, nearest depth so holes stay holes)."""
+def fit_background(rgb: np.ndarray, depth_m: np.ndarray, width: int, height: int, allow_upscale: bool = False,
+                   where: str = "background") -> tuple[np.ndarray, np.ndarray]:
+    """Resize a background frame to the render size (bilinear RGB, nearest depth so holes stay holes).
+
+    A frame smaller than the render in either direction is a ``ValueError`` naming ``where`` and both sizes
+    unless ``allow_upscale`` (config ``background.resize: true``): enlarging invents detail and depth.
+    """
+    h0, w0 = rgb.shape[:2]
+    if (w0 < width or h0 < height) and not allow_upscale:
+        raise ValueError(f"{where}: background frame is {w0}x{h0}, smaller than the {width}x{height} camera image; "
+                         f"use backgrounds of at least the image size, or set background.resize: true to enlarge it")
     if rgb.shape[:2] != (height, width):
         rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
         depth_m = cv2.resize(depth_m, (width, height), interpolation=cv2.INTER_NEAREST)

@@ -113,6 +113,22 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
     return dict(stats)
 
 
+#: The shard attribute holding the warnings (JSON list) seen while rendering it: mesh repairs, renderer notes.
+WARNINGS_ATTR = "warnings"
+
+
+def shard_warnings(out: Path, entries: list[dict]) -> list[str]:
+    """The distinct warnings recorded in the listed shards (``WARNINGS_ATTR``), sorted, for the manifest."""
+    import h5py
+    import json
+
+    seen: set[str] = set()
+    for e in entries:
+        with h5py.File(Path(out) / spec.SHARD_DIR / e["file"], "r") as h5:
+            seen.update(json.loads(h5.attrs.get(WARNINGS_ATTR, "[]")))
+    return sorted(seen)
+
+
 def write_manifest(job: ShardJob, out: Path) -> dict:
     """The manifest of every complete shard under ``out``, written atomically; returns it.
 

@@ -5,13 +5,17 @@ Every source returns a list of :class:`ObjectModel`, sorted by name. Mesh coordi
 (Blender's OBJ importer by default turns Y-up into Z-up, i.e. rotates every model 90 degrees about x;
 ``bpy.ops.wm.obj_import(..., forward_axis='Y', up_axis='Z')`` keeps them). trimesh reads them as stored.
 
-Thickness is only defined for closed surfaces, so every model reports ``watertight``: every edge shared by
-exactly two faces, consistently wound, after merging vertices that only differ in UV or normal (textured
-OBJ files split vertices along UV seams; that is not a hole).
+Thickness is only defined for closed surfaces, so every model is checked once when its source is loaded
+(``xsection_toolkit.dataset_spec.meshes``, the same test the renderer uses): ``watertight`` means every edge
+shared by exactly two faces and consistently wound, after merging vertices that only differ in UV or normal
+(textured OBJ files split vertices along UV seams; that is not a hole). :func:`check_models` applies a thickness
+dataset's policy (``objects.repair``): inside-out closed meshes are flipped (by the renderer) with a warning,
+open ones are an error, filled, or skipped.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import tempfile
@@ -24,6 +28,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, fill_open, is_closed_solid, read_mesh  # noqa: F401
 from xsection_toolkit.pipelines import procedural
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
@@ -56,6 +61,10 @@ class ObjectModel:
         Axis-aligned bounding-box size in metres.
     source : str
         ``"embedded"``, ``"ycb"`` or ``"folder"``.
+    inside_out : bool
+        Closed but wound inwards (negative volume); the renderer flips its faces.
+    problem : str
+        What is wrong with the mesh in words (open edges and holes, ...); empty for a solid.
     """
 
     name: str
@@ -64,30 +73,11 @@ class ObjectModel:
     watertight: bool
     extent_m: tuple[float, float, float] | None = None
     source: str = "folder"
+    inside_out: bool = False
+    problem: str = ""
 
 
 # ------------------------------------------------------------------------------------------ reading
-
-
-def read_mesh(path: Path) -> trimesh.Trimesh:
-    """Load ``path`` as one triangle mesh (scenes such as GLB are concatenated); errors name the file."""
-    path = Path(path)
-    try:
-        loaded = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as e:  # trimesh raises many types (ValueError, KeyError, IndexError, ...)
-        raise ObjectSourceError(f"{path}: cannot read mesh ({type(e).__name__}: {e})") from e
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise ObjectSourceError(f"{path}: cannot read mesh (no triangles found)")
-    if not np.all(np.isfinite(loaded.vertices)):
-        raise ObjectSourceError(f"{path}: mesh has NaN or infinite vertex coordinates")
-    return loaded
-
-
-def is_closed_solid(mesh: trimesh.Trimesh) -> bool:
-    """True if ``mesh``'s geometry is watertight and consistently wound, ignoring UV/normal seams."""
-    geom = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.faces), process=False)
-    geom.merge_vertices(merge_tex=True, merge_norm=True)
-    return bool(geom.is_watertight and geom.is_winding_consistent)
 
 
 def _extent(mesh: trimesh.Trimesh) -> tuple[float, float, float]:
@@ -115,8 +105,68 @@ def _mtl_texture(obj_path: Path) -> Path | None:
 
 
 def _model(name: str, mesh_path: Path, texture_path: Path | None, source: str) -> ObjectModel:
-    mesh = read_mesh(mesh_path)
-    return ObjectModel(name, mesh_path, texture_path, is_closed_solid(mesh), _extent(mesh), source)
+    try:
+        mesh = read_mesh(mesh_path)
+    except MeshError as e:
+        raise ObjectSourceError(str(e)) from e
+    check = check_solid(mesh)
+    return ObjectModel(name, mesh_path, texture_path, check.closed, _extent(mesh), source, check.inside_out,
+                       check.describe())
+
+
+REPAIR_CHOICES = ("error", "fill", "skip")
+#: ``objects.repair`` when the config does not say: an open mesh stops a thickness dataset.
+REPAIR_DEFAULT = "error"
+
+
+def repaired_cache_dir() -> Path:
+    """Where :func:`check_models` writes filled meshes: ``$XDG_CACHE_HOME/xsection/repaired``."""
+    return default_cache_dir().parent / "repaired"
+
+
+def check_models(models: list[ObjectModel], repair: str = REPAIR_DEFAULT, cache_dir: Path | None = None
+                 ) -> tuple[list[ObjectModel], list[str]]:
+    """Apply a thickness dataset's mesh policy; returns ``(models to use, warnings naming each file)``.
+
+    Inside-out closed meshes are kept (the renderer flips their faces) with a warning. Open meshes:
+    ``repair="error"`` raises :class:`ObjectSourceError` naming the file and its holes; ``"skip"`` drops them
+    with a warning; ``"fill"`` closes the holes (``trimesh.repair.fill_holes``), checks again, and uses the
+    filled copy (PLY under ``cache_dir``, default :func:`repaired_cache_dir`; UVs and texture are lost), or
+    raises if it is still open.
+    """
+    if repair not in REPAIR_CHOICES:
+        raise ObjectSourceError(f"objects.repair: expected one of {list(REPAIR_CHOICES)}, got {repair!r}")
+    kept, notes = [], []
+    for m in models:
+        if m.inside_out:
+            notes.append(f"{m.mesh_path}: mesh is closed but inside-out (normals point inwards); "
+                         f"its faces are flipped when rendered")
+        if m.watertight:
+            kept.append(m)
+            continue
+        if repair == "error":
+            raise ObjectSourceError(f"{m.mesh_path}: field 'objects': mesh of object {m.name!r} is not a closed "
+                                    f"solid ({m.problem}); thickness is undefined on it. Fix the mesh, or set "
+                                    f"objects.repair to 'fill' or 'skip'")
+        if repair == "skip":
+            notes.append(f"{m.mesh_path}: object {m.name!r} skipped (objects.repair: skip): {m.problem}")
+            continue
+        filled, check = fill_open(read_mesh(m.mesh_path))
+        if not check.solid:
+            raise ObjectSourceError(f"{m.mesh_path}: field 'objects.repair': filling the holes of object {m.name!r} "
+                                    f"left it {check.describe()} (was {m.problem}); fix the mesh or skip it")
+        folder = Path(cache_dir) if cache_dir is not None else repaired_cache_dir()
+        folder.mkdir(parents=True, exist_ok=True)
+        key = hashlib.sha256(Path(m.mesh_path).read_bytes()).hexdigest()[:16]
+        out = folder / f"{Path(m.mesh_path).stem}-{key}-filled.ply"
+        if not out.is_file():
+            _atomic_write(out, filled.export(file_type="ply"))
+        notes.append(f"{m.mesh_path}: object {m.name!r} was {m.problem}; holes filled (objects.repair: fill), "
+                     f"rendered from {out} without its texture")
+        kept.append(ObjectModel(m.name, out, None, True, _extent(filled), m.source))
+    if not kept:
+        raise ObjectSourceError(f"field 'objects': no usable object left after objects.repair: {repair}")
+    return kept, notes
 
 
 def _filter(models: list[ObjectModel], names: Iterable[str] | None, where: str) -> list[ObjectModel]:
@@ -302,7 +352,8 @@ def load_object_source(spec: dict | str) -> list[ObjectModel]:
         return ycb_objects(root) if _looks_like_ycb(root) else mesh_folder_objects(root)
     if not isinstance(spec, dict):
         raise ObjectSourceError(f"objects: expected a mapping or a string, got {type(spec).__name__}")
-    known = {"embedded": {"cache_dir"}, "ycb": {"root"}, "folder": {"root"}}
+    # ``repair`` is the dataset's mesh policy (check_models), not part of where the objects come from.
+    known = {"embedded": {"cache_dir", "repair"}, "ycb": {"root", "repair"}, "folder": {"root", "repair"}}
     kind = spec.get("type")
     if kind not in known:
         raise ObjectSourceError(f"objects.type: expected one of {sorted(known)}, got {kind!r}")

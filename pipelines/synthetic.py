@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -42,13 +43,20 @@ class SyntheticDataset:
 
     def __init__(self, config: dict):
         from .backgrounds import load_background_source
-        from .objects import load_object_source
+        from .objects import REPAIR_DEFAULT, check_models, load_object_source
 
         self.config = config
-        self.objects = load_object_source(config["objects"])
-        if not self.objects:
+        objects = load_object_source(config["objects"])
+        if not objects:
             raise ConfigError("field 'objects': the source holds no objects")
+        # Thickness needs closed outward meshes: checked once here, before anything is rendered.
+        self.objects, self.warnings = check_models(objects, config["objects"].get("repair", REPAIR_DEFAULT))
+        for w in self.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        self._render_warnings: set[str] = set()  # of the shard being rendered
+        self._printed: set[str] = set()
         bg = dict(config["background"])
+        self.background_resize = bool(bg.pop("resize", False))
         self.backgrounds = None
         if bg["type"] != "none":
             if bg["type"] == "procedural":
@@ -63,6 +71,8 @@ class SyntheticDataset:
         self.crop_size = (config["crop"]["width"], config["crop"]["height"])
         self._meshes: dict[int, tuple] = {}
         self._fitted_backgrounds: dict[int, tuple] = {}
+        if self.backgrounds is not None and len(self.backgrounds):
+            self.background(0)  # a frame that does not fit the camera fails here, before any render
 
     def background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m, id) of a background fitted to the render size.
@@ -73,7 +83,8 @@ class SyntheticDataset:
             if len(self._fitted_backgrounds) >= 64:
                 self._fitted_backgrounds.pop(next(iter(self._fitted_backgrounds)))
             bg = self.backgrounds.get(background_id)
-            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height)
+            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.background_resize,
+                                                where=f"{self.backgrounds.name}: {bg.id}: field 'background'")
             self._fitted_backgrounds[background_id] = (rgb, depth, bg.id)
         return self._fitted_backgrounds[background_id]
 
@@ -91,9 +102,9 @@ class SyntheticDataset:
     def _mesh_info(self, object_id: int):
         """(vertices (N, 3) float64 of the mesh, its bounding-box centre (3,))."""
         if object_id not in self._meshes:
-            import trimesh
+            from xsection_toolkit.dataset_spec.meshes import read_mesh
 
-            m = trimesh.load(str(self.objects[object_id].mesh_path), force="mesh", process=False)
+            m = read_mesh(self.objects[object_id].mesh_path)
             self._meshes[object_id] = (np.asarray(m.vertices), np.asarray(m.bounds).mean(axis=0))
         return self._meshes[object_id]
 
@@ -139,14 +150,26 @@ class SyntheticDataset:
     def render_item(self, renderer, index: int, stats: dict) -> list[dict]:
         return [render_sample(self, renderer, index, stats)]
 
+    def note(self, warnings: list[str]) -> None:
+        """Record renderer warnings for the shard being rendered; each is printed to stderr once per process."""
+        for w in warnings:
+            self._render_warnings.add(w)
+            if w not in self._printed:
+                self._printed.add(w)
+                print(f"warning: {w}", file=sys.stderr)
+
     def shard_attrs(self, shard: int) -> dict:
-        return {"object_names": json.dumps([o.name for o in self.objects])}
+        # Called once per shard, after its items: the warnings gathered while rendering it go with it.
+        warnings, self._render_warnings = sorted(self._render_warnings), set()
+        return {"object_names": json.dumps([o.name for o in self.objects]),
+                engine.WARNINGS_ATTR: json.dumps(warnings)}
 
     def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
         return {"name": self.config["name"], "config": self.config, "object_names": [o.name for o in self.objects],
                 "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight}
                             for o in self.objects],
-                "planned_samples": self.num_samples}
+                "planned_samples": self.num_samples,
+                "warnings": sorted(set(self.warnings) | set(engine.shard_warnings(out, entries)))}
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
@@ -158,6 +181,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         scene = ds.scene(p)
         timings["plan"] += time.perf_counter() - t
         result = renderer.render(scene)
+        ds.note(result.warnings)
         timings["render_rgb"] += result.stats.get("rgb_s", 0.0)
         timings["render_data"] += result.stats.get("data_s", 0.0)
         timings["render_build"] += result.stats.get("build_s", 0.0)
@@ -223,13 +247,19 @@ def cli_add_arguments(p) -> None:
 
 
 def config_from_args(args) -> dict:
+    # ``is not None``: 0 is a value (rejected by the schema with the field's name), not "unset".
+    for flag, value in (("--views-per-object", args.views_per_object), ("--samples-per-shard", args.samples_per_shard),
+                        ("--samples", args.samples)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} {value}: must be at least 1")
     overrides: dict = {}
-    if args.views_per_object:
+    if args.views_per_object is not None:
         overrides["views_per_object"] = args.views_per_object
-    if args.samples_per_shard:
+    if args.samples_per_shard is not None:
         overrides["samples_per_shard"] = args.samples_per_shard
-    if args.samples or args.region:
-        overrides["render"] = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v}
+    render = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v is not None}
+    if render:
+        overrides["render"] = render
     return load_config(args.config, overrides)
 
 

@@ -194,3 +194,206 @@ def test_validate_reports_an_object_without_depth(copy_of_tiny):
     path = rewrite_shard(copy_of_tiny, 0, no_depth)
     report = validate_dataset(copy_of_tiny)
     assert report.problems == [f"{path}: 'depth' 0 on more than 50% of the mask in samples [0] (worst 100%)"]
+
+
+# -- meshes ------------------------------------------------------------------------------------------------
+
+W, H = 160, 120
+K = [[150.0, 0.0, 79.5], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]]
+
+
+def camera_at(eye, target=(0.0, 0.0, 0.0)) -> list:
+    from xsection_toolkit.dataset_spec.camera import look_at
+
+    return look_at(list(eye), list(target)).tolist()
+
+
+def one_object_scene(mesh: Path, eye=(0.25, -0.3, 0.3)):
+    from xsection_toolkit.dataset_spec.scene import scene_from_dict
+
+    return scene_from_dict({"camera": {"K": K, "width": W, "height": H, "world_from_camera": camera_at(eye)},
+                            "objects": [{"mesh": str(mesh), "world_from_object": np.eye(4).tolist()}],
+                            "lights": [{"type": "point", "position": [0.4, -0.4, 0.8], "intensity": 40.0}],
+                            "render": {"samples": 2, "seed": 1, "denoise": False}}, source="fault scene")
+
+
+def inside_out_box() -> "trimesh.Trimesh":
+    import trimesh
+
+    box = trimesh.creation.box((0.1, 0.08, 0.06))
+    return trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False)
+
+
+def open_box() -> "trimesh.Trimesh":
+    import trimesh
+
+    box = trimesh.creation.box((0.1, 0.08, 0.06))
+    top = np.flatnonzero(box.face_normals[:, 2] > 0.5)  # the two triangles of the lid
+    return trimesh.Trimesh(box.vertices, np.delete(box.faces, top, axis=0), process=False)
+
+
+def test_inside_out_mesh_is_flipped_and_rendered_with_a_warning(renderer, tmp_path):
+    from xsection_toolkit.dataset_spec.meshes import check_solid, is_closed_solid, read_mesh
+
+    path = tmp_path / "inverted.ply"
+    inside_out_box().export(path)
+    check = check_solid(read_mesh(path))
+    assert check.closed and check.inside_out and not is_closed_solid(read_mesh(path))
+    res = renderer.render(one_object_scene(path))
+    on = res.instance == 1
+    assert on.sum() > 500  # before the fix: instance 0 wherever the RGB showed the box
+    assert np.all(res.depth[on] > 0.3) and res.thickness[on].mean() > 0.03
+    assert res.stats["backface_first_px"] == 0
+    assert res.warnings == [f"objects[0] ({path}): mesh is closed but inside-out (normals point inwards); "
+                            f"its faces were flipped"]
+
+
+def test_back_face_first_pixels_are_a_warning_naming_the_object(renderer, tmp_path):
+    path = tmp_path / "lidless.ply"
+    open_box().export(path)
+    res = renderer.render(one_object_scene(path, eye=(0.0, 0.0, 0.4)))  # looking down into the open box
+    n = res.stats["objects"][0]["backface_first_px"]
+    assert n > 100
+    assert f"objects[0] ({path}): {n} pixels see a back face first (open or inside-out mesh, or the camera " \
+           f"inside it); depth, instance and thickness are 0 there" in res.warnings
+    assert any(w.startswith(f"objects[0] ({path}): mesh is not watertight (open: 4 boundary edges in 1 hole(s))")
+               for w in res.warnings)
+
+
+def mesh_folder(tmp_path: Path, **meshes) -> Path:
+    import trimesh
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    trimesh.creation.box((0.08, 0.06, 0.05)).export(folder / "good.ply")
+    for name, mesh in meshes.items():
+        mesh.export(folder / f"{name}.ply")
+    return folder
+
+
+def folder_config(tmp_path: Path, folder: Path, **objects) -> dict:
+    return load_config(write_config(tmp_path, objects={"type": "folder", "root": str(folder), **objects},
+                                    views_per_object=1, samples_per_shard=2))
+
+
+def test_open_mesh_stops_a_thickness_dataset_naming_file_and_holes(tmp_path):
+    from xsection_toolkit.pipelines.objects import ObjectSourceError
+
+    folder = mesh_folder(tmp_path, lidless=open_box())
+    config = folder_config(tmp_path, folder)
+    with pytest.raises(ObjectSourceError) as err:
+        synthetic.SyntheticDataset(config)
+    assert str(err.value) == (f"{folder / 'lidless.ply'}: field 'objects': mesh of object 'lidless' is not a closed "
+                              f"solid (open: 4 boundary edges in 1 hole(s)); thickness is undefined on it. Fix the "
+                              f"mesh, or set objects.repair to 'fill' or 'skip'")
+    r = xsection("dataset", "--config", str(write_config(tmp_path, objects={"type": "folder", "root": str(folder)})),
+                 "--out", str(tmp_path / "out"), "--quiet")
+    assert r.returncode == 2 and "lidless.ply" in r.stderr and "4 boundary edges" in r.stderr
+    assert not any((tmp_path / "out").rglob("*.h5"))
+
+
+def test_open_mesh_skipped_or_filled_on_request_with_warnings_in_the_manifest(tmp_path, renderer, monkeypatch):
+    folder = mesh_folder(tmp_path, lidless=open_box(), inverted=inside_out_box())
+    lidless = folder / "lidless.ply"
+    skip = folder_config(tmp_path, folder, repair="skip")
+    report = synthetic.run(skip, tmp_path / "skip", progress=False, renderer=renderer)
+    manifest = spec.read_manifest(tmp_path / "skip")
+    assert manifest["object_names"] == ["good", "inverted"] and report["num_samples"] == 2
+    assert f"{lidless}: object 'lidless' skipped (objects.repair: skip): open: 4 boundary edges in 1 hole(s)" \
+        in manifest["warnings"]
+    # The inside-out box is rendered the right way out, and the warning says so twice over: at load, and
+    # from the renderer.
+    assert f"{folder / 'inverted.ply'}: mesh is closed but inside-out (normals point inwards); its faces are " \
+           f"flipped when rendered" in manifest["warnings"]
+    assert any("inside-out" in w and w.startswith("objects[0]") for w in manifest["warnings"])
+    assert validate_dataset(tmp_path / "skip").ok, validate_dataset(tmp_path / "skip").problems
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))  # where filled meshes go
+    fill = load_config(write_config(tmp_path, objects={"type": "folder", "root": str(folder), "repair": "fill"},
+                                    views_per_object=1, samples_per_shard=3))
+    from xsection_toolkit.pipelines import objects as objects_mod
+
+    models, notes = objects_mod.check_models(objects_mod.load_object_source(fill["objects"]), "fill")
+    filled = {m.name: m for m in models}["lidless"]
+    assert filled.watertight and filled.mesh_path.parent == tmp_path / "cache" / "xsection" / "repaired"
+    assert any(n.startswith(f"{lidless}: object 'lidless' was open: 4 boundary edges in 1 hole(s); holes filled")
+               for n in notes)
+    report = synthetic.run(fill, tmp_path / "fill", progress=False, renderer=renderer)
+    assert report["num_samples"] == 3
+    result = validate_dataset(tmp_path / "fill")
+    assert result.ok, result.problems  # thickness on the whole mask of the filled box too
+
+
+# -- bad values ----------------------------------------------------------------------------------------------
+
+
+def test_nan_light_position_in_a_scene_file_names_the_field(tmp_path):
+    from xsection_toolkit.dataset_spec.scene import SceneError, load_scene
+
+    box = tmp_path / "box.ply"
+    import trimesh
+
+    trimesh.creation.box((0.1, 0.1, 0.1)).export(box)
+    scene = {"camera": {"K": K, "width": W, "height": H, "world_from_camera": camera_at((0.3, 0.0, 0.3))},
+             "objects": [{"mesh": "box.ply", "world_from_object": np.eye(4).tolist()}],
+             "lights": [{"type": "point", "position": [0.4, float("nan"), 0.8]}]}
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(scene))  # json writes NaN, and reads it back
+    with pytest.raises(SceneError) as err:
+        load_scene(path)
+    assert str(err.value) == f"{path}: field 'lights[0].position[1]': nan is not a finite number"
+    scene["lights"][0]["position"][1] = -0.4
+    scene["camera"]["K"] = [[150.0, 0.0, 200.0], [0.0, 150.0, 59.5], [0.0, 0.0, 1.0]]  # cx beyond 160 px
+    path.write_text(json.dumps(scene))
+    with pytest.raises(SceneError, match=r"principal point \(cx, cy\) = \(200.0, 59.5\) lies outside the 160x120 image"):
+        load_scene(path)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"lights": {"distance_m": [float("nan"), 2.0]}}, "field 'lights.distance_m[0]': nan is not a finite number"),
+    ({"object_pose": {"scale": [2.0, 1.0]}}, "field 'object_pose.scale': low 2.0 exceeds high 1.0"),
+    ({"material": {"roughness": [0.9, 0.1]}}, "field 'material.roughness': low 0.9 exceeds high 0.1"),
+    ({"image": {"width": 320, "height": 240, "intrinsics": [[300.0, 0, 400.0], [0, 300.0, 120.0], [0, 0, 1]]}},
+     "field 'image.intrinsics'.K: principal point (cx, cy) = (400.0, 120.0) lies outside the 320x240 image"),
+])
+def test_bad_config_values_name_the_field(tmp_path, changes, message):
+    from xsection_toolkit.dataset_spec.config import ConfigError
+
+    path = write_config(tmp_path, **changes)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value) == f"{path}: {message}"
+
+
+@pytest.mark.parametrize("flag", ["--views-per-object", "--samples", "--samples-per-shard"])
+def test_zero_on_the_command_line_is_refused_not_ignored(tmp_path, flag):
+    r = xsection("dataset", "--config", str(write_config(tmp_path)), "--out", str(tmp_path / "out"), flag, "0",
+                 "--quiet")
+    assert r.returncode == 2 and r.stderr.strip() == f"error: {flag} 0: must be at least 1"
+    assert not (tmp_path / "out").exists()
+
+
+def small_background_folder(tmp_path: Path) -> Path:
+    import cv2
+
+    folder = tmp_path / "bg"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "room-color.png"), np.full((120, 160, 3), 90, np.uint8))
+    cv2.imwrite(str(folder / "room-depth.png"), np.full((120, 160), 2000, np.uint16))
+    (folder / "intrinsics.json").write_text(json.dumps({"fx": 75.0, "fy": 75.0, "cx": 79.5, "cy": 59.5}))
+    return folder
+
+
+def test_background_smaller_than_the_camera_is_an_error_unless_resizing_is_asked_for(tmp_path):
+    from xsection_toolkit.pipelines.backgrounds import FolderBackgrounds
+
+    folder = small_background_folder(tmp_path)
+    config = load_config(write_config(tmp_path, background={"type": "folder", "root": str(folder)}))
+    with pytest.raises(ValueError) as err:
+        synthetic.SyntheticDataset(config)
+    assert str(err.value) == (f"{FolderBackgrounds(folder).name}: room: field 'background': background frame is "
+                              f"160x120, smaller than the 320x240 camera image; use backgrounds of at least the "
+                              f"image size, or set background.resize: true to enlarge it")
+    config = load_config(write_config(tmp_path, background={"type": "folder", "root": str(folder), "resize": True}))
+    rgb, depth, _ = synthetic.SyntheticDataset(config).background(0)
+    assert rgb.shape == (240, 320, 3) and depth.shape == (240, 320) and np.all(depth == 2.0)

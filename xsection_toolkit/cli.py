@@ -12,14 +12,16 @@ def _render_scene(args) -> int:
     import numpy as np
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
-    from xsection_toolkit.dataset_spec.scene import load_scene
+    from xsection_toolkit.dataset_spec.scene import SceneError, load_scene
     from xsection_toolkit.dataset_spec.preview import render_previews
 
     out = Path(args.out)
     if out.suffix not in (".npz", ".h5"):
         raise SystemExit(f"--out {out}: use a .npz or .h5 file name")
     scene = load_scene(args.scene)
-    if args.samples:
+    if args.samples is not None:  # 0 is a value to refuse, not "unset"
+        if args.samples < 1:
+            raise SceneError(f"--samples {args.samples}: must be at least 1")
         scene.render.samples = args.samples
     with BlenderRenderer(threads=args.threads) as renderer:
         result = renderer.render(scene, passes=tuple(args.passes) if args.passes else None)
