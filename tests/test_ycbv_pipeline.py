@@ -61,25 +61,61 @@ def test_shards_pass_validate_and_carry_real_metadata(dataset):
         assert h5.attrs["source"] == "real"
 
 
-def test_alignment_is_submillimetre_and_flags_the_wrong_pose(dataset, fixture_root):
-    out, _, _ = dataset
+def test_alignment_is_submillimetre_and_drops_the_wrong_pose_by_default(dataset, fixture_root):
+    out, report, _ = dataset
     _, info = fixture_root
     wrong_class = info["wrong_pose_frames"][WRONG]["class_name"]
     rows = load(out)
     names = spec.read_manifest(out)["object_names"]
-    is_bad = [(int(r["sequence"]), int(r["frame"])) == WRONG and names[int(r["object_id"])] == wrong_class for r in rows]
-    good = [r for r, b in zip(rows, is_bad) if not b]
-    bad = [r for r, b in zip(rows, is_bad) if b]
+    assert not [r for r in rows if (int(r["sequence"]), int(r["frame"])) == WRONG
+                and names[int(r["object_id"])] == wrong_class]
+    assert report["stats"]["objects_rejected_alignment"] == 1
+    assert max(float(r["align_median_m"]) for r in rows) < 1e-3
+    assert min(r["params"]["align_iou"] for r in rows) > 0.95
+
+
+def test_alignment_measures_the_wrong_pose_over_the_union(fixture_root, renderer):
+    """The labels follow the (wrong) annotated pose, as in the real dataset: the depth over the union catches it."""
+    root, info = fixture_root
+    pipeline = YCBVPipeline(root, YCBVConfig(min_align_iou=None, max_align_bad_fraction=None, min_visible_px=100))
+    rows = pipeline.render_frame(renderer, *WRONG, __import__("collections").defaultdict(float))
+    wrong_class = info["wrong_pose_frames"][WRONG]["class_name"]
+    bad = [r for r in rows if r["params"]["class_name"] == wrong_class]
     assert len(bad) == 1
-    assert max(float(r["align_median_m"]) for r in good) < 1e-3
-    assert float(bad[0]["align_median_m"]) > 5e-3
+    assert bad[0]["params"]["align_iou"] > 0.95  # the label agrees with the wrong pose ...
+    assert bad[0]["params"]["align_bad_fraction"] > 0.3  # ... the real depth does not
+    assert float(bad[0]["align_p90_m"]) > 0.05
 
 
-def test_alignment_threshold_filters_the_wrong_pose(fixture_root, tmp_path, renderer):
+def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, renderer):
+    import argparse
+
     root, _ = fixture_root
-    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100, max_align_median_m=0.005)
+    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100, max_align_median_m=0.005,
+                        min_align_iou=None, max_align_bad_fraction=None)
     report = ycbv_pipeline.run(root, config, tmp_path / "filtered", progress=False, renderer=renderer)
     assert report["stats"]["objects_rejected_alignment"] == 1
+    p = argparse.ArgumentParser()
+    ycbv_pipeline.cli_add_arguments(p)
+    args = p.parse_args(["--root", str(root), "--out", "x", "--max-align-median-mm", "0", "--min-align-iou", "0"])
+    config = ycbv_pipeline.config_from_args(args)
+    assert config.max_align_median_m == 0.0 and config.min_align_iou == 0.0  # 0 is a threshold, not "off"
+    assert config.max_align_bad_fraction == 0.2 and config.align_tolerance_m == 0.02
+
+
+def test_a_2cm_pose_error_is_caught_by_default(tmp_path, renderer):
+    root = tmp_path / "ycbv2"
+    info = write_fixture(root, videos=(60,), frames_per_video=2, depth_fn=blender_depth_fn(renderer),
+                         wrong_pose_frames={(60, 2): {"object": 0, "translation_m": (0.02, 0.0, 0.0)}})
+    wrong_class = info["wrong_pose_frames"][(60, 2)]["class_name"]
+    report = ycbv_pipeline.run(root, YCBVConfig(frames_per_video=2, min_visible_px=100), tmp_path / "out",
+                               progress=False, renderer=renderer)
+    rows = load(tmp_path / "out")
+    assert report["stats"]["objects_rejected_alignment"] == 1
+    assert not [r for r in rows if int(r["frame"]) == 2 and r["params"]["class_name"] == wrong_class]
+    kept_in_frame_2 = sum(int(r["frame"]) == 2 for r in rows)
+    assert kept_in_frame_2 == len(info["objects"][(60, 2)]) - 1 - report["stats"].get("objects_rejected_neighbour", 0)
+    assert validate_dataset(tmp_path / "out").ok
 
 
 def test_crops_are_pixel_aligned_with_the_label_mask(dataset, fixture_root):
