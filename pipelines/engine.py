@@ -163,11 +163,60 @@ def _add(total: dict, part: dict) -> None:
         total[k] += v
 
 
-def _worker_init() -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), so a killed or
+    cancelled run leaves no worker rendering and writing shards; exit now if the parent is already gone."""
+    import ctypes
+    import os
+    import signal
+
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the parent check below still runs once
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+def sweep_stale_temporaries(out: Path) -> list[Path]:
+    """Remove ``*.tmp-<pid>`` files under ``out`` and ``out/shards`` whose writing process is gone.
+
+    Only this machine's processes can be checked, so a live pid (or one reused by another process) keeps its
+    file; returns the removed paths.
+    """
+    import os
+    import re
+
+    removed = []
+    for folder in (Path(out), Path(out) / spec.SHARD_DIR):
+        if not folder.is_dir():
+            continue
+        for path in folder.glob("*.tmp-*"):
+            m = re.fullmatch(r".+\.tmp-(\d+)", path.name)
+            if not m:
+                continue
+            try:
+                os.kill(int(m.group(1)), 0)
+                continue  # alive (or someone else's)
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                continue
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
+def _worker_init(parent_pid: int) -> None:
     import os
     import threading
 
     from tqdm import tqdm
+
+    _die_with_parent(parent_pid)
 
     # A spawned worker inherits the parent's sys.path; if the parent had imported bpy, that path starts with
     # Blender's own script folders, whose pure-Python "bpy" would shadow the real module.
@@ -197,13 +246,16 @@ def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, wor
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stats: dict = defaultdict(float)
+    stats["stale_temporaries_removed"] = len(sweep_stale_temporaries(out))
     if workers <= 1 or len(todo) <= 1:
         _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=progress))
     else:
         workers = min(workers, len(todo))
         threads = job.threads or max(1, mp.cpu_count() // workers)
         chunks = [todo[i::workers] for i in range(workers)]
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        import os
+
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             for part in pool.map(_worker, [(factory, out, c, threads, i, progress) for i, c in enumerate(chunks)]):
                 _add(stats, part)
     return _report(job, out, stats, time.perf_counter() - t0)

@@ -266,7 +266,7 @@ def config_from_args(args) -> dict:
 def cli_run(args) -> int:
     config = config_from_args(args)
     report = engine.run_from_args(job(config), args, name=f"xsection-{config['name']}")
-    stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards")}
+    stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards", "stale_temporaries_removed")}
     busy = sum(stages.values()) or 1.0
     print(f"{report['out']}: {report['num_samples']} samples in the manifest"
           f"{'' if report['complete'] else ' (incomplete: some shards not rendered yet)'}; rendered "

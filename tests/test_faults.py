@@ -397,3 +397,71 @@ def test_background_smaller_than_the_camera_is_an_error_unless_resizing_is_asked
     config = load_config(write_config(tmp_path, background={"type": "folder", "root": str(folder), "resize": True}))
     rgb, depth, _ = synthetic.SyntheticDataset(config).background(0)
     assert rgb.shape == (240, 320, 3) and depth.shape == (240, 320) and np.all(depth == 2.0)
+
+
+# -- killed runs ---------------------------------------------------------------------------------------------
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"  # a zombie no longer runs; whoever adopted it reaps it
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_workers_die_with_their_killed_parent_and_the_rerun_sweeps_its_temporaries(tmp_path):
+    import os
+    import signal
+    import time
+
+    cfg = write_config(tmp_path, views_per_object=4, render={"samples": 16, "denoise": False})
+    out = tmp_path / "out"
+    parent = subprocess.Popen([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg),
+                               "--out", str(out), "--workers", "2", "--quiet"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    workers: list[int] = []
+    while time.time() < deadline and parent.poll() is None:
+        workers = [c for c in _children(parent.pid) if "multiprocessing" in Path(f"/proc/{c}/cmdline").read_text()]
+        if len([w for w in workers if "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]) >= 2:
+            break
+        time.sleep(0.2)
+    assert parent.poll() is None and len(workers) >= 2, "the workers never started"
+    time.sleep(3)  # into the workers' Blender start-up and rendering
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.time() + 5
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.1)
+    assert not [w for w in workers if _alive(w)], "workers outlived their parent"
+    # What a kill during a write leaves behind: temporaries of dead processes (and a live one's, to keep).
+    (out / "shards").mkdir(parents=True, exist_ok=True)
+    stale = out / "shards" / f"shard-00001.h5.tmp-{_dead_pid()}"
+    stale.write_bytes(b"half a shard")
+    live = out / "shards" / f"shard-00003.h5.tmp-{os.getpid()}"
+    live.write_bytes(b"being written")
+    r = xsection("dataset", "--config", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists() and live.exists()
+    live.unlink()
+    result = validate_dataset(out)
+    assert result.ok and result.samples == 4, result.problems
