@@ -57,9 +57,11 @@ def shard_path(out: Path, shard: int) -> Path:
     return Path(out) / spec.SHARD_DIR / spec.shard_name(shard)
 
 
-def shard_is_complete(job: ShardJob, out: Path, shard: int) -> bool:
-    """A shard under its final name, of this job's config, with all of its planned items."""
-    return spec.shard_is_current(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(job.shard_items(shard)))
+def shard_is_complete(job: ShardJob, out: Path, shard: int, verify: bool = True) -> bool:
+    """A shard under its final name, of this job's config, with all of its planned items and (``verify``) data
+    that still match the content checksum written with them, so a damaged shard is rendered again."""
+    return spec.shard_is_current(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(job.shard_items(shard)),
+                                 verify=verify)
 
 
 def pending_shards(job: ShardJob, out: Path, shards: Sequence[int] | None = None) -> list[int]:
@@ -111,10 +113,31 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
     return dict(stats)
 
 
+#: The shard attribute holding the warnings (JSON list) seen while rendering it: mesh repairs, renderer notes.
+WARNINGS_ATTR = "warnings"
+
+
+def shard_warnings(out: Path, entries: list[dict]) -> list[str]:
+    """The distinct warnings recorded in the listed shards (``WARNINGS_ATTR``), sorted, for the manifest."""
+    import h5py
+    import json
+
+    seen: set[str] = set()
+    for e in entries:
+        with h5py.File(Path(out) / spec.SHARD_DIR / e["file"], "r") as h5:
+            seen.update(json.loads(h5.attrs.get(WARNINGS_ATTR, "[]")))
+    return sorted(seen)
+
+
 def write_manifest(job: ShardJob, out: Path) -> dict:
-    """The manifest of every complete shard under ``out``, written atomically; returns it."""
+    """The manifest of every complete shard under ``out``, written atomically; returns it.
+
+    ``manifest_entry`` verifies each shard's data against its content checksum before taking the file's sha256,
+    so the manifest never certifies data the engine did not write.
+    """
     out = Path(out)
-    entries = [spec.manifest_entry(shard_path(out, k)) for k in range(job.num_shards) if shard_is_complete(job, out, k)]
+    entries = [spec.manifest_entry(shard_path(out, k)) for k in range(job.num_shards)
+               if shard_is_complete(job, out, k, verify=False)]
     manifest = {
         "spec_version": spec.SPEC_VERSION, "source": job.source, "config_hash": job.config_hash,
         "tool_version": __version__, "crop_width": job.crop_size[0], "crop_height": job.crop_size[1],
@@ -140,11 +163,60 @@ def _add(total: dict, part: dict) -> None:
         total[k] += v
 
 
-def _worker_init() -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Have the kernel SIGKILL this process when its parent dies (Linux ``PR_SET_PDEATHSIG``), so a killed or
+    cancelled run leaves no worker rendering and writing shards; exit now if the parent is already gone."""
+    import ctypes
+    import os
+    import signal
+
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl: the parent check below still runs once
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+
+def sweep_stale_temporaries(out: Path) -> list[Path]:
+    """Remove ``*.tmp-<pid>`` files under ``out`` and ``out/shards`` whose writing process is gone.
+
+    Only this machine's processes can be checked, so a live pid (or one reused by another process) keeps its
+    file; returns the removed paths.
+    """
+    import os
+    import re
+
+    removed = []
+    for folder in (Path(out), Path(out) / spec.SHARD_DIR):
+        if not folder.is_dir():
+            continue
+        for path in folder.glob("*.tmp-*"):
+            m = re.fullmatch(r".+\.tmp-(\d+)", path.name)
+            if not m:
+                continue
+            try:
+                os.kill(int(m.group(1)), 0)
+                continue  # alive (or someone else's)
+            except ProcessLookupError:
+                pass
+            except PermissionError:
+                continue
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
+def _worker_init(parent_pid: int) -> None:
     import os
     import threading
 
     from tqdm import tqdm
+
+    _die_with_parent(parent_pid)
 
     # A spawned worker inherits the parent's sys.path; if the parent had imported bpy, that path starts with
     # Blender's own script folders, whose pure-Python "bpy" would shadow the real module.
@@ -174,13 +246,16 @@ def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, wor
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stats: dict = defaultdict(float)
+    stats["stale_temporaries_removed"] = len(sweep_stale_temporaries(out))
     if workers <= 1 or len(todo) <= 1:
         _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=progress))
     else:
         workers = min(workers, len(todo))
         threads = job.threads or max(1, mp.cpu_count() // workers)
         chunks = [todo[i::workers] for i in range(workers)]
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        import os
+
+        with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
             for part in pool.map(_worker, [(factory, out, c, threads, i, progress) for i, c in enumerate(chunks)]):
                 _add(stats, part)
     return _report(job, out, stats, time.perf_counter() - t0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import sys
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -41,13 +42,20 @@ class SyntheticDataset:
 
     def __init__(self, config: dict):
         from .backgrounds import load_background_source
-        from .objects import load_object_source
+        from .objects import REPAIR_DEFAULT, check_models, load_object_source
 
         self.config = config
-        self.objects = load_object_source(config["objects"])
-        if not self.objects:
+        objects = load_object_source(config["objects"])
+        if not objects:
             raise ConfigError("field 'objects': the source holds no objects")
+        # Thickness needs closed outward meshes: checked once here, before anything is rendered.
+        self.objects, self.warnings = check_models(objects, config["objects"].get("repair", REPAIR_DEFAULT))
+        for w in self.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        self._render_warnings: set[str] = set()  # of the shard being rendered
+        self._printed: set[str] = set()
         bg = dict(config["background"])
+        self.background_resize = bool(bg.pop("resize", False))
         self.backgrounds = None
         if bg["type"] != "none":
             if bg["type"] == "procedural":
@@ -62,6 +70,8 @@ class SyntheticDataset:
         self.crop_size = (config["crop"]["width"], config["crop"]["height"])
         self._meshes: dict[int, tuple] = {}
         self._fitted_backgrounds: dict[int, tuple] = {}
+        if self.backgrounds is not None and len(self.backgrounds):
+            self.background(0)  # a frame that does not fit the camera fails here, before any render
 
     def background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m, id) of a background fitted to the render size.
@@ -72,7 +82,8 @@ class SyntheticDataset:
             if len(self._fitted_backgrounds) >= 64:
                 self._fitted_backgrounds.pop(next(iter(self._fitted_backgrounds)))
             bg = self.backgrounds.get(background_id)
-            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height)
+            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.background_resize,
+                                                where=f"{self.backgrounds.name}: {bg.id}: field 'background'")
             self._fitted_backgrounds[background_id] = (rgb, depth, bg.id)
         return self._fitted_backgrounds[background_id]
 
@@ -93,9 +104,9 @@ class SyntheticDataset:
     def _mesh_info(self, object_id: int):
         """(vertices (N, 3) float64 of the mesh, its bounding-box centre (3,))."""
         if object_id not in self._meshes:
-            import trimesh
+            from xsection_toolkit.dataset_spec.meshes import read_mesh
 
-            m = trimesh.load(str(self.objects[object_id].mesh_path), force="mesh", process=False)
+            m = read_mesh(self.objects[object_id].mesh_path)
             self._meshes[object_id] = (np.asarray(m.vertices), np.asarray(m.bounds).mean(axis=0))
         return self._meshes[object_id]
 
@@ -136,16 +147,28 @@ class SyntheticDataset:
         """The one shard record of sample ``index`` (see :func:`render_sample`)."""
         return [render_sample(self, renderer, index, stats)]
 
+    def note(self, warnings: list[str]) -> None:
+        """Record renderer warnings for the shard being rendered; each is printed to stderr once per process."""
+        for w in warnings:
+            self._render_warnings.add(w)
+            if w not in self._printed:
+                self._printed.add(w)
+                print(f"warning: {w}", file=sys.stderr)
+
     def shard_attrs(self, shard: int) -> dict:
-        """HDF5 attributes of every shard: the object names, as JSON."""
-        return {"object_names": json.dumps([o.name for o in self.objects])}
+        """HDF5 attributes of every shard: the object names and the renderer warnings of its items, as JSON."""
+        # Called once per shard, after its items: the warnings gathered while rendering it go with it.
+        warnings, self._render_warnings = sorted(self._render_warnings), set()
+        return {"object_names": json.dumps([o.name for o in self.objects]),
+                engine.WARNINGS_ATTR: json.dumps(warnings)}
 
     def manifest_extras(self, out: Path, entries: list[dict]) -> dict:
         """Manifest fields of this pipeline: its name, the config, the objects and the planned sample count."""
         return {"name": self.config["name"], "config": self.config, "object_names": [o.name for o in self.objects],
                 "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight}
                             for o in self.objects],
-                "planned_samples": self.num_samples}
+                "planned_samples": self.num_samples,
+                "warnings": sorted(set(self.warnings) | set(engine.shard_warnings(out, entries)))}
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
@@ -157,6 +180,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         scene = ds.scene(p)
         timings["plan"] += time.perf_counter() - t
         result = renderer.render(scene)
+        ds.note(result.warnings)
         timings["render_rgb"] += result.stats.get("rgb_s", 0.0)
         timings["render_data"] += result.stats.get("data_s", 0.0)
         timings["render_build"] += result.stats.get("build_s", 0.0)
@@ -186,10 +210,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     t = time.perf_counter()
     size = ds.crop_size
     sample = {
-        "rgb": crop.crop_and_resize(rgb, box, size, "linear"),
-        "depth": crop.crop_and_resize(depth, box, size, "depth"),
-        "mask": crop.crop_and_resize(silhouette, box, size, "mask"),
-        "thickness": crop.crop_and_resize(full["thickness"], box, size, "linear"),
+        **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"]),
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,
         "world_from_object": scene.objects[0].world_from_object, "background_id": p.background_id,
@@ -227,13 +248,19 @@ def cli_add_arguments(p) -> None:
 
 def config_from_args(args) -> dict:
     """The validated config of ``--config`` with the command-line overrides applied."""
+    # ``is not None``: 0 is a value (rejected by the schema with the field's name), not "unset".
+    for flag, value in (("--views-per-object", args.views_per_object), ("--samples-per-shard", args.samples_per_shard),
+                        ("--samples", args.samples)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} {value}: must be at least 1")
     overrides: dict = {}
-    if args.views_per_object:
+    if args.views_per_object is not None:
         overrides["views_per_object"] = args.views_per_object
-    if args.samples_per_shard:
+    if args.samples_per_shard is not None:
         overrides["samples_per_shard"] = args.samples_per_shard
-    if args.samples or args.region:
-        overrides["render"] = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v}
+    render = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v is not None}
+    if render:
+        overrides["render"] = render
     return load_config(args.config, overrides)
 
 
@@ -241,7 +268,7 @@ def cli_run(args) -> int:
     """Run ``xsection dataset`` with parsed ``args`` and print a summary; returns the exit status."""
     config = config_from_args(args)
     report = engine.run_from_args(job(config), args, name=f"xsection-{config['name']}")
-    stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards")}
+    stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards", "stale_temporaries_removed")}
     busy = sum(stages.values()) or 1.0
     print(f"{report['out']}: {report['num_samples']} samples in the manifest"
           f"{'' if report['complete'] else ' (incomplete: some shards not rendered yet)'}; rendered "
