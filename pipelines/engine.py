@@ -22,6 +22,9 @@ from typing import Any, Callable, Protocol, Sequence
 from xsection_toolkit import __version__
 from xsection_toolkit.dataset_spec import shards as spec
 
+from . import progress as progress_files
+from .progress import TaskProgress
+
 #: The shard attribute that counts the items a shard was rendered from (samples or frames).
 COUNT_ATTR = "num_items"
 
@@ -72,34 +75,58 @@ def pending_shards(job: ShardJob, out: Path, shards: Sequence[int] | None = None
 
 
 def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], renderer=None, threads: int | None = None,
-                  progress: bool = True, position: int = 0) -> dict:
+                  progress: bool = True, position: int = 0, task: str | None = None) -> dict:
     """Render the listed shards that are not complete, in this process; returns the stage timings and counts.
 
     ``renderer``: an open :class:`~xsection_toolkit.blender_addon.renderer.BlenderRenderer`; if None, one is
-    opened for the call (with ``threads``, else the job's) and closed afterwards.
+    opened for the call (with ``threads``, else the job's) and closed afterwards. ``task``: the name of this
+    process's progress file (``out/progress/<task>.json``, see :mod:`.progress`); None writes none.
     """
-    from tqdm import tqdm
-
     job = factory()
     out = Path(out)
     todo = [k for k in shards if not shard_is_complete(job, out, k)]
     stats: dict = defaultdict(float)
     stats["skipped_shards"] = len(shards) - len(todo)
+    total_items = sum(len(job.shard_items(k)) for k in todo)
+    tracker = TaskProgress(out, task, total_items, todo) if task else None
     if not todo:
+        if tracker:
+            tracker.finish()
         return dict(stats)
+    try:
+        stats.update(_render_todo(job, out, todo, renderer, threads, progress, position, total_items, tracker))
+    except BaseException as exc:
+        if tracker:
+            tracker.fail(exc)
+        raise
+    if tracker:
+        tracker.finish()
+    return dict(stats)
+
+
+def _render_todo(job: ShardJob, out: Path, todo: list[int], renderer, threads: int | None, progress: bool,
+                 position: int, total_items: int, tracker: TaskProgress | None) -> dict:
+    from tqdm import tqdm
+
     from xsection_toolkit.blender_addon.renderer import session
 
+    stats: dict = defaultdict(float)
     with session(renderer, threads or job.threads) as renderer:
-        bar = tqdm(total=sum(len(job.shard_items(k)) for k in todo), unit="item",
+        bar = tqdm(total=total_items, unit="item",
                    desc=f"worker {position}" if position else "rendering", position=position, disable=not progress,
                    dynamic_ncols=True, file=sys.stderr)
+        if tracker:
+            tracker.begin_items()
         for k in todo:
             samples: list[dict] = []
             items = job.shard_items(k)
             for item in items:
-                samples.extend(job.render_item(renderer, item, stats))
+                new = job.render_item(renderer, item, stats)
+                samples.extend(new)
                 stats["items"] += 1
                 bar.update(1)
+                if tracker:
+                    tracker.advance(1, len(new))
             t = time.perf_counter()
             attrs = {**job.shard_attrs(k), "source": job.source, "config_hash": job.config_hash,
                      "tool_version": __version__, "blender_version": renderer.blender_version,
@@ -107,6 +134,8 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
             spec.write_shard(shard_path(out, k), samples, attrs, *job.crop_size)
             stats["write"] += time.perf_counter() - t
             stats["samples"] += len(samples)
+            if tracker:
+                tracker.shard_done(k)
         bar.close()
     return dict(stats)
 
@@ -157,7 +186,8 @@ def _worker_init() -> None:
 
 def _worker(args) -> dict:
     factory, out, shards, threads, position, progress = args
-    return render_shards(factory, out, shards, threads=threads, progress=progress, position=position)
+    return render_shards(factory, out, shards, threads=threads, progress=progress, position=position,
+                         task=f"worker-{position}")
 
 
 def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, workers: int = 1,
@@ -174,16 +204,28 @@ def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, wor
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     stats: dict = defaultdict(float)
-    if workers <= 1 or len(todo) <= 1:
-        _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=progress))
-    else:
-        workers = min(workers, len(todo))
-        threads = job.threads or max(1, mp.cpu_count() // workers)
-        chunks = [todo[i::workers] for i in range(workers)]
-        with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
-            for part in pool.map(_worker, [(factory, out, c, threads, i, progress) for i, c in enumerate(chunks)]):
+    progress_files.clear(out)
+    with progress_files.Monitor(out, _count_items(job, todo), bar=progress):
+        if workers <= 1 or len(todo) <= 1:
+            _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=False, task="local"))
+        else:
+            for part in _run_pool(factory, out, todo, min(workers, len(todo)), job.threads):
                 _add(stats, part)
     return _report(job, out, stats, time.perf_counter() - t0)
+
+
+def _count_items(job: ShardJob, shards: Sequence[int]) -> int:
+    return sum(len(job.shard_items(k)) for k in shards)
+
+
+def _run_pool(factory: JobFactory, out: Path, todo: list[int], workers: int, threads: int | None) -> list[dict]:
+    """Render ``todo`` in ``workers`` spawned processes; each writes its progress file, none draws a bar (the
+    caller's :class:`~.progress.Monitor` draws the one total bar)."""
+    threads = threads or max(1, mp.cpu_count() // workers)
+    chunks = [todo[i::workers] for i in range(workers)]
+    with mp.get_context("spawn").Pool(workers, initializer=_worker_init) as pool:
+        pending = pool.map_async(_worker, [(factory, out, c, threads, i, False) for i, c in enumerate(chunks)])
+        return pending.get()
 
 
 @dataclass
