@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast bench demo validate preview clean
+.PHONY: help setup dataset dataset-ycbv lint test test-fast bench demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -15,6 +15,7 @@ help:
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
+	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -49,6 +50,9 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+addon: $(STAMP)
+	$(BIN)/python scripts/build_addon.py $(OUT)/addon
 
 clean:
 	rm -rf $(OUT)
