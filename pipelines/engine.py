@@ -12,6 +12,8 @@ same job and shard ``k`` comes out identical wherever it is rendered.
 from __future__ import annotations
 
 import multiprocessing as mp
+import shlex
+import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -239,17 +241,26 @@ class SlurmOptions:
     mem_gb: float | None = None
 
 
-def _slurm_task(factory: JobFactory, out: Path, shards: list[int], threads: int | None) -> dict:
-    return render_shards(factory, out, shards, threads=threads, progress=False)
+def _slurm_task(factory: JobFactory, out: Path, shards: list[int], threads: int | None, task: str | None = None) -> dict:
+    return render_shards(factory, out, shards, threads=threads, progress=False, task=task)
+
+
+class SlurmRunError(RuntimeError):
+    """Some array tasks of a SLURM run ended without finishing their shards; the message says which and how
+    to finish them."""
 
 
 def run_on_slurm(factory: JobFactory, out: Path, shards: Sequence[int] | None = None,
-                 options: SlurmOptions | None = None, name: str = "xsection") -> dict:
+                 options: SlurmOptions | None = None, name: str = "xsection", progress: bool = True,
+                 command: str | None = None) -> dict:
     """Render the shards as a SLURM array job (one Blender session per task), wait, then write the manifest.
 
     Task ``i`` renders pending shards ``i, i + tasks, ...``; each shard is atomic, so a failed or preempted
     task is finished by running the same command again (complete shards are skipped). Job logs go to
-    ``out/slurm/``.
+    ``out/slurm/``. The wait shows the total progress of all tasks (their progress files) and ends when every
+    task has ended, with or without job accounting on the cluster (:func:`wait_for_slurm_tasks`); if any
+    task ended without its result, :class:`SlurmRunError` names the tasks, the missing shards and
+    ``command`` (default: this process's command line), which finishes them.
     """
     import submitit
 
@@ -273,19 +284,131 @@ def run_on_slurm(factory: JobFactory, out: Path, shards: Sequence[int] | None = 
             params["mem_gb"] = options.mem_gb
         executor.update_parameters(**params)
         threads = job.threads or options.cpus_per_task
-        jobs = executor.map_array(_slurm_task, [factory] * tasks, [out] * tasks, chunks, [threads] * tasks)
-        print(f"submitted SLURM array job {jobs[0].job_id.split('_')[0]} ({tasks} tasks, {len(todo)} shards); "
+        progress_files.clear(out)
+        jobs = executor.map_array(_slurm_task, [factory] * tasks, [out] * tasks, chunks, [threads] * tasks,
+                                  [f"task-{i}" for i in range(tasks)])
+        array_id = jobs[0].job_id.split("_")[0]
+        print(f"submitted SLURM array job {array_id} ({tasks} tasks, {len(todo)} shards); "
               f"logs in {out / 'slurm'}", file=sys.stderr)
-        failures = []
-        for j in jobs:
-            try:
-                _add(stats, j.result())
-            except Exception as exc:  # submitit re-raises the task's exception with its log path
-                failures.append(f"task {j.job_id}: {exc}")
+        with progress_files.Monitor(out, _count_items(job, todo), bar=progress, desc=f"SLURM {array_id}"):
+            outcomes = wait_for_slurm_tasks(jobs)
+        failures = {}
+        for task_id, (outcome, value) in outcomes.items():
+            if outcome == "success":
+                _add(stats, value)
+            else:
+                failures[task_id] = value
         if failures:
             write_manifest(job, out)
-            raise RuntimeError("SLURM tasks failed (complete shards are kept; rerun to finish):\n" + "\n".join(failures))
+            raise SlurmRunError(slurm_failure_message(array_id, failures, pending_shards(job, out, todo),
+                                                      command or shlex.join(["xsection", *sys.argv[1:]])))
     return _report(job, out, stats, time.perf_counter() - t0)
+
+
+def _bounded(cmd: list[str], timeout_s: float) -> subprocess.CompletedProcess | None:
+    """Run a cluster query with a time limit; None if it did not answer (not installed, hung, killed)."""
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    except (subprocess.TimeoutExpired, OSError):
+        return None
+
+
+def slurm_queued_tasks(array_id: str, timeout_s: float = 15.0) -> set[str] | None:
+    """The ``<array>_<task>`` ids still in the queue (pending, running, completing); None if squeue did not
+    answer. A job the controller has already forgotten ("Invalid job id") has no task in the queue."""
+    r = _bounded(["squeue", "--noheader", "--array", "--jobs", array_id, "--format", "%i"], timeout_s)
+    if r is None:
+        return None
+    if r.returncode != 0:
+        return set() if "invalid job id" in r.stderr.lower() else None
+    return {line.strip() for line in r.stdout.splitlines() if line.strip()}
+
+
+def slurm_task_states(array_id: str, timeout_s: float = 15.0) -> dict[str, str]:
+    """``<array>_<task>`` -> state from the accounting database (``sacct``); empty where the cluster keeps no
+    accounting or sacct does not answer."""
+    r = _bounded(["sacct", "--noheader", "--parsable2", "--allocations", "--jobs", array_id,
+                  "--format", "JobID,State"], timeout_s)
+    if r is None or r.returncode != 0:
+        return {}
+    states = {}
+    for line in r.stdout.splitlines():
+        task_id, _, state = line.partition("|")
+        if "[" not in task_id and state:
+            states[task_id.strip()] = state.strip()
+    return states
+
+
+def _read_result(path: Path) -> tuple[str, Any] | None:
+    """submitit's ``(outcome, value)`` result of a task, or None while it does not exist or is half-written."""
+    import pickle
+
+    try:
+        with open(path, "rb") as fh:
+            return pickle.load(fh)
+    except (OSError, EOFError, pickle.UnpicklingError):
+        return None
+
+
+def _log_tail(path: Path) -> str:
+    try:
+        lines = [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1].strip() if lines else ""
+
+
+def wait_for_slurm_tasks(jobs: Sequence, poll_s: float = 2.0, query_timeout_s: float = 15.0,
+                         grace_s: float = 10.0) -> dict[str, tuple[str, Any]]:
+    """Wait until every submitit array task has ended; returns ``task id -> (outcome, value)``.
+
+    ``outcome`` is ``"success"`` (value: the task's return value), ``"error"`` (value: what the task raised)
+    or ``"ended"`` (value: how it ended, for a task that left the queue without a result: killed, cancelled,
+    out of memory or time). A task has ended when submitit's result file exists, or when it has been gone
+    from ``squeue`` for ``grace_s`` without one; ``sacct`` supplies the state where the cluster keeps
+    accounting. Every query has a time limit, so no query and no lost task can make this wait forever.
+    """
+    array_id = jobs[0].job_id.split("_")[0]
+    waiting = {j.job_id: j for j in jobs}
+    outcomes: dict[str, tuple[str, Any]] = {}
+    gone_since: dict[str, float] = {}
+    while waiting:
+        queued = slurm_queued_tasks(array_id, query_timeout_s)
+        states: dict[str, str] | None = None
+        for task_id, j in list(waiting.items()):
+            result = _read_result(j.paths.result_pickle)
+            if result is not None:
+                outcome, value = result
+                outcomes[task_id] = (outcome, value if outcome == "success" else
+                                     f"raised {str(value).strip().splitlines()[-1] if str(value).strip() else value}"
+                                     f" (log: {j.paths.stderr})")
+                del waiting[task_id]
+                continue
+            if queued is None or task_id in queued:
+                gone_since.pop(task_id, None)
+                continue
+            if time.monotonic() - gone_since.setdefault(task_id, time.monotonic()) < grace_s:
+                continue  # submitit writes the result just before the task leaves the queue
+            states = slurm_task_states(array_id, query_timeout_s) if states is None else states
+            state = states.get(task_id)
+            how = (f"ended {state} without a result" if state else
+                   "left the queue without a result (killed, cancelled or out of time or memory; this cluster "
+                   "keeps no job accounting to say which)")
+            last = _log_tail(j.paths.stderr)
+            outcomes[task_id] = ("ended", f"{how} (log: {j.paths.stderr}{'; last line: ' + last if last else ''})")
+            del waiting[task_id]
+        if waiting:
+            time.sleep(poll_s)
+    return outcomes
+
+
+def slurm_failure_message(array_id: str, failures: dict[str, str], missing: Sequence[int], command: str) -> str:
+    lines = [f"SLURM array job {array_id}: {len(failures)} task(s) did not finish:"]
+    lines += [f"  task {task_id}: {why}" for task_id, why in sorted(failures.items())]
+    lines.append(f"shards missing: {', '.join(str(k) for k in missing) or 'none'} "
+                 f"(complete shards are kept; the manifest lists them)")
+    lines.append(f"finish them with the same command: {command}")
+    return "\n".join(lines)
 
 
 def add_run_arguments(p) -> None:
@@ -309,7 +432,10 @@ def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=No
     if args.slurm:
         options = SlurmOptions(args.slurm_tasks, args.slurm_partition, args.slurm_cpus, args.slurm_timeout_min,
                                args.slurm_mem_gb)
-        return run_on_slurm(factory, Path(args.out), args.shards, options, name=name)
+        try:
+            return run_on_slurm(factory, Path(args.out), args.shards, options, name=name, progress=not args.quiet)
+        except SlurmRunError as exc:
+            raise SystemExit(f"error: {exc}") from None
     return run(factory, Path(args.out), args.shards, args.workers, progress=not args.quiet, renderer=renderer)
 
 

@@ -167,7 +167,8 @@ class Monitor:
     def update(self) -> dict:
         with self._lock:
             self.last = read_progress(self.out, self.total)
-            self.bar.update(max(self.last["done"] - self.bar.n, 0))
+            if self.last["done"] > self.bar.n:  # no redraw without progress: a log file gets one line per change
+                self.bar.update(self.last["done"] - self.bar.n)
             if self.last["last_error"]:
                 self.bar.set_postfix_str(f"last error: {self.last['last_error'][:60]}", refresh=False)
             _write_json_atomic(progress_dir(self.out) / TOTAL_FILE, self.last)
