@@ -4,12 +4,15 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
+DATASET ?= $(OUT)/dataset
 WORKERS ?= 1
 
 .PHONY: help setup dataset dataset-ycbv lint test test-fast bench demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
+	@echo "make validate      check every shard of $(DATASET) against the spec (DATASET=... or OUT=...)"
+	@echo "make preview       contact sheet, statistics and per-sample views of $(DATASET)"
 	@echo "make test          run the test suite (real Blender renders, CPU)"
 	@echo "make lint          ruff: pyflakes, import order, docstrings (config in pyproject.toml)"
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
@@ -50,6 +53,13 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+validate: $(STAMP)
+	$(BIN)/xsection validate $(DATASET)
+
+preview: $(STAMP)
+	$(BIN)/xsection preview $(DATASET)
+	$(BIN)/xsection view $(DATASET) --count 4
 
 addon: $(STAMP)
 	$(BIN)/python scripts/build_addon.py $(OUT)/addon

@@ -92,3 +92,37 @@ def render_previews(arrays: dict, out_stem: Path) -> list[Path]:
     for path, img in written:
         write_png(path, img)
     return [p for p, _ in written]
+
+
+def colorbar(vmin: float, vmax: float, height: int, unit: str = "mm", scale: float = 1000.0, width: int = 64,
+             colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """A vertical colour bar, (height, width, 3) uint8 RGB, for values in [vmin, vmax] (in the array's own
+    unit, e.g. metres) labelled at top, middle and bottom in ``unit`` after multiplying by ``scale``."""
+    ramp = np.linspace(1.0, 0.0, max(height, 2))[:, None]
+    bar = cv2.applyColorMap((ramp * 255).astype(np.uint8), colormap)[..., ::-1]
+    out = np.full((height, width, 3), 255, np.uint8)
+    out[:, :12] = np.repeat(bar[:height], 12, axis=1)
+    font, size = cv2.FONT_HERSHEY_SIMPLEX, 0.33
+    for frac, y in ((1.0, 9), (0.5, height // 2 + 3), (0.0, height - 3)):
+        value = (vmin + frac * (vmax - vmin)) * scale
+        text = f"{value:.0f}" if abs(value) >= 10 else f"{value:.2g}"
+        cv2.putText(out, text, (14, y), font, size, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(out, unit, (14, min(height // 4 + 3, height - 14)), font, size, (90, 90, 90), 1, cv2.LINE_AA)
+    return out
+
+
+def with_colorbar(tile: np.ndarray, vmin: float, vmax: float, unit: str = "mm", scale: float = 1000.0) -> np.ndarray:
+    """``tile`` (H, W, 3) with a :func:`colorbar` of its value range on the right."""
+    return np.concatenate([tile, colorbar(vmin, vmax, tile.shape[0], unit, scale)], axis=1)
+
+
+def value_range(values: np.ndarray, percentiles: tuple[float, float] | None = None) -> tuple[float, float]:
+    """(low, high) of the non-zero values (0 means no data), optionally robust percentiles; (0, 1) if none."""
+    nz = values[values > 0]
+    if not nz.size:
+        return 0.0, 1.0
+    if percentiles:
+        lo, hi = np.percentile(nz, percentiles)
+    else:
+        lo, hi = nz.min(), nz.max()
+    return float(lo), float(max(hi, lo + 1e-6))

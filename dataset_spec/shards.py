@@ -125,6 +125,13 @@ def check_sample(sample: Mapping[str, Any], crop_width: int, crop_height: int, w
             raise SpecError(f"{where}: field '{f.name}' contains NaN or infinity")
 
 
+def describe_dataset(ds, field: Field) -> None:
+    """Units travel with the data: the spec's ``units`` ("1" = dimensionless, as in CF/UDUNITS) and a one-line
+    ``description`` on an HDF5 dataset."""
+    ds.attrs["units"] = field.unit or "1"
+    ds.attrs["description"] = field.doc
+
+
 def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str, Any],
                 crop_width: int, crop_height: int) -> str:
     """Write ``samples`` to ``path`` atomically (temporary name, fsync, rename); return its sha256."""
@@ -147,12 +154,12 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
             for f in FIELDS:
                 if f.dtype == "json":
                     data = [json.dumps(s[f.name], sort_keys=True) for s in samples]
-                    h5.create_dataset(f.name, data=np.array(data, dtype=object), dtype=h5py.string_dtype())
+                    describe_dataset(h5.create_dataset(f.name, data=np.array(data, dtype=object), dtype=h5py.string_dtype()), f)
                     continue
                 shape = field_shape(f, crop_width, crop_height)
                 data = np.stack([np.asarray(s[f.name], dtype=f.dtype) for s in samples]) if n else np.zeros((0, *shape), f.dtype)
                 kwargs = {"chunks": (1, *shape), "compression": "lzf"} if f.image and n else {}
-                h5.create_dataset(f.name, data=data, **kwargs)
+                describe_dataset(h5.create_dataset(f.name, data=data, **kwargs), f)
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         digest = sha256_file(tmp)

@@ -36,11 +36,14 @@ def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | No
             s = spec.read_sample(h5, row, ["rgb", "depth", "mask", "thickness", "object_id", "split"])
             valid = s["depth"][s["depth"] > 0]
             lo, hi = (np.percentile(valid, 2), np.percentile(valid, 98)) if valid.size else (0, 1)
+            t_max = max(float(s["thickness"].max()), 1e-3)
             tiles = [s["rgb"], preview.colorize(s["depth"], lo, hi), preview.mask_image(s["mask"]),
-                     preview.colorize(s["thickness"], 0.0, max(float(s["thickness"].max()), 1e-3))]
+                     preview.colorize(s["thickness"], 0.0, t_max)]
             tiles = [cv2.resize(t, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for t in tiles]
             tiles[0] = preview.label(tiles[0], f"{names[int(s['object_id'])]} ({spec.SPLITS[int(s['split'])]})")
-            tiles[3] = preview.label(tiles[3], f"max {1000 * s['thickness'].max():.0f} mm")
+            # Each row has its own ranges, so each colour-mapped tile carries its bar (mm).
+            tiles[1] = preview.with_colorbar(preview.label(tiles[1], f"depth {1000 * lo:.0f}-{1000 * hi:.0f} mm"), lo, hi)
+            tiles[3] = preview.with_colorbar(preview.label(tiles[3], f"thickness 0-{1000 * t_max:.0f} mm"), 0.0, t_max)
             rows.append(preview.hstack(tiles))
         stats = _stats(root, names)
     finally:

@@ -413,3 +413,30 @@ def test_predict_cli_writes_frames(trained, tmp_path):
         assert t.shape == (120, 160) and t.dtype == np.float32 and list(z["ids"]) == [7]
         np.testing.assert_array_equal(z["K"], crop["K"])
     assert (t[inst == 0] == 0).all() and (owner == inst).all() and t[inst == 7].mean() > 0
+
+
+def test_predict_cli_writes_a_png_beside_the_arrays(trained, tmp_path):
+    import argparse
+
+    from xsection_toolkit.trainer.cli import predict_add_arguments, predict_run
+    from xsection_toolkit.trainer.toydata import ellipsoid_crop
+
+    crop = ellipsoid_crop(np.random.default_rng(5), 160, 120)
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    np.savez(frames / "000002.npz", rgb=crop["rgb"], depth=crop["depth"], instance=crop["mask"].astype(np.int32) * 3)
+    p = argparse.ArgumentParser()
+    predict_add_arguments(p)
+    assert predict_run(p.parse_args(["--checkpoint", str(trained["out"] / "best.pt"), "--frames", str(frames),
+                                     "--out", str(tmp_path / "pred"), "--no-progress"])) == 0
+    png = cv2.imread(str(tmp_path / "pred" / "000002.png"))[..., ::-1]
+    assert png.shape[0] == 120 and png.shape[1] > 2 * 160  # RGB | thickness | colour bar
+    np.testing.assert_array_equal(png[:, :160], crop["rgb"])
+    thickness_tile = png[20:, 162:322]  # below the label; off the object the map is black
+    assert (thickness_tile[crop["mask"][20:] == 0] == 0).all() and thickness_tile[crop["mask"][20:] > 0].any()
+
+
+def test_epoch_metrics_print_without_progress_bars(toy, tmp_path, capsys):
+    train(_cfg(toy, tmp_path / "quiet", max_steps=4))  # progress=False; 4 steps = one epoch
+    out = capsys.readouterr().out
+    assert "epoch 1 step 4: train " in out and " rmse " in out, out

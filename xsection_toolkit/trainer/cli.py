@@ -124,6 +124,19 @@ def evaluate_run(args: argparse.Namespace) -> int:
 
 
 # -- predict --------------------------------------------------------------------------------------------------
+def prediction_image(rgb, thickness):
+    """(H, W', 3) uint8: the frame's RGB (if any) beside the predicted thickness (H, W) float32 m, colour-mapped
+    from 0 with a colour bar in mm."""
+    import numpy as np
+
+    from xsection_toolkit.dataset_spec import preview
+
+    top = max(float(np.max(thickness)), 1e-3)
+    tile = preview.with_colorbar(preview.label(preview.colorize(thickness, 0.0, top), f"thickness 0-{1000 * top:.0f} mm"),
+                                 0.0, top)
+    return preview.hstack([np.asarray(rgb, np.uint8)[..., :3], tile]) if rgb is not None else tile
+
+
 def predict_add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = ("Predict full-frame thickness maps. Each input frame is an .npz in the render-scene output format "
                      "(rgb (H,W,3) uint8, depth (H,W) float32 m, instance (H,W) int with 0 = background, K (3,3)); "
@@ -160,6 +173,8 @@ def predict_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .checkpoint import load_model
+    from xsection_toolkit.dataset_spec.preview import write_png
+
     from .predict import load_frame, masks_from_instance, predict_frame, save_prediction
     from .train import pick_device
 
@@ -176,7 +191,8 @@ def predict_run(args: argparse.Namespace) -> int:
                              inpaint=args.inpaint, min_pixels=args.min_pixels, device=device, imagenet_norm=norm,
                              margin=margin)
         save_prediction(out / f"{f.stem}.npz", pred, frame.get("K"))
-    print(f"wrote {len(files)} thickness map(s) to {out}")
+        write_png(out / f"{f.stem}.png", prediction_image(frame.get("rgb"), pred.thickness))
+    print(f"wrote {len(files)} thickness map(s) and PNG(s) to {out}")
     return 0
 
 

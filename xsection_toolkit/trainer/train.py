@@ -320,10 +320,11 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                      "lr": opt.param_groups[0]["lr"], "seconds": round(time.time() - t0, 2)})
         _write_rows(metrics_path, [{k: _fmt(v) for k, v in r.items()} for r in rows])
         training_curves(rows, out / "curves.png")
-        if config.progress:
-            r = rows[-1]
-            tqdm.write(f"epoch {r['epoch']:g} step {step}: train {r['train_loss']:.4g}  val {r['val_loss']:.4g}  "
-                       f"abs_rel {r['val_abs_rel']:.4g}  rmse {r['val_rmse']:.4g} m")
+        # The per-epoch line is the run's record, so it prints with or without bars (tqdm.write keeps bars intact).
+        r = rows[-1]
+        (tqdm.write if config.progress else print)(
+            f"epoch {r['epoch']:g} step {step}: train {r['train_loss']:.4g}  val {r['val_loss']:.4g}  "
+            f"abs_rel {r['val_abs_rel']:.4g}  rmse {r['val_rmse']:.4g} m")
 
     return {"out": str(out), "last": str(last_path), "best": str(best_path) if best_path.exists() else None,
             "step": step, "epoch": epoch, "best_val_loss": best, "val": last_val,

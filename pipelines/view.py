@@ -1,0 +1,151 @@
+"""Look at samples: one PNG per sample with every image field of a shard, colour bars in physical units.
+
+``xsection view SHARD_OR_DIR [--index I ...] [--keys rgb depth ...] [--save DIR]`` writes
+``DIR/<shard>_<row>.png`` per sample: RGB, depth and thickness (colour-mapped, with a colour bar in mm),
+the silhouette, and any other per-pixel dataset the shard holds (colour bar in its ``units`` attribute).
+Samples are numbered in dataset order: a shard's rows, or for a dataset folder the manifest's shards in turn.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from xsection_toolkit.dataset_spec import preview
+from xsection_toolkit.dataset_spec import shards as spec
+
+#: Unit labels of colour bars: (label, factor from the stored unit) by the stored unit.
+_DISPLAY_UNITS = {"m": ("mm", 1000.0)}
+ZOOM = 3
+
+
+def sample_list(source: Path) -> list[tuple[Path, int]]:
+    """(shard path, row) of every sample of a shard file or a dataset folder, in dataset order."""
+    import h5py
+
+    source = Path(source)
+    if source.is_dir():
+        return spec.sample_locations(source)
+    if not source.exists():
+        raise FileNotFoundError(f"{source}: no such shard or dataset folder")
+    try:
+        with h5py.File(source, "r") as h5:
+            n = int(h5.attrs.get("num_samples", len(h5["split"]) if "split" in h5 else 0))
+    except OSError as exc:
+        raise spec.SpecError(f"{source}: not a readable HDF5 shard ({exc})") from exc
+    return [(source, r) for r in range(n)]
+
+
+def image_keys(h5) -> list[str]:
+    """The per-pixel datasets of an open shard: the spec's image fields first, then any other (N, H, W[, C])."""
+    h, w = int(h5.attrs["crop_height"]), int(h5.attrs["crop_width"])
+    spec_keys = [f.name for f in spec.FIELDS if f.image and f.name in h5]
+    extra = sorted(k for k in h5 if k not in spec_keys and isinstance(h5[k].shape, tuple)
+                   and len(h5[k].shape) in (3, 4) and h5[k].shape[1:3] == (h, w))
+    return spec_keys + extra
+
+
+def _unit_of(h5, key: str) -> str:
+    unit = h5[key].attrs.get("units")
+    if unit is None and key in spec.FIELD_BY_NAME:
+        unit = spec.FIELD_BY_NAME[key].unit
+    return unit.decode() if isinstance(unit, bytes) else str(unit or "")
+
+
+def _tile(h5, key: str, row: int) -> np.ndarray:
+    """One field of one sample as an RGB tile, zoomed, titled, with a colour bar where values are physical."""
+    import cv2
+
+    value = np.asarray(h5[key][row])
+    unit = _unit_of(h5, key)
+    title, bar = key, None
+    if value.ndim == 3 and value.shape[2] == 3 and value.dtype == np.uint8:
+        img = value
+    elif key == "mask" or (value.dtype == np.uint8 and value.max() <= 1):
+        img = preview.mask_image(value)
+        title = f"{key} ({int((value > 0).sum())} px)"
+    else:
+        v = value.astype(np.float32) if value.ndim == 2 else value[..., 0].astype(np.float32)
+        lo, hi = preview.value_range(v)
+        if key == "thickness":
+            lo = 0.0  # thickness starts at 0 on the silhouette's rim; the bar shows the absolute scale
+        label, factor = _DISPLAY_UNITS.get(unit, (unit or "value", 1.0))
+        img = preview.colorize(v, lo, hi)
+        title, bar = f"{key} [{label}] {lo * factor:.0f}-{hi * factor:.0f}", (lo, hi, label, factor)
+    img = cv2.resize(img, None, fx=ZOOM, fy=ZOOM, interpolation=cv2.INTER_NEAREST)
+    img = preview.label(img, title)
+    if bar is not None:
+        img = preview.with_colorbar(img, *bar)
+    return img
+
+
+def sample_image(h5, row: int, keys: list[str] | None = None) -> np.ndarray:
+    """(H', W', 3) uint8: the sample's tiles side by side under a header (shard, row, object, split, index)."""
+    import cv2
+
+    keys = keys or image_keys(h5)
+    unknown = [k for k in keys if k not in h5]
+    if unknown:
+        raise spec.SpecError(f"{h5.filename}: no field {unknown[0]!r} (fields: {', '.join(sorted(h5))})")
+    body = preview.hstack([_tile(h5, k, row) for k in keys])
+    names = h5.attrs.get("object_names")
+    obj = int(h5["object_id"][row]) if "object_id" in h5 else -1
+    try:
+        import json
+
+        name = json.loads(names)[obj] if names is not None and obj >= 0 else str(obj)
+    except (ValueError, IndexError, TypeError):
+        name = str(obj)
+    split = spec.SPLITS[int(h5["split"][row])] if "split" in h5 else "?"
+    index = int(h5["sample_index"][row]) if "sample_index" in h5 else row
+    header = np.full((18, body.shape[1], 3), 255, np.uint8)
+    cv2.putText(header, f"{Path(h5.filename).name} row {row}: sample {index}, {name}, {split}", (4, 13),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.concatenate([header, body], axis=0)
+
+
+def write_views(source: Path, indices: list[int] | None = None, keys: list[str] | None = None,
+                save: Path | None = None, count: int = 8) -> list[Path]:
+    """Write one PNG per chosen sample (``indices`` in dataset order; default: the first ``count``) to
+    ``save`` (default: ``<dataset>/previews/view``); returns the written paths."""
+    import h5py
+
+    source = Path(source)
+    samples = sample_list(source)
+    if not samples:
+        raise spec.SpecError(f"{source}: no samples")
+    chosen = list(range(min(count, len(samples)))) if indices is None else list(indices)
+    bad = [i for i in chosen if not 0 <= i < len(samples)]
+    if bad:
+        raise ValueError(f"--index {bad[0]}: {source} has samples 0..{len(samples) - 1}")
+    root = source if source.is_dir() else source.parent.parent
+    save = Path(save) if save else root / "previews" / "view"
+    written = []
+    handles: dict = {}
+    try:
+        for i in chosen:
+            path, row = samples[i]
+            h5 = handles.setdefault(path, h5py.File(path, "r"))
+            target = save / f"{path.stem}_{row:04d}.png"
+            preview.write_png(target, sample_image(h5, row, keys))
+            written.append(target)
+    finally:
+        for h in handles.values():
+            h.close()
+    return written
+
+
+def cli_add_arguments(p) -> None:
+    p.add_argument("source", metavar="SHARD_OR_DIR", help="a shard (.h5) or a dataset folder (with manifest.json)")
+    p.add_argument("--index", type=int, nargs="+", help="sample numbers in dataset order (default: the first --count)")
+    p.add_argument("--count", type=int, default=8, help="samples to show when no --index is given (default 8)")
+    p.add_argument("--keys", nargs="+", help="fields to show (default: every per-pixel field: rgb depth mask thickness ...)")
+    p.add_argument("--save", metavar="DIR", help="output folder (default: DATASET/previews/view)")
+
+
+def cli_run(args) -> int:
+    for path in write_views(Path(args.source), args.index, args.keys, Path(args.save) if args.save else None,
+                            args.count):
+        print(f"wrote {path}")
+    return 0

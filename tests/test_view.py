@@ -1,0 +1,129 @@
+"""Inspection: units on every HDF5 dataset, `xsection view` PNGs with colour bars, the contact sheet's bars,
+and the make targets, on a small dataset rendered with real Blender."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+
+from xsection_toolkit.dataset_spec import preview
+from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.config import load_config
+from xsection_toolkit.pipelines import synthetic, view
+from xsection_toolkit.pipelines.dataset_preview import write_preview
+
+pytestmark = pytest.mark.blender
+REPO = Path(__file__).resolve().parents[1]
+TILE_W, TILE_H = 128 * view.ZOOM, 96 * view.ZOOM
+BAR = 64
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory, renderer):
+    import yaml
+
+    root = tmp_path_factory.mktemp("view")
+    cfg = root / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"objects": {"type": "embedded", "names": ["sugar_box"]}, "views_per_object": 3,
+                                   "samples_per_shard": 2, "image": {"width": 320, "height": 240},
+                                   "render": {"samples": 2, "denoise": False},
+                                   "background": {"type": "procedural", "count": 2}}))
+    synthetic.run(load_config(cfg), root / "data", progress=False, renderer=renderer)
+    return root / "data"
+
+
+def read_png(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path))
+    assert img is not None, path
+    return img[..., ::-1]
+
+
+def test_every_dataset_carries_units_and_a_description(dataset):
+    with h5py.File(spec.shard_paths(dataset)[0]) as h5:
+        for f in spec.FIELDS:
+            assert h5[f.name].attrs["units"] == (f.unit or "1"), f.name
+            assert h5[f.name].attrs["description"] == f.doc and "\n" not in f.doc, f.name
+        assert h5["depth"].attrs["units"] == "m" and h5["thickness"].attrs["units"] == "m"
+        assert h5["object_id"].attrs["units"] == "1"
+
+
+def test_view_writes_one_png_per_sample_with_every_image_field_and_colour_bars(dataset, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "view", str(dataset), "--index", "0", "2",
+                        "--save", str(tmp_path)], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["shard-00000_0000.png", "shard-00001_0000.png"]
+    img = read_png(tmp_path / "shard-00001_0000.png")
+    # Header, then rgb | depth + bar | mask | thickness + bar, 2 px gaps.
+    assert img.shape == (18 + TILE_H, 4 * TILE_W + 2 * BAR + 3 * 2, 3), img.shape
+    with h5py.File(dataset / "shards" / "shard-00001.h5") as h5:
+        rgb, thickness = h5["rgb"][0], h5["thickness"][0]
+    body = img[18:]
+    big = cv2.resize(rgb, None, fx=view.ZOOM, fy=view.ZOOM, interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_array_equal(body[20:, :TILE_W], big[20:])  # below the tile's title
+    t0 = 3 * TILE_W + BAR + 3 * 2  # thickness tile's left edge
+    thick = body[20:, t0:t0 + TILE_W]
+    covered = cv2.resize((thickness > 0).astype(np.uint8), None, fx=view.ZOOM, fy=view.ZOOM,
+                         interpolation=cv2.INTER_NEAREST)[20:]
+    assert (thick[covered == 0] == 0).all() and (thick[covered > 0].max(axis=1) > 0).all()
+    # The bar beside it runs the colour map from the top (max) to the bottom (0 mm).
+    bar = body[:, t0 + TILE_W:t0 + TILE_W + 12]
+    top, bottom = preview.colorize(np.array([[1.0]]), 0.0, 1.0)[0, 0], preview.colorize(np.array([[1e-9]]), 0.0, 1.0)[0, 0]
+    assert np.abs(bar[1, 5].astype(int) - top).max() <= 8 and np.abs(bar[-2, 5].astype(int) - bottom).max() <= 8
+
+
+def test_view_of_one_shard_with_chosen_keys_and_an_extra_field(dataset, tmp_path):
+    shard = tmp_path / "data" / "shards" / "shard-00000.h5"
+    shard.parent.mkdir(parents=True)
+    shutil.copy(spec.shard_paths(dataset)[0], shard)
+    with h5py.File(shard, "a") as h5:
+        ds = h5.create_dataset("normal_z", data=np.random.default_rng(0).random((2, 96, 128)).astype(np.float32))
+        ds.attrs["units"] = "1"
+    (written,) = view.write_views(shard, [1], keys=["depth"])
+    assert written == tmp_path / "data" / "previews" / "view" / "shard-00000_0001.png"
+    assert read_png(written).shape == (18 + TILE_H, TILE_W + BAR, 3)
+    with h5py.File(shard) as h5:
+        assert view.image_keys(h5) == ["rgb", "depth", "mask", "thickness", "normal_z"]
+    paths = view.write_views(shard, save=tmp_path / "all")
+    assert len(paths) == 2 and read_png(paths[0]).shape[1] == 5 * TILE_W + 3 * BAR + 4 * 2
+
+
+def test_view_errors_name_the_file_and_the_field(dataset, tmp_path):
+    shard = spec.shard_paths(dataset)[0]
+    with pytest.raises(spec.SpecError, match=r"shard-00000.h5: no field 'normals'"):
+        view.write_views(shard, [0], keys=["normals"], save=tmp_path)
+    with pytest.raises(ValueError, match=r"--index 7: .* has samples 0..2"):
+        view.write_views(dataset, [7], save=tmp_path)
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "view", str(tmp_path / "nothing.h5")],
+                       capture_output=True, text=True, timeout=60, check=False)
+    assert r.returncode == 2 and "nothing.h5: no such shard" in r.stderr
+
+
+def test_contact_sheet_has_colour_bars_and_ranges(dataset, tmp_path):
+    sheet = read_png(write_preview(dataset, count=3, out_dir=tmp_path)[0])
+    assert sheet.shape[1] == 4 * 256 + 2 * BAR + 3 * 2
+    depth_bar = sheet[:192, 256 + 2 + 256:256 + 2 + 256 + 12]
+    top = preview.colorize(np.array([[1.0]]), 0.0, 1.0)[0, 0]
+    assert np.abs(depth_bar[1, 5].astype(int) - top).max() <= 8
+
+
+def test_make_validate_and_preview_targets(dataset, tmp_path):
+    data = tmp_path / "d"
+    shutil.copytree(dataset, data)
+    r = subprocess.run(["make", "-s", "validate", f"DATASET={data}"], cwd=REPO, capture_output=True, text=True,
+                       timeout=300, check=False)
+    assert r.returncode == 0 and "OK: 2 shards, 3 samples" in r.stdout, r.stdout + r.stderr
+    r = subprocess.run(["make", "-s", "preview", f"OUT={tmp_path}", "DATASET=" + str(data)], cwd=REPO,
+                       capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (data / "previews" / "contact_sheet.png").exists() and len(list((data / "previews" / "view").glob("*.png"))) == 3  # --count 4 of 3 samples
+    # OUT alone names the dataset folder as `make dataset` does: OUT/dataset.
+    r = subprocess.run(["make", "-s", "validate", f"OUT={tmp_path / 'nowhere'}"], cwd=REPO, capture_output=True,
+                       text=True, timeout=120, check=False)
+    assert r.returncode != 0 and str(tmp_path / "nowhere" / "dataset") in r.stdout + r.stderr
