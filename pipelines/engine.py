@@ -340,7 +340,7 @@ def slurm_task_states(array_id: str, timeout_s: float = 15.0) -> dict[str, str]:
 
 
 def _read_result(path: Path) -> tuple[str, Any] | None:
-    """submitit's ``(outcome, value)`` result of a task, or None while it does not exist or is half-written."""
+    """The ``(outcome, value)`` result submitit wrote for a task, or None while it does not exist or is half-written."""
     import pickle
 
     try:
@@ -403,6 +403,7 @@ def wait_for_slurm_tasks(jobs: Sequence, poll_s: float = 2.0, query_timeout_s: f
 
 
 def slurm_failure_message(array_id: str, failures: dict[str, str], missing: Sequence[int], command: str) -> str:
+    """The message of :class:`SlurmRunError`: the tasks and why, the shards missing, the command to finish."""
     lines = [f"SLURM array job {array_id}: {len(failures)} task(s) did not finish:"]
     lines += [f"  task {task_id}: {why}" for task_id, why in sorted(failures.items())]
     lines.append(f"shards missing: {', '.join(str(k) for k in missing) or 'none'} "

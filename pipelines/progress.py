@@ -30,6 +30,7 @@ TOTAL_FILE = "total.json"
 
 
 def progress_dir(out: Path) -> Path:
+    """``out/progress``: the task files and the aggregate."""
     return Path(out) / PROGRESS_DIR
 
 
@@ -59,25 +60,30 @@ class TaskProgress:
             self._t_first = time.time()
 
     def advance(self, items: int = 1, samples: int = 0) -> None:
+        """Count ``items`` rendered items giving ``samples`` samples (written at most every ``min_interval_s``)."""
         self.begin_items()
         self.state["done"] += items
         self.state["samples"] += samples
         self.write(force=False)
 
     def shard_done(self, shard: int) -> None:
+        """Record a shard written under its final name."""
         self.state["shards_done"].append(int(shard))
         self.write()
 
     def fail(self, error: BaseException | str) -> None:
+        """Mark the task failed with the last line of ``error`` as its ``last_error``."""
         text = error if isinstance(error, str) else f"{type(error).__name__}: {error}"
         self.state["state"], self.state["last_error"] = "failed", text.strip().splitlines()[-1] if text.strip() else text
         self.write()
 
     def finish(self) -> None:
+        """Mark the task done."""
         self.state["state"] = "done"
         self.write()
 
     def write(self, force: bool = True) -> None:
+        """Rewrite the file atomically (unless ``force`` is False and the last write is recent)."""
         now = time.time()
         if not force and now - self._last_write < self.min_interval_s:
             return
@@ -139,13 +145,6 @@ def read_progress(out: Path, total: int | None = None) -> dict:
     return aggregate(read_tasks(out), total)
 
 
-def format_eta(seconds: float | None) -> str:
-    if seconds is None:
-        return "ETA unknown"
-    s = int(round(seconds))
-    return f"ETA {s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"ETA {s // 60}:{s % 60:02d}"
-
-
 class Monitor:
     """Follows the task files of a run: one total bar (tqdm, unless ``bar`` is False) and ``total.json``.
 
@@ -165,6 +164,7 @@ class Monitor:
         self._lock = threading.Lock()
 
     def update(self) -> dict:
+        """Read the task files, advance the bar, write ``total.json``; returns the aggregate."""
         with self._lock:
             self.last = read_progress(self.out, self.total)
             if self.last["done"] > self.bar.n:  # no redraw without progress: a log file gets one line per change
@@ -188,6 +188,7 @@ class Monitor:
         self.close()
 
     def close(self) -> dict:
+        """Stop polling, take a last reading and close the bar; returns the final aggregate."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()

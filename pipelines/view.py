@@ -137,6 +137,7 @@ def write_views(source: Path, indices: list[int] | None = None, keys: list[str] 
 
 
 def cli_add_arguments(p) -> None:
+    """The ``xsection view`` options."""
     p.add_argument("source", metavar="SHARD_OR_DIR", help="a shard (.h5) or a dataset folder (with manifest.json)")
     p.add_argument("--index", type=int, nargs="+", help="sample numbers in dataset order (default: the first --count)")
     p.add_argument("--count", type=int, default=8, help="samples to show when no --index is given (default 8)")
@@ -145,6 +146,7 @@ def cli_add_arguments(p) -> None:
 
 
 def cli_run(args) -> int:
+    """``xsection view``: write the PNGs and name them."""
     for path in write_views(Path(args.source), args.index, args.keys, Path(args.save) if args.save else None,
                             args.count):
         print(f"wrote {path}")

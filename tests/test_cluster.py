@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.pipelines.validate import validate_dataset
 
 pytestmark = [pytest.mark.blender, pytest.mark.slurm]

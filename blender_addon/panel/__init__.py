@@ -122,6 +122,7 @@ def read_total(out: str) -> dict | None:
 
 
 def format_eta(seconds) -> str:
+    """``ETA m:ss`` (or ``h:mm:ss``) of a time in seconds; ``ETA --`` while unknown."""
     if seconds is None:
         return "ETA --"
     s = int(round(seconds))
@@ -166,6 +167,7 @@ class Job:
         self.cancelled = False
 
     def poll(self) -> int | None:
+        """The child's exit code, or None while it runs."""
         return self.proc.poll()
 
     def group_alive(self) -> bool:
@@ -280,6 +282,7 @@ def preferences(context):
 
 
 def toolkit_python(context) -> str:
+    """The interpreter the panel runs: the preference if set, else :func:`detect_python`."""
     prefs = preferences(context)
     if prefs is not None and prefs.python:
         return prefs.python
@@ -287,6 +290,7 @@ def toolkit_python(context) -> str:
 
 
 def register() -> None:
+    """Register the preferences, the scene settings, the operators and the panel with Blender."""
     import bpy
 
     def _check_on_edit(self, context):
@@ -415,6 +419,7 @@ def register() -> None:
 
 
 def unregister() -> None:
+    """Cancel running jobs and unregister everything :func:`register` registered."""
     import bpy
 
     for job in list(_jobs.values()):

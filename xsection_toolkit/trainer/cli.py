@@ -172,9 +172,9 @@ def _frame_files(paths) -> list[Path]:
 def predict_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .checkpoint import load_model
     from xsection_toolkit.dataset_spec.preview import write_png
 
+    from .checkpoint import load_model
     from .predict import load_frame, masks_from_instance, predict_frame, save_prediction
     from .train import pick_device
 
