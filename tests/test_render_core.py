@@ -40,6 +40,7 @@ def meshes(tmp_path_factory):
         "cylinder.stl": trimesh.creation.cylinder(radius=0.035, height=0.10, sections=128),
         "torus.ply": trimesh.creation.torus(major_radius=0.05, minor_radius=0.018, major_sections=96, minor_sections=48),
         "open.ply": trimesh.creation.cylinder(radius=0.03, height=0.08, sections=64),
+        "small_sphere.ply": trimesh.creation.icosphere(subdivisions=5, radius=0.02),
     }
     open_mesh = shapes["open.ply"]
     open_mesh.update_faces(np.abs(open_mesh.face_normals[:, 2]) < 0.5)  # drop the caps: an open tube
@@ -67,11 +68,23 @@ def interior(mask: np.ndarray) -> np.ndarray:
     return ndimage.binary_erosion(mask, iterations=2)
 
 
-def assert_close(name, got, want, where):
+# Bounds at the measured precision, with a margin (|error| in metres). Measured with Cycles (bpy 5.0.1, CPU) on
+# these scenes: against the ray-cast oracle, depth and thickness agree to float32 rounding (median <= 0.0001 mm,
+# p99 <= 0.004 mm, the worst being the cylinder's grazing rim); against the analytic shapes the tessellation
+# dominates (sphere thickness median 0.024 mm, p99 0.058 mm; cylinder p99 0.092 mm). Tight on purpose: a constant
+# 0.1 mm thickness or depth bias, or thickness measured along the ray instead of as planar z, must fail.
+ORACLE_TOL = {"median": 0.005e-3, "p99": 0.02e-3}
+ANALYTIC_TOL = {"median": 0.04e-3, "p99": 0.15e-3}
+
+
+def assert_close(name, got, want, where, tol):
     err = np.abs(got[where].astype(np.float64) - want[where])
     assert where.sum() > 50, f"{name}: too few interior pixels ({where.sum()}) to judge"
     med, p99 = np.median(err), np.percentile(err, 99)
-    assert med <= 0.5e-3 and p99 <= 2e-3, f"{name}: |error| median {med * 1e3:.3f} mm, p99 {p99 * 1e3:.3f} mm"
+    print(f"measured {name}: median {med * 1e3:.5f} mm, p99 {p99 * 1e3:.5f} mm, max {err.max() * 1e3:.5f} mm")
+    assert med <= tol["median"] and p99 <= tol["p99"], \
+        f"{name}: |error| median {med * 1e3:.5f} mm, p99 {p99 * 1e3:.5f} mm (bounds {tol['median'] * 1e3:.3f}, " \
+        f"{tol['p99'] * 1e3:.3f} mm)"
 
 
 def iou(a, b):
@@ -153,18 +166,47 @@ def test_single_object_matches_oracle_and_analytic(renderer, meshes, name):
     silhouette = res.instance == 1
     assert iou(silhouette, ref.instance == 1) >= 0.995
     inner = interior(silhouette) & (ref.instance == 1)
-    assert_close(f"{name} depth vs ray-cast", res.depth, ref.depth, inner)
-    assert_close(f"{name} thickness vs ray-cast", res.thickness, ref.thickness, inner)
+    assert_close(f"{name} depth vs ray-cast", res.depth, ref.depth, inner, ORACLE_TOL)
+    assert_close(f"{name} thickness vs ray-cast", res.thickness, ref.thickness, inner, ORACLE_TOL)
     if analytic is not None:
         z, t, hit = analytic()
         assert iou(silhouette, hit) >= 0.99
         inner_a = inner & hit
-        assert_close(f"{name} depth vs analytic", res.depth, z, inner_a)
-        assert_close(f"{name} thickness vs analytic", res.thickness, t, inner_a)
+        assert_close(f"{name} depth vs analytic", res.depth, z, inner_a, ANALYTIC_TOL)
+        assert_close(f"{name} thickness vs analytic", res.thickness, t, inner_a, ANALYTIC_TOL)
     assert not res.warnings
     assert res.stats["objects"][0]["watertight"]
     # Off-object pixels carry nothing.
     assert np.all(res.depth[~silhouette] == 0) and np.all(res.thickness[~silhouette] == 0)
+
+
+def at_pixel(u, v, depth):
+    """World position of the point at planar ``depth`` (m) behind full-frame pixel centre (u, v)."""
+    p = np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]) * depth
+    return tuple(CAM[:3, :3] @ p + CAM[:3, 3])
+
+
+def test_objects_near_the_image_corners_have_planar_thickness(renderer, meshes):
+    """Far off the optical axis the ray is ~4% longer than its planar depth, so thickness along the ray and
+    planar z-thickness differ by about 1 mm on a 4 cm sphere: the bounds here tell them apart."""
+    centres = [at_pixel(16, 14, 0.40), at_pixel(143, 105, 0.40)]
+    objects = [("small_sphere.ply", pose(t=c)) for c in centres]
+    res = renderer.render(scene_from_dict(scene_dict(objects), meshes))
+    ref = oracle(meshes, objects)
+    _, d = camera_rays_world()
+    ray_over_planar = np.linalg.norm(d, axis=-1)
+    for k, c in enumerate(centres, start=1):
+        sil = res.instance == k
+        assert iou(sil, ref.instance == k) >= 0.99, f"instance {k}"
+        z, t, hit = analytic_sphere(c, 0.02)
+        inner = interior(sil) & (ref.instance == k) & hit
+        assert_close(f"corner {k} depth vs ray-cast", res.depth, ref.depth, inner, ORACLE_TOL)
+        assert_close(f"corner {k} thickness vs ray-cast", res.thickness, ref.thickness, inner, ORACLE_TOL)
+        assert_close(f"corner {k} depth vs analytic", res.depth, z, inner, ANALYTIC_TOL)
+        assert_close(f"corner {k} thickness vs analytic", res.thickness, t, inner, ANALYTIC_TOL)
+        # The scene discriminates: along-the-ray thickness would be off by far more than the bounds allow.
+        gap = (ray_over_planar[inner] - 1) * t[inner]
+        assert np.median(gap) > 0.5e-3, f"corner {k}: ray vs planar gap only {np.median(gap) * 1e3:.3f} mm"
 
 
 def test_torus_thickness_is_first_wall_only(renderer, meshes):
@@ -187,8 +229,8 @@ def test_three_overlapping_objects(renderer, meshes):
     for k in (1, 2, 3):
         assert iou(res.instance == k, ref.instance == k) >= 0.99, f"instance {k}"
         inner = interior(res.instance == k) & (ref.instance == k)
-        assert_close(f"object {k} depth", res.depth, ref.depth, inner)
-        assert_close(f"object {k} thickness", res.thickness, ref.thickness, inner)
+        assert_close(f"object {k} depth", res.depth, ref.depth, inner, ORACLE_TOL)
+        assert_close(f"object {k} thickness", res.thickness, ref.thickness, inner, ORACLE_TOL)
     # They overlap in the image: each pair of silhouettes touches, so occlusion ordering was exercised.
     dil = {k: ndimage.binary_dilation(res.instance == k, iterations=2) for k in (1, 2, 3)}
     assert (dil[1] & (res.instance == 2)).any() and (dil[1] & (res.instance == 3)).any()
