@@ -69,6 +69,10 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
                 if counts != entry["splits"]:
                     report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
+    listed_total = sum(e["num_samples"] for e in manifest["shards"])
+    if "num_samples" in manifest and manifest["num_samples"] != listed_total:
+        report.problems.append(f"{root / spec.MANIFEST}: num_samples={manifest['num_samples']}, "
+                               f"its shards hold {listed_total}")
     extra = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.h5") if p.name not in listed)
     if extra:
         report.warnings.append(f"{root / spec.SHARD_DIR}: shards not in the manifest (rerun to finish): {extra}")
@@ -114,7 +118,7 @@ def _check_field(h5, f: spec.Field, n: int, cw: int, ch: int, n_objects: int, wh
         report.problems.append(f"{where}: '{f.name}' above {f.high} in samples {rows} (max {data.max()})")
     if f.name == "object_id" and data.size and data.max() >= n_objects:
         report.problems.append(f"{where}: 'object_id' {data.max()} but the manifest lists {n_objects} objects")
-    if f.name == "thickness" and "mask" in h5:
+    if f.name == "thickness" and "mask" in h5 and h5["mask"].shape == data.shape:  # a bad mask is reported on its own
         mask = h5["mask"][()] > 0
         outside = (data > 0) & ~mask
         if outside.mean() > 0.05:
