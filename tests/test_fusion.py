@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import require
+
 from xsection_toolkit.dataset_spec.camera import CameraError, look_at
 from xsection_toolkit.fusion import (
     FREE,
@@ -694,10 +696,7 @@ def test_synthetic_sphere_thickness_is_the_planar_chord():
 
 
 def test_df_agrees_with_open3d_uniform_tsdf_volume():
-    try:
-        import open3d as o3d
-    except Exception as e:  # ImportError, or OSError for a missing libusb-1.0
-        pytest.skip(f"open3d does not import here ({type(e).__name__}: {e}); install open3d and libusb-1.0-0")
+    o3d = require("open3d", "pip install -e '.[bench]' and the libusb-1.0-0 system package (scripts/system-deps.sh)")
     res, L, origin = 48, 0.72, np.array([-0.36, -0.36, -0.24])
     vs = L / res
     tau = 3 * vs

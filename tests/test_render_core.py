@@ -279,9 +279,13 @@ def test_rgb_is_lit_straight_alpha_and_covers_the_silhouette(renderer, meshes):
     assert np.all(res.alpha[~ndimage.binary_dilation(res.instance == 1, iterations=2)] < 0.01)
     assert res.rgb[inner].mean() > 40  # lit, not black
     # Straight alpha: edge pixels are not darkened towards black relative to the interior.
+    # A lit sphere's rim, antialiased by the pixel filter, surely has partly covered pixels: the check always runs.
     edge = (res.alpha > 0.2) & (res.alpha < 0.8)
-    if edge.sum() > 10:
-        assert res.rgb[edge].mean() > 0.5 * res.rgb[inner].mean()
+    assert edge.sum() > 20, f"only {edge.sum()} partly covered pixels on the sphere's rim"
+    ring = ndimage.binary_dilation(edge, iterations=2) & (res.alpha > 0.99)  # fully covered pixels next to the rim
+    ratio = res.rgb[edge].mean() / res.rgb[ring].mean()
+    # Measured 0.85 over 112 rim pixels; premultiplied colour would darken the rim by about alpha ** (1 / 2.4).
+    assert ratio > 0.5 * res.rgb[inner].mean() / res.rgb[ring].mean() and ratio > 0.75, ratio
 
 
 def test_open_mesh_is_reported_not_watertight(renderer, meshes):

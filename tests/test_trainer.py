@@ -13,8 +13,10 @@ import cv2
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("torchvision")
+from conftest import require  # noqa: E402 - skips here, fails in CI (XSECTION_REQUIRE_ALL) without torch
+
+torch = require("torch", "pip install -e '.[train]'")
+require("torchvision", "pip install -e '.[train]'")
 
 from xsection_toolkit.trainer import checkpoint as ckpt_io  # noqa: E402
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, concat, make_loader  # noqa: E402
