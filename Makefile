@@ -6,11 +6,12 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv test test-fast bench demo validate preview clean
+.PHONY: help setup dataset dataset-ycbv test test-fast mutation-check bench demo validate preview clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
 	@echo "make test          run the test suite (real Blender renders, CPU)"
+	@echo "make mutation-check plant known bugs one at a time; every one must make its tests fail"
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
@@ -39,6 +40,10 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(BIN)/pytest -q -m "not slow"
+
+# Not part of CI (minutes per mutation); run it before calling a change to a tested module done.
+mutation-check: $(STAMP)
+	$(BIN)/python scripts/mutation-check
 
 demo: $(STAMP)
 	$(BIN)/xsection demo --out $(OUT)/demo

@@ -192,6 +192,22 @@ def test_pixels_without_depth_or_outside_mask_do_not_update():
 
 
 @COLUMN
+def test_a_voxel_takes_the_nearest_pixel_not_the_floor():
+    """Voxels projecting within half a pixel of the one pixel with depth update; the others do not. Rounding
+    down (floor) instead of to the nearest pixel centre shifts this window by half a pixel."""
+    vs = 0.1 / 300  # a tenth of a pixel at 1 m for fx = 300
+    vol = host_volume((-1.5 / 300, -vs / 2, 0.99), (1.5 / 300, vs / 2, 1.01), vs, 0.05)
+    depth = np.zeros((H_SMALL, W_SMALL), np.float32)
+    depth[59, 79] = 1.0  # the principal point's pixel only
+    vol.integrate(depth, K_SMALL, np.eye(4))
+    c = vol.grid.centers()
+    offset = K_SMALL[0, 0] * c[..., 0] / c[..., 2] + K_SMALL[0, 2] - 79  # pixels from that pixel's centre
+    near, far = np.abs(offset) < 0.45, np.abs(offset) > 0.55
+    assert near.sum() > 100 and (far & (offset < 0)).sum() > 100 and (far & (offset > 0)).sum() > 100
+    assert np.all(vol.weight[near] > 0) and np.all(vol.weight[far] == 0)
+
+
+@COLUMN
 def test_weighted_running_average():
     vol = column_volume(0.05)
     z = vol.grid.axis_centers(2)
