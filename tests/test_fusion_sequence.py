@@ -11,16 +11,19 @@ pytestmark = pytest.mark.blender
 
 
 @pytest.mark.parametrize("noise", [False, True], ids=["clean", "noise+holes"])
-def test_gt_thickness_doubles_iou_and_recall_of_df(renderer, tmp_path, noise):
+def test_gt_thickness_quadruples_iou_and_recall_of_df(renderer, tmp_path, noise):
     cfg = TabletopConfig(frames=12, width=320, height=240, render_rgb=False, arc_deg=150,
                          depth_noise_m=0.002 if noise else 0.0, hole_fraction=0.3 if noise else 0.0)
     seq = render_sequence(cfg, tmp_path / "seq", progress=False, renderer=renderer)
     result = evaluate_sequence(seq, tmp_path / "report", frames=12, progress=False)
     df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
-    assert ours["iou"] >= 2 * df["iou"], result["table"]
-    assert ours["recall"] >= 2 * df["recall"], result["table"]
-    assert ours["precision"] >= df["precision"] - 0.05, result["table"]
-    assert ours["iou"] > 0.5
+    # Measured (bpy 5.0.1, this configuration; clean / noise+holes): IoU 4.36x / 4.20x, recall 4.86x / 4.70x,
+    # precision 0.46 -> 0.71 / 0.46 -> 0.70, IoU 0.70 / 0.69. Bounds keep a margin for noise but fail a
+    # regression that halves the gain.
+    assert ours["iou"] >= 3.5 * df["iou"], result["table"]
+    assert ours["recall"] >= 4 * df["recall"], result["table"]
+    assert ours["precision"] >= df["precision"] + 0.15, result["table"]
+    assert ours["iou"] > 0.6
     written = {p.name for p in (tmp_path / "report").iterdir()}
     assert {"report.md", "metrics_gt_thickness.csv", "curves_gt_thickness.png", "summary.json"} <= written
     assert any(n.startswith("mesh_") and n.endswith(".ply") for n in written)

@@ -133,8 +133,9 @@ def test_ycbv_video_fusion_with_rendered_thickness_beats_df(fixture_root, tmp_pa
     result = evaluate_ycbv_video(root, 1, tmp_path / "fuse", frames=3, progress=False, renderer=renderer)
     df, ours = result["table"]["DF"], result["table"]["Ours (GT thickness)"]
     assert result["settings"]["grid_shape"] == [256, 256, 256]
-    assert ours["iou"] >= 2 * df["iou"] and ours["recall"] >= 2 * df["recall"], result["table"]
-    assert ours["precision"] >= df["precision"] - 0.05, result["table"]
+    # Measured (bpy 5.0.1, this fixture): IoU 5.38x, recall 6.19x, precision 0.48 -> 0.74.
+    assert ours["iou"] >= 4.5 * df["iou"] and ours["recall"] >= 5 * df["recall"], result["table"]
+    assert ours["precision"] >= df["precision"] + 0.15, result["table"]
     assert (tmp_path / "fuse" / "report.md").exists() and (tmp_path / "fuse" / "curves_gt_thickness.png").exists()
 
 
