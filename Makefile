@@ -7,7 +7,7 @@ OUT    ?= out
 DATASET ?= $(OUT)/dataset
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast bench demo validate preview addon clean
+.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -15,6 +15,7 @@ help:
 	@echo "make preview       contact sheet, statistics and per-sample views of $(DATASET)"
 	@echo "make test          run the test suite (real Blender renders, CPU)"
 	@echo "make lint          ruff: pyflakes, import order, docstrings (config in pyproject.toml)"
+	@echo "make mutation-check plant known bugs one at a time; every one must make its tests fail"
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
@@ -47,6 +48,10 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(BIN)/pytest -q -m "not slow"
+
+# Not part of CI (minutes per mutation); run it before calling a change to a tested module done.
+mutation-check: $(STAMP)
+	$(BIN)/python scripts/mutation-check
 
 demo: $(STAMP)
 	$(BIN)/xsection demo --out $(OUT)/demo

@@ -83,6 +83,10 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
                 if counts != entry["splits"]:
                     report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
+    listed_total = sum(e["num_samples"] for e in manifest["shards"])
+    if "num_samples" in manifest and manifest["num_samples"] != listed_total:
+        report.problems.append(f"{root / spec.MANIFEST}: num_samples={manifest['num_samples']}, "
+                               f"its shards hold {listed_total}")
     extra = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.h5") if p.name not in listed)
     if extra:
         report.warnings.append(f"{root / spec.SHARD_DIR}: shards not in the manifest (rerun to finish): {extra}")

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import require
+
 from xsection_toolkit.dataset_spec.camera import CameraError, look_at
 from xsection_toolkit.fusion import (
     FREE,
@@ -187,6 +189,22 @@ def test_pixels_without_depth_or_outside_mask_do_not_update():
     assert np.all(vol.weight == 0)
     vol.integrate(depth, K_SMALL, np.eye(4), thickness_m=thick, mask=~mask)
     assert np.any(vol.weight > 0)
+
+
+@COLUMN
+def test_a_voxel_takes_the_nearest_pixel_not_the_floor():
+    """Voxels projecting within half a pixel of the one pixel with depth update; the others do not. Rounding
+    down (floor) instead of to the nearest pixel centre shifts this window by half a pixel."""
+    vs = 0.1 / 300  # a tenth of a pixel at 1 m for fx = 300
+    vol = host_volume((-1.5 / 300, -vs / 2, 0.99), (1.5 / 300, vs / 2, 1.01), vs, 0.05)
+    depth = np.zeros((H_SMALL, W_SMALL), np.float32)
+    depth[59, 79] = 1.0  # the principal point's pixel only
+    vol.integrate(depth, K_SMALL, np.eye(4))
+    c = vol.grid.centers()
+    offset = K_SMALL[0, 0] * c[..., 0] / c[..., 2] + K_SMALL[0, 2] - 79  # pixels from that pixel's centre
+    near, far = np.abs(offset) < 0.45, np.abs(offset) > 0.55
+    assert near.sum() > 100 and (far & (offset < 0)).sum() > 100 and (far & (offset > 0)).sum() > 100
+    assert np.all(vol.weight[near] > 0) and np.all(vol.weight[far] == 0)
 
 
 @COLUMN
@@ -694,10 +712,7 @@ def test_synthetic_sphere_thickness_is_the_planar_chord():
 
 
 def test_df_agrees_with_open3d_uniform_tsdf_volume():
-    try:
-        import open3d as o3d
-    except Exception as e:  # ImportError, or OSError for a missing libusb-1.0
-        pytest.skip(f"open3d does not import here ({type(e).__name__}: {e}); install open3d and libusb-1.0-0")
+    o3d = require("open3d", "pip install -e '.[bench]' and the libusb-1.0-0 system package (scripts/system-deps.sh)")
     res, L, origin = 48, 0.72, np.array([-0.36, -0.36, -0.24])
     vs = L / res
     tau = 3 * vs
