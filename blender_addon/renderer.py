@@ -126,7 +126,10 @@ class BlenderRenderer:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.threads = threads
         self._meshes: dict[str, _CachedMesh] = {}
-        self._scene_objects: list = []
+        # Mesh and light objects are kept between views and re-parameterised (hidden when a view needs fewer),
+        # so Cycles' persistent data sees edits, not new datablocks.
+        self._object_pool: list = []
+        self._light_pool: list = []
         self.views_rendered = 0
         self._setup()
 
@@ -145,6 +148,9 @@ class BlenderRenderer:
         sc.cycles.sample_clamp_indirect = 0.0
         sc.cycles.transparent_max_bounces = 64
         sc.cycles.use_adaptive_sampling = False
+        # Cycles keeps its scene (shaders, images, BVH of unchanged meshes, the denoiser) between render
+        # calls; each view then re-syncs only what build() changed.
+        sc.render.use_persistent_data = True
         sc.view_settings.view_transform = "Standard"
         sc.view_settings.look = "None"
         sc.view_settings.exposure = 0.0
@@ -165,7 +171,7 @@ class BlenderRenderer:
     def close(self) -> None:
         if not BlenderRenderer._instance_alive:
             return
-        self._clear_scene_objects()
+        self._clear_pools()
         self._own_tmp.cleanup()
         BlenderRenderer._instance_alive = False
 
@@ -197,6 +203,9 @@ class BlenderRenderer:
 
     def _drop_mesh(self, key: str) -> None:
         cached = self._meshes.pop(key)
+        for obj in [o for o in self._object_pool if o.data == cached.data]:
+            self._object_pool.remove(obj)
+            bpy.data.objects.remove(obj, do_unlink=True)
         bpy.data.meshes.remove(cached.data)
         tree_images = [n.image for n in cached.material.node_tree.nodes if getattr(n, "image", None)]
         bpy.data.materials.remove(cached.material)
@@ -254,25 +263,40 @@ class BlenderRenderer:
 
     # -- scenes ------------------------------------------------------------------------------------
 
-    def _clear_scene_objects(self) -> None:
-        for obj in self._scene_objects:
+    def _clear_pools(self) -> None:
+        for obj in self._object_pool + self._light_pool:
             data = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)
             if isinstance(data, bpy.types.Light):
                 bpy.data.lights.remove(data)
-        self._scene_objects.clear()
-        # Orphans from the previous scene (lights, images loaded by a texture key) would otherwise pile up
-        # over long runs; cached meshes and materials carry a fake user and survive.
-        bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+        self._object_pool.clear()
+        self._light_pool.clear()
+
+    def _pooled(self, pool: list, i: int, make) -> object:
+        """Object ``i`` of ``pool``, created with ``make()`` and linked to the scene when the pool is short."""
+        while len(pool) <= i:
+            obj = make(len(pool))
+            self.scene.collection.objects.link(obj)
+            pool.append(obj)
+        obj = pool[i]
+        obj.hide_render = False
+        return obj
+
+    @staticmethod
+    def _hide_rest(pool: list, used: int) -> None:
+        for obj in pool[used:]:
+            if not obj.hide_render:
+                obj.hide_render = True
 
     def build(self, scene: Scene) -> list[_CachedMesh]:
-        """Replace the session's scene by ``scene``; returns the cached mesh of each object."""
-        self._clear_scene_objects()
+        """Make the session's scene ``scene``; returns the cached mesh of each object."""
         meshes = []
         for i, spec in enumerate(scene.objects):
             where = f"{scene.source}: field 'objects[{i}].mesh'"
             cached = self._mesh(spec.mesh, spec.texture, where)
-            obj = bpy.data.objects.new(spec.name or f"object_{i}", cached.data)
+            obj = self._pooled(self._object_pool, i, lambda n: bpy.data.objects.new(f"object_{n}", cached.data))
+            if obj.data != cached.data:
+                obj.data = cached.data
             obj.matrix_world = _mat(spec.world_from_object)
             obj.pass_index = i + 1
             m = spec.material
@@ -281,25 +305,28 @@ class BlenderRenderer:
             obj["xs_color"] = [float(c) for c in m.get("color", (1.0, 1.0, 1.0))] + [1.0]
             obj["xs_roughness"] = float(m.get("roughness", 0.5))
             obj["xs_metallic"] = float(m.get("metallic", 0.0))
-            self.scene.collection.objects.link(obj)
-            self._scene_objects.append(obj)
             meshes.append(cached)
+        self._hide_rest(self._object_pool, len(scene.objects))
         for i, light in enumerate(scene.lights):
-            data = bpy.data.lights.new(f"light_{i}", type=light.type.upper())
+            obj = self._pooled(self._light_pool, i, _new_light)
+            data = obj.data
+            if data.type != light.type.upper():
+                data.type = light.type.upper()
+                data = obj.data  # the RNA struct of the new light type
             data.color = light.color
             data.energy = light.intensity
             if light.type in ("point", "spot"):
                 data.shadow_soft_size = light.radius
             elif light.type == "area":
                 data.size = max(light.radius * 2, 1e-3)
-            obj = bpy.data.objects.new(f"light_{i}", data)
-            obj.location = [float(v) for v in light.position]
             target = light.target if light.target is not None else np.zeros(3)
-            if light.type != "point":
-                obj.matrix_world = _mat(_look_from(np.asarray(light.position), np.asarray(target)))
-            compat.light_camera_invisible(obj)
-            self.scene.collection.objects.link(obj)
-            self._scene_objects.append(obj)
+            if light.type == "point":
+                T = np.eye(4)
+                T[:3, 3] = light.position
+            else:
+                T = _look_from(np.asarray(light.position), np.asarray(target))
+            obj.matrix_world = _mat(T)
+        self._hide_rest(self._light_pool, len(scene.lights))
         bg = self._world_background
         bg.inputs["Color"].default_value = (*scene.render.world_color, 1.0)
         bg.inputs["Strength"].default_value = scene.render.world_strength
@@ -444,6 +471,12 @@ def _quiet_stdout():
 
 def _fast_tmp() -> str | None:
     return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+def _new_light(n: int):
+    obj = bpy.data.objects.new(f"light_{n}", bpy.data.lights.new(f"light_{n}", type="POINT"))
+    compat.light_camera_invisible(obj)
+    return obj
 
 
 def _mat(T: np.ndarray):
