@@ -37,12 +37,34 @@ ROOT = Path(__file__).resolve().parents[1]
 REF_DIR = ROOT / "out" / "render_quality_ref"
 REF_SAMPLES = 512
 
+#: The RGB settings of commit a60285b (Blender's defaults where it set none).
+LEGACY = {"max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
+          "denoise_prefilter": "accurate", "denoise_guides": "albedo_normal"}
+_FAST_PF = {**LEGACY, "denoise_prefilter": "fast"}
 #: RenderSettings overrides of each variant that can be named on the command line.
 VARIANTS: dict[str, dict] = {
     "default": {},
+    "legacy": LEGACY,
+    "prefilter-fast": _FAST_PF,
+    "prefilter-none": {**LEGACY, "denoise_prefilter": "none"},
+    "quality-balanced": {**_FAST_PF, "denoise_quality": "balanced"},
+    "quality-fast": {**_FAST_PF, "denoise_quality": "fast"},
+    "guides-albedo": {**_FAST_PF, "denoise_guides": "albedo"},
+    "guides-none": {**LEGACY, "denoise_guides": "none"},
+    "no-light-tree": {**_FAST_PF, "light_tree": False},
+    "bounces-2": {**_FAST_PF, "max_bounces": 2},
+    "adaptive-0.05": {**_FAST_PF, "adaptive_threshold": 0.05},
+    "spp-8": {**_FAST_PF, "samples": 8},
+    "spp-24": {**_FAST_PF, "samples": 24},
+    # On top of the guides unfiltered (prefilter none):
+    "none+quality-fast": {**LEGACY, "denoise_prefilter": "none", "denoise_quality": "fast"},
+    "none+quality-balanced": {**LEGACY, "denoise_prefilter": "none", "denoise_quality": "balanced"},
+    "none+bounces-2": {**LEGACY, "denoise_prefilter": "none", "max_bounces": 2},
+    "none+guides-albedo": {**LEGACY, "denoise_prefilter": "none", "denoise_guides": "albedo"},
+    "none+adaptive-0.02": {**LEGACY, "denoise_prefilter": "none", "adaptive_threshold": 0.02},
 }
-#: The reference: many samples, no denoiser, the bounce limits of commit a60285b.
-REFERENCE = {"samples": REF_SAMPLES, "denoise": False}
+#: The reference: many samples, no denoiser, the settings of commit a60285b.
+REFERENCE = {**LEGACY, "samples": REF_SAMPLES, "denoise": False}
 
 
 def luma(rgb: np.ndarray) -> np.ndarray:
@@ -72,9 +94,16 @@ def quality(images: list[np.ndarray], refs: list[tuple[np.ndarray, np.ndarray]])
     return psnr, float(np.concatenate(ssim).mean())
 
 
+def reference_path(index: int, scene) -> Path:
+    """Cache file of a crop's reference, keyed by what it shows (camera, objects, lights, seed, region)."""
+    d = scene.to_dict()
+    d["render"] = {k: d["render"][k] for k in ("seed", "crop", "world_color", "world_strength")}
+    key = hashlib.sha256(json.dumps([d, REF_SAMPLES], sort_keys=True).encode()).hexdigest()
+    return REF_DIR / f"{index:04d}_{key[:12]}.npz"
+
+
 def reference(renderer, ds, index: int, scene) -> tuple[np.ndarray, np.ndarray]:
-    key = hashlib.sha256(json.dumps([ds.config_hash, index, list(scene.render.crop), REFERENCE]).encode()).hexdigest()
-    path = REF_DIR / f"{index:04d}_{key[:12]}.npz"
+    path = reference_path(index, scene)
     if path.exists():
         with np.load(path) as f:
             return f["rgb"], f["alpha"]

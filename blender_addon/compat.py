@@ -58,3 +58,16 @@ def world_background_node(world):
         out = nodes.get("World Output") or nodes.new("ShaderNodeOutputWorld")
         world.node_tree.links.new(bg.outputs[0], out.inputs["Surface"])
     return bg
+
+
+DENOISE_GUIDES = {"none": "RGB", "albedo": "RGB_ALBEDO", "albedo_normal": "RGB_ALBEDO_NORMAL"}
+
+
+def set_denoiser(cycles, quality: str, prefilter: str, guides: str) -> None:
+    """OIDN quality (4.1+; ignored where missing), guide prefilter and guide passes, by lower-case name."""
+    cycles.denoiser = "OPENIMAGEDENOISE"
+    if hasattr(cycles, "denoising_quality"):
+        cycles.denoising_quality = quality.upper()
+    cycles.denoising_prefilter = prefilter.upper()
+    cycles.denoising_input_passes = DENOISE_GUIDES[guides]
+

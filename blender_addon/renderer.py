@@ -404,16 +404,24 @@ class BlenderRenderer:
         sc, cyc = self.scene, self.scene.cycles
         if kind == "rgb":
             self.view_layer.material_override = None
-            cyc.samples = scene.render.samples
-            cyc.use_denoising = scene.render.denoise
+            rs = scene.render
+            cyc.samples = rs.samples
+            cyc.use_denoising = rs.denoise
             cyc.filter_width = 1.5
-            cyc.max_bounces = 4
+            cyc.max_bounces = rs.max_bounces
+            cyc.use_adaptive_sampling = rs.adaptive_threshold > 0
+            if rs.adaptive_threshold > 0:
+                cyc.adaptive_threshold = rs.adaptive_threshold
+            cyc.use_light_tree = rs.light_tree
+            if rs.denoise:
+                compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:
             self.view_layer.material_override = self.data_material
             cyc.samples = 1
             cyc.use_denoising = False
             cyc.filter_width = DATA_FILTER_WIDTH_PX
             cyc.max_bounces = 0
+            cyc.use_adaptive_sampling = False
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)

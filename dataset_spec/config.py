@@ -30,7 +30,11 @@ DEFAULTS: dict[str, Any] = {
     "background": {"type": "procedural", "count": 64, "holes": True},
     "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
     "crop": {"width": 128, "height": 96, "margin": 1.0},
-    "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None},
+    # RGB path tracing and denoising: the cheapest settings that keep object-region PSNR against a 512-spp
+    # reference (BENCHMARKS.md, render quality).
+    "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None,
+               "max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
+               "denoise_prefilter": "none", "denoise_guides": "albedo_normal"},
     "samples_per_shard": 64,
     "validation_fraction": 0.1,
     "min_visible_px": 64,

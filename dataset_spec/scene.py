@@ -54,6 +54,18 @@ class RenderSettings:
     passes: tuple = PASSES
     world_color: tuple = (0.05, 0.05, 0.05)
     world_strength: float = 1.0
+    # Path tracing and denoising of the RGB pass (the data pass is always 1 spp without a denoiser);
+    # BENCHMARKS.md measures each against a 512-spp reference.
+    max_bounces: int = 4
+    adaptive_threshold: float = 0.0  # Cycles' noise threshold; 0 = every pixel gets ``samples`` samples
+    light_tree: bool = True
+    denoise_quality: str = "high"  # OIDN quality: high | balanced | fast
+    denoise_prefilter: str = "accurate"  # OIDN guide prefilter: none | fast | accurate
+    denoise_guides: str = "albedo_normal"  # OIDN guides: none | albedo | albedo_normal
+
+#: RenderSettings fields a scene file may set by name, with nothing but a type to check.
+SAMPLING_FIELDS = ("max_bounces", "adaptive_threshold", "light_tree", "denoise_quality", "denoise_prefilter",
+                   "denoise_guides")
 
 
 @dataclass
@@ -130,7 +142,8 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
     render = RenderSettings(
         samples=r.get("samples", 16), seed=r.get("seed", 0), denoise=r.get("denoise", True),
         crop=tuple(r["crop"]) if "crop" in r else None, passes=tuple(r.get("passes", PASSES)),
-        world_color=tuple(r.get("world_color", (0.05, 0.05, 0.05))), world_strength=r.get("world_strength", 1.0))
+        world_color=tuple(r.get("world_color", (0.05, 0.05, 0.05))), world_strength=r.get("world_strength", 1.0),
+        **{k: r[k] for k in SAMPLING_FIELDS if k in r})
     if render.crop is not None:
         x0, y0, x1, y1 = render.crop
         if not (0 <= x0 < x1 <= camera.width and 0 <= y0 < y1 <= camera.height):

@@ -18,7 +18,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
-from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, LightSpec, ObjectSpec, RenderSettings, Scene
 from xsection_toolkit.dataset_spec.camera import PinholeCamera, project, transform_points
 
 from xsection_toolkit.dataset_spec import crop
@@ -118,7 +118,8 @@ class SyntheticDataset:
                 region = region or (0, 0, 1, 1)
         r = self.config["render"]
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=region,
-                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength)
+                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength,
+                                  **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(l["position"]), l["type"], tuple(l["color"]), l["intensity"], l["radius"],
                             np.array(l["target"])) for l in p.lights]
         obj = ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)
