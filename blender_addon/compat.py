@@ -71,3 +71,50 @@ def set_denoiser(cycles, quality: str, prefilter: str, guides: str) -> None:
     cycles.denoising_prefilter = prefilter.upper()
     cycles.denoising_input_passes = DENOISE_GUIDES[guides]
 
+
+DEVICES = ("auto", "cpu", "cuda", "optix")
+
+
+def select_device(scene, requested: str, where: str = "render.device") -> dict:
+    """Point Cycles at ``requested`` (auto | cpu | cuda | optix); returns {"type", "name"} of what renders.
+
+    ``auto`` takes OptiX, else CUDA, when Cycles sees such a GPU, else the CPU. A named GPU type that Cycles
+    does not see raises ``ValueError`` naming ``where``. Devices are chosen through the Cycles add-on's
+    preferences (compute_device_type, get_devices, device.use), which 4.2 and 5.0 share.
+    """
+    if requested not in DEVICES:
+        raise ValueError(f"{where}: unknown device {requested!r}; one of {', '.join(DEVICES)}")
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    if requested != "cpu":
+        seen = {}
+        for kind in (("OPTIX", "CUDA") if requested == "auto" else (requested.upper(),)):
+            gpus = _gpus_of_type(prefs, kind)
+            if gpus:
+                prefs.compute_device_type = kind
+                for dev in prefs.devices:
+                    dev.use = dev.type == kind and dev.id in {g.id for g in gpus}
+                scene.cycles.device = "GPU"
+                return {"type": kind, "name": ", ".join(g.name for g in gpus)}
+            seen[kind] = [f"{d.name} ({d.type})" for d in prefs.devices]
+        if requested != "auto":
+            listed = "; ".join(seen[requested.upper()]) or "none"
+            raise ValueError(f"{where}: {requested!r} asked for, but Cycles sees no {requested.upper()} device "
+                             f"(devices seen: {listed}); use 'auto' or 'cpu'")
+    scene.cycles.device = "CPU"
+    cpus = _gpus_of_type(prefs, "CPU") or []
+    return {"type": "CPU", "name": cpus[0].name if cpus else "CPU"}
+
+
+def _gpus_of_type(prefs, kind: str) -> list:
+    """Cycles' devices of ``kind`` (an empty list where this build has no such backend)."""
+    try:
+        listed = prefs.get_devices_for_type(kind)
+    except (TypeError, ValueError):  # the backend does not exist in this build
+        return []
+    return [d for d in listed if d.type == kind]  # the add-on appends the CPU to a GPU list
+
+
+def visible_gpus() -> list[str]:
+    """"NAME (TYPE)" of every OptiX or CUDA device Cycles sees (empty on a CPU-only machine)."""
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    return [f"{d.name} ({d.type})" for kind in ("OPTIX", "CUDA") for d in _gpus_of_type(prefs, kind)]

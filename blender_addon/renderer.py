@@ -79,12 +79,12 @@ class RenderResult:
 
 
 @contextlib.contextmanager
-def session(renderer: "BlenderRenderer | None" = None, threads: int | None = None):
-    """``renderer`` if one is handed in, else a new session (with ``threads``) that is closed on exit."""
+def session(renderer: "BlenderRenderer | None" = None, threads: int | None = None, device: str = "auto"):
+    """``renderer`` if one is handed in, else a new session (``threads``, ``device``) that is closed on exit."""
     if renderer is not None:
         yield renderer
         return
-    with BlenderRenderer(threads=threads) as own:
+    with BlenderRenderer(threads=threads, device=device) as own:
         yield own
 
 
@@ -111,13 +111,19 @@ class BlenderRenderer:
         """``bpy.app.version_string`` of this session (recorded in every shard)."""
         return bpy.app.version_string
 
+    @property
+    def render_device(self) -> dict:
+        """{"type": "CPU" | "CUDA" | "OPTIX", "name": device name(s)} that Cycles renders on."""
+        return dict(self._device)
+
     def set_threads(self, threads: int | None) -> None:
         self.threads = threads
         self.scene.render.threads_mode = "FIXED" if threads else "AUTO"
         if threads:
             self.scene.render.threads = threads
 
-    def __init__(self, threads: int | None = None, workdir: Path | None = None):
+    def __init__(self, threads: int | None = None, workdir: Path | None = None, device: str = "auto"):
+        """``device``: auto | cpu | cuda | optix (``compat.select_device``); ``threads``: CPU threads."""
         if BlenderRenderer._instance_alive:
             raise RuntimeError("a BlenderRenderer is already open in this process; reuse it (bpy state is global)")
         BlenderRenderer._instance_alive = True
@@ -131,7 +137,13 @@ class BlenderRenderer:
         self._object_pool: list = []
         self._light_pool: list = []
         self.views_rendered = 0
-        self._setup()
+        self._requested_device = device
+        try:
+            self._setup()
+        except Exception:
+            BlenderRenderer._instance_alive = False
+            self._own_tmp.cleanup()
+            raise
 
     # -- session -----------------------------------------------------------------------------------
 
@@ -140,7 +152,7 @@ class BlenderRenderer:
         sc = bpy.context.scene
         self.scene = sc
         sc.render.engine = "CYCLES"
-        sc.cycles.device = "CPU"
+        self._device = compat.select_device(sc, self._requested_device)
         self.set_threads(self.threads)
         sc.render.resolution_percentage = 100
         sc.render.film_transparent = True

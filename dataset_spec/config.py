@@ -31,8 +31,8 @@ DEFAULTS: dict[str, Any] = {
     "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
     "crop": {"width": 128, "height": 96, "margin": 1.0},
     # RGB path tracing and denoising: the cheapest settings that keep object-region PSNR against a 512-spp
-    # reference (BENCHMARKS.md, render quality).
-    "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None,
+    # reference (BENCHMARKS.md, render quality); device "auto" takes a GPU when Cycles sees one.
+    "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None, "device": "auto",
                "max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
                "denoise_prefilter": "none", "denoise_guides": "albedo_normal"},
     "samples_per_shard": 64,

@@ -81,6 +81,11 @@ FILE_ATTRS = {
     "object_names": "JSON list of object names; object_id indexes it",
 }
 
+#: Attributes a shard may carry (older shards and analytic toy shards have none).
+OPTIONAL_FILE_ATTRS = {
+    "render_device": 'JSON {"type": "CPU" | "CUDA" | "OPTIX", "name": ...} of the Cycles device that rendered the shard',
+}
+
 
 class SpecError(ValueError):
     """A shard, manifest or sample that does not follow the spec; the message names file and field."""
@@ -177,15 +182,19 @@ def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: in
 
 
 def manifest_entry(path: Path) -> dict:
-    """The manifest's record of one complete shard: file name, sample count, sha256 and split counts."""
+    """The manifest's record of one complete shard: file name, sample count, sha256, split counts, render device."""
     import h5py
 
     path = Path(path)
     with h5py.File(path, "r") as h5:
         splits = h5["split"][()]
         n = int(h5.attrs["num_samples"])
-    return {"file": path.name, "num_samples": n, "sha256": sha256_file(path),
-            "splits": {name: int((splits == code).sum()) for code, name in enumerate(SPLITS)}}
+        device = h5.attrs.get("render_device")
+    entry = {"file": path.name, "num_samples": n, "sha256": sha256_file(path),
+             "splits": {name: int((splits == code).sum()) for code, name in enumerate(SPLITS)}}
+    if device is not None:  # shards written before the attribute existed have none
+        entry["render_device"] = json.loads(device)
+    return entry
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -263,7 +272,8 @@ def markdown() -> str:
              "DIR/previews/                contact_sheet.png, thickness_histogram.png, stats.json (xsection preview)", "```", "",
              "Manifest fields: `spec_version`, `source` (`synthetic` | `real`), `config`, `config_hash`, `object_names`",
              "(`object_id` indexes it), `crop_width`, `crop_height`, `planned_shards`, `complete`, `num_samples`,",
-             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}}`.", "",
+             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}, render_device}`, `render_devices` (the",
+             "distinct `render_device` of the shards).", "",
              "## Datasets (leading axis N = samples in the shard)", "",
              "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]
@@ -274,6 +284,7 @@ def markdown() -> str:
         lines.append(f"| `{f.name}` | {dtype} | {shape} | {f.unit} | {rng} | {f.doc} |")
     lines += ["", "## File attributes", "", "| name | meaning |", "|---|---|"]
     lines += [f"| `{k}` | {v} |" for k, v in FILE_ATTRS.items()]
+    lines += [f"| `{k}` (optional) | {v} |" for k, v in OPTIONAL_FILE_ATTRS.items()]
     lines += ["| `num_samples`, `crop_width`, `crop_height` | written by `write_shard` |", "",
               "## Conventions", "",
               "- `crop_box` is in full-frame pixel-corner coordinates; crop pixel centre `(a, b)` maps to full-frame centre",

@@ -11,6 +11,7 @@ same job and shard ``k`` comes out identical wherever it is rendered.
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import sys
 import time
@@ -33,6 +34,7 @@ class ShardJob(Protocol):
     config_hash: str  # sha256 of everything that changes the output
     crop_size: tuple[int, int]  # (width, height) of the crops
     threads: int | None  # Cycles threads per process (None: the engine decides)
+    device: str  # Cycles device: auto | cpu | cuda | optix (blender_addon.compat.select_device)
 
     @property
     def num_shards(self) -> int: ...
@@ -89,7 +91,7 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
         return dict(stats)
     from xsection_toolkit.blender_addon.renderer import session
 
-    with session(renderer, threads or job.threads) as renderer:
+    with session(renderer, threads or job.threads, job.device) as renderer:
         bar = tqdm(total=sum(len(job.shard_items(k)) for k in todo), unit="item",
                    desc=f"worker {position}" if position else "rendering", position=position, disable=not progress,
                    dynamic_ncols=True, file=sys.stderr)
@@ -103,6 +105,7 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
             t = time.perf_counter()
             attrs = {**job.shard_attrs(k), "source": job.source, "config_hash": job.config_hash,
                      "tool_version": __version__, "blender_version": renderer.blender_version,
+                     "render_device": json.dumps(renderer.render_device),
                      "shard_index": k, COUNT_ATTR: len(items)}
             spec.write_shard(shard_path(out, k), samples, attrs, *job.crop_size)
             stats["write"] += time.perf_counter() - t
@@ -115,11 +118,13 @@ def write_manifest(job: ShardJob, out: Path) -> dict:
     """The manifest of every complete shard under ``out``, written atomically; returns it."""
     out = Path(out)
     entries = [spec.manifest_entry(shard_path(out, k)) for k in range(job.num_shards) if shard_is_complete(job, out, k)]
+    devices = sorted({json.dumps(e["render_device"], sort_keys=True) for e in entries if "render_device" in e})
     manifest = {
         "spec_version": spec.SPEC_VERSION, "source": job.source, "config_hash": job.config_hash,
         "tool_version": __version__, "crop_width": job.crop_size[0], "crop_height": job.crop_size[1],
         "planned_shards": job.num_shards, "complete": len(entries) == job.num_shards,
         "num_samples": sum(e["num_samples"] for e in entries), "shards": entries,
+        "render_devices": [json.loads(d) for d in devices],
         **job.manifest_extras(out, entries),
     }
     spec.write_json_atomic(out / spec.MANIFEST, manifest)

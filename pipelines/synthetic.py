@@ -30,9 +30,10 @@ SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
 
 
 def _hashed_config(config: dict) -> dict:
-    """The config minus keys that do not change any output (threads, name)."""
+    """The config minus keys that do not change what a sample shows (threads, device, name)."""
     out = json.loads(json.dumps(config))
     out.get("render", {}).pop("threads", None)
+    out.get("render", {}).pop("device", None)
     out.pop("name", None)
     return out
 
@@ -133,6 +134,10 @@ class SyntheticDataset:
     def threads(self) -> int | None:
         return self.config["render"]["threads"]
 
+    @property
+    def device(self) -> str:
+        return self.config["render"]["device"]
+
     def shard_items(self, shard: int) -> range:
         """The global sample indices of a shard."""
         return plan.shard_indices(self.config, len(self.objects), shard)
@@ -223,6 +228,8 @@ def cli_add_arguments(p) -> None:
     p.add_argument("--samples-per-shard", type=int, help="override samples_per_shard")
     p.add_argument("--samples", type=int, help="override render.samples (RGB samples per pixel)")
     p.add_argument("--region", choices=["crop", "full"], help="render only the crop region (default) or the full frame")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda", "optix"],
+                   help="override render.device (auto: a GPU when Cycles sees one, else the CPU)")
     engine.add_run_arguments(p)
 
 
@@ -232,8 +239,10 @@ def config_from_args(args) -> dict:
         overrides["views_per_object"] = args.views_per_object
     if args.samples_per_shard:
         overrides["samples_per_shard"] = args.samples_per_shard
-    if args.samples or args.region:
-        overrides["render"] = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v}
+    render = {k: v for k, v in (("samples", args.samples), ("region", args.region),
+                                ("device", getattr(args, "device", None))) if v}
+    if render:
+        overrides["render"] = render
     return load_config(args.config, overrides)
 
 

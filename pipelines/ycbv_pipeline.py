@@ -81,6 +81,7 @@ class YCBVPipeline:
 
     source = "real"
     threads = None
+    device = "auto"
 
     @property
     def crop_size(self) -> tuple[int, int]:
