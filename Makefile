@@ -4,6 +4,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
+# One Blender process with every core as Cycles threads renders more crops/s than one process per core
+# (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
 .PHONY: help setup dataset dataset-ycbv test test-fast bench demo validate preview clean
