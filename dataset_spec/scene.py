@@ -60,7 +60,7 @@ class RenderSettings:
     adaptive_threshold: float = 0.0  # Cycles' noise threshold; 0 = every pixel gets ``samples`` samples
     light_tree: bool = True
     denoise_quality: str = "high"  # OIDN quality: high | balanced | fast
-    denoise_prefilter: str = "accurate"  # OIDN guide prefilter: none | fast | accurate
+    denoise_prefilter: str = "none"  # OIDN guide prefilter: none | fast | accurate
     denoise_guides: str = "albedo_normal"  # OIDN guides: none | albedo | albedo_normal
 
 #: RenderSettings fields a scene file may set by name, with nothing but a type to check.
