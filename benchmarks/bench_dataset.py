@@ -30,11 +30,43 @@ def shares(report: dict) -> str:
     return ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in sorted(t.items(), key=lambda kv: -kv[1]))
 
 
+def interleaved(views: int) -> dict:
+    """Seconds per crop of crop-region and full-frame rendering, the same samples alternating in one session."""
+    import time
+    from collections import defaultdict
+
+    from xsection_toolkit.blender_addon.renderer import BlenderRenderer
+
+    sets = {region: synthetic.SyntheticDataset(load_config(ROOT / "configs" / "default.yaml",
+                                                           {"render": {"region": region}})) for region in ("crop", "full")}
+    seconds: dict = defaultdict(list)
+    with BlenderRenderer() as renderer:
+        synthetic.render_sample(sets["crop"], renderer, views)  # warm (meshes, kernels, denoiser)
+        for i in range(views):
+            for region in (("crop", "full") if i % 2 == 0 else ("full", "crop")):
+                t = time.perf_counter()
+                synthetic.render_sample(sets[region], renderer, i)
+                seconds[region].append(time.perf_counter() - t)
+    return seconds
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--views", type=int, default=3, help="views per object for the crop-region run (11 objects)")
     ap.add_argument("--full-views", type=int, default=1, help="views per object for the full-frame run")
+    ap.add_argument("--interleaved", type=int, default=0, metavar="N",
+                    help="instead: samples 0..N-1 rendered both ways in turn in one warm session (for a loaded machine)")
     args = ap.parse_args()
+    if args.interleaved:
+        sec = interleaved(args.interleaved)
+        crop_rate, full_rate = len(sec["crop"]) / sum(sec["crop"]), len(sec["full"]) / sum(sec["full"])
+        rows = ["| rendering | crops | crops/s (warm session, plan to crop) |", "|---|---|---|",
+                f"| crop region (default) | {len(sec['crop'])} | {crop_rate:.2f} |",
+                f"| full frame, then crop | {len(sec['full'])} | {full_rate:.2f} |", "",
+                f"Crop-region rendering: **{crop_rate / full_rate:.1f}x** the throughput of the full-frame way, the "
+                f"same samples rendered both ways in turn (ABAB) in one session."]
+        write_result("dataset_interleaved", "Synthetic pipeline: crop region against full frame, interleaved", rows)
+        return
     crop = measure("crop", args.views)
     full = measure("full", args.full_views)
     rows = ["| rendering | crops | wall (s) | crops/s | time per stage |", "|---|---|---|---|---|",
