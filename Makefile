@@ -5,6 +5,8 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 OUT    ?= out
 DATASET ?= $(OUT)/dataset
+# One Blender process with every core as Cycles threads renders more crops/s than one process per core
+# (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
 .PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench demo validate preview addon clean

@@ -81,12 +81,12 @@ class RenderResult:
 
 
 @contextlib.contextmanager
-def session(renderer: "BlenderRenderer | None" = None, threads: int | None = None):
-    """``renderer`` if one is handed in, else a new session (with ``threads``) that is closed on exit."""
+def session(renderer: "BlenderRenderer | None" = None, threads: int | None = None, device: str = "auto"):
+    """``renderer`` if one is handed in, else a new session (``threads``, ``device``) that is closed on exit."""
     if renderer is not None:
         yield renderer
         return
-    with BlenderRenderer(threads=threads) as own:
+    with BlenderRenderer(threads=threads, device=device) as own:
         yield own
 
 
@@ -115,6 +115,11 @@ class BlenderRenderer:
         """``bpy.app.version_string`` of this session (recorded in every shard)."""
         return bpy.app.version_string
 
+    @property
+    def render_device(self) -> dict:
+        """{"type": "CPU" | "CUDA" | "OPTIX", "name": device name(s)} that Cycles renders on."""
+        return dict(self._device)
+
     def set_threads(self, threads: int | None) -> None:
         """Render with ``threads`` CPU threads (None: as many as Blender detects)."""
         self.threads = threads
@@ -122,7 +127,8 @@ class BlenderRenderer:
         if threads:
             self.scene.render.threads = threads
 
-    def __init__(self, threads: int | None = None, workdir: Path | None = None):
+    def __init__(self, threads: int | None = None, workdir: Path | None = None, device: str = "auto"):
+        """``device``: auto | cpu | cuda | optix (``compat.select_device``); ``threads``: CPU threads."""
         if BlenderRenderer._instance_alive:
             raise RuntimeError("a BlenderRenderer is already open in this process; reuse it (bpy state is global)")
         BlenderRenderer._instance_alive = True
@@ -131,9 +137,18 @@ class BlenderRenderer:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.threads = threads
         self._meshes: dict[str, _CachedMesh] = {}
-        self._scene_objects: list = []
+        # Mesh and light objects are kept between views and re-parameterised (hidden when a view needs fewer),
+        # so Cycles' persistent data sees edits, not new datablocks.
+        self._object_pool: list = []
+        self._light_pool: list = []
         self.views_rendered = 0
-        self._setup()
+        self._requested_device = device
+        try:
+            self._setup()
+        except Exception:
+            BlenderRenderer._instance_alive = False
+            self._own_tmp.cleanup()
+            raise
 
     # -- session -----------------------------------------------------------------------------------
 
@@ -142,7 +157,7 @@ class BlenderRenderer:
         sc = bpy.context.scene
         self.scene = sc
         sc.render.engine = "CYCLES"
-        sc.cycles.device = "CPU"
+        self._device = compat.select_device(sc, self._requested_device)
         self.set_threads(self.threads)
         sc.render.resolution_percentage = 100
         sc.render.film_transparent = True
@@ -150,6 +165,9 @@ class BlenderRenderer:
         sc.cycles.sample_clamp_indirect = 0.0
         sc.cycles.transparent_max_bounces = 64
         sc.cycles.use_adaptive_sampling = False
+        # Cycles keeps its scene (shaders, images, BVH of unchanged meshes, the denoiser) between render
+        # calls; each view then re-syncs only what build() changed.
+        sc.render.use_persistent_data = True
         sc.view_settings.view_transform = "Standard"
         sc.view_settings.look = "None"
         sc.view_settings.exposure = 0.0
@@ -171,7 +189,7 @@ class BlenderRenderer:
         """Remove this session's objects and temporary files; the process can then open a new session."""
         if not BlenderRenderer._instance_alive:
             return
-        self._clear_scene_objects()
+        self._clear_pools()
         self._own_tmp.cleanup()
         BlenderRenderer._instance_alive = False
 
@@ -209,6 +227,9 @@ class BlenderRenderer:
 
     def _drop_mesh(self, key: str) -> None:
         cached = self._meshes.pop(key)
+        for obj in [o for o in self._object_pool if o.data == cached.data]:
+            self._object_pool.remove(obj)
+            bpy.data.objects.remove(obj, do_unlink=True)
         bpy.data.meshes.remove(cached.data)
         tree_images = [n.image for n in cached.material.node_tree.nodes if getattr(n, "image", None)]
         bpy.data.materials.remove(cached.material)
@@ -266,25 +287,40 @@ class BlenderRenderer:
 
     # -- scenes ------------------------------------------------------------------------------------
 
-    def _clear_scene_objects(self) -> None:
-        for obj in self._scene_objects:
+    def _clear_pools(self) -> None:
+        for obj in self._object_pool + self._light_pool:
             data = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)
             if isinstance(data, bpy.types.Light):
                 bpy.data.lights.remove(data)
-        self._scene_objects.clear()
-        # Orphans from the previous scene (lights, images loaded by a texture key) would otherwise pile up
-        # over long runs; cached meshes and materials carry a fake user and survive.
-        bpy.data.orphans_purge(do_local_ids=True, do_linked_ids=True, do_recursive=True)
+        self._object_pool.clear()
+        self._light_pool.clear()
+
+    def _pooled(self, pool: list, i: int, make) -> object:
+        """Object ``i`` of ``pool``, created with ``make()`` and linked to the scene when the pool is short."""
+        while len(pool) <= i:
+            obj = make(len(pool))
+            self.scene.collection.objects.link(obj)
+            pool.append(obj)
+        obj = pool[i]
+        obj.hide_render = False
+        return obj
+
+    @staticmethod
+    def _hide_rest(pool: list, used: int) -> None:
+        for obj in pool[used:]:
+            if not obj.hide_render:
+                obj.hide_render = True
 
     def build(self, scene: Scene) -> list[_CachedMesh]:
-        """Replace the session's scene by ``scene``; returns the cached mesh of each object."""
-        self._clear_scene_objects()
+        """Make the session's scene ``scene``; returns the cached mesh of each object."""
         meshes = []
         for i, spec in enumerate(scene.objects):
             where = f"{scene.source}: field 'objects[{i}].mesh'"
             cached = self._mesh(spec.mesh, spec.texture, where)
-            obj = bpy.data.objects.new(spec.name or f"object_{i}", cached.data)
+            obj = self._pooled(self._object_pool, i, lambda n: bpy.data.objects.new(f"object_{n}", cached.data))
+            if obj.data != cached.data:
+                obj.data = cached.data
             obj.matrix_world = _mat(spec.world_from_object)
             obj.pass_index = i + 1
             m = spec.material
@@ -293,25 +329,28 @@ class BlenderRenderer:
             obj["xs_color"] = [float(c) for c in m.get("color", (1.0, 1.0, 1.0))] + [1.0]
             obj["xs_roughness"] = float(m.get("roughness", 0.5))
             obj["xs_metallic"] = float(m.get("metallic", 0.0))
-            self.scene.collection.objects.link(obj)
-            self._scene_objects.append(obj)
             meshes.append(cached)
+        self._hide_rest(self._object_pool, len(scene.objects))
         for i, light in enumerate(scene.lights):
-            data = bpy.data.lights.new(f"light_{i}", type=light.type.upper())
+            obj = self._pooled(self._light_pool, i, _new_light)
+            data = obj.data
+            if data.type != light.type.upper():
+                data.type = light.type.upper()
+                data = obj.data  # the RNA struct of the new light type
             data.color = light.color
             data.energy = light.intensity
             if light.type in ("point", "spot"):
                 data.shadow_soft_size = light.radius
             elif light.type == "area":
                 data.size = max(light.radius * 2, 1e-3)
-            obj = bpy.data.objects.new(f"light_{i}", data)
-            obj.location = [float(v) for v in light.position]
             target = light.target if light.target is not None else np.zeros(3)
-            if light.type != "point":
-                obj.matrix_world = _mat(_look_from(np.asarray(light.position), np.asarray(target)))
-            compat.light_camera_invisible(obj)
-            self.scene.collection.objects.link(obj)
-            self._scene_objects.append(obj)
+            if light.type == "point":
+                T = np.eye(4)
+                T[:3, 3] = light.position
+            else:
+                T = _look_from(np.asarray(light.position), np.asarray(target))
+            obj.matrix_world = _mat(T)
+        self._hide_rest(self._light_pool, len(scene.lights))
         bg = self._world_background
         bg.inputs["Color"].default_value = (*scene.render.world_color, 1.0)
         bg.inputs["Strength"].default_value = scene.render.world_strength
@@ -389,16 +428,24 @@ class BlenderRenderer:
         sc, cyc = self.scene, self.scene.cycles
         if kind == "rgb":
             self.view_layer.material_override = None
-            cyc.samples = scene.render.samples
-            cyc.use_denoising = scene.render.denoise
+            rs = scene.render
+            cyc.samples = rs.samples
+            cyc.use_denoising = rs.denoise
             cyc.filter_width = 1.5
-            cyc.max_bounces = 4
+            cyc.max_bounces = rs.max_bounces
+            cyc.use_adaptive_sampling = rs.adaptive_threshold > 0
+            if rs.adaptive_threshold > 0:
+                cyc.adaptive_threshold = rs.adaptive_threshold
+            cyc.use_light_tree = rs.light_tree
+            if rs.denoise:
+                compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:
             self.view_layer.material_override = self.data_material
             cyc.samples = 1
             cyc.use_denoising = False
             cyc.filter_width = DATA_FILTER_WIDTH_PX
             cyc.max_bounces = 0
+            cyc.use_adaptive_sampling = False
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)
@@ -464,6 +511,12 @@ def _quiet_stdout():
 
 def _fast_tmp() -> str | None:
     return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+def _new_light(n: int):
+    obj = bpy.data.objects.new(f"light_{n}", bpy.data.lights.new(f"light_{n}", type="POINT"))
+    compat.light_camera_invisible(obj)
+    return obj
 
 
 def _mat(T: np.ndarray):

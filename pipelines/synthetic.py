@@ -21,7 +21,7 @@ from xsection_toolkit.dataset_spec import crop
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.camera import PinholeCamera, invert_rigid, projected_box, transform_points
 from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
-from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, LightSpec, ObjectSpec, RenderSettings, Scene
 
 from . import compose, engine, plan
 
@@ -30,9 +30,10 @@ SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
 
 
 def _hashed_config(config: dict) -> dict:
-    """The config minus keys that do not change any output (threads, name)."""
+    """The config minus keys that do not change what a sample shows (threads, device, name)."""
     out = json.loads(json.dumps(config))
     out.get("render", {}).pop("threads", None)
+    out.get("render", {}).pop("device", None)
     out.pop("name", None)
     return out
 
@@ -124,7 +125,8 @@ class SyntheticDataset:
             region = projected_box(self.K, cam_pts, self.width, self.height, pad=1) or (0, 0, 1, 1)
         r = self.config["render"]
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=region,
-                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength)
+                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength,
+                                  **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
                             np.array(li["target"])) for li in p.lights]
         obj = ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)
@@ -138,6 +140,10 @@ class SyntheticDataset:
     def threads(self) -> int | None:
         """Render threads from the config (None: Blender's default)."""
         return self.config["render"]["threads"]
+
+    @property
+    def device(self) -> str:
+        return self.config["render"]["device"]
 
     def shard_items(self, shard: int) -> range:
         """The global sample indices of a shard."""
@@ -243,6 +249,8 @@ def cli_add_arguments(p) -> None:
     p.add_argument("--samples-per-shard", type=int, help="override samples_per_shard")
     p.add_argument("--samples", type=int, help="override render.samples (RGB samples per pixel)")
     p.add_argument("--region", choices=["crop", "full"], help="render only the crop region (default) or the full frame")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda", "optix"],
+                   help="override render.device (auto: a GPU when Cycles sees one, else the CPU)")
     engine.add_run_arguments(p)
 
 
@@ -258,7 +266,8 @@ def config_from_args(args) -> dict:
         overrides["views_per_object"] = args.views_per_object
     if args.samples_per_shard is not None:
         overrides["samples_per_shard"] = args.samples_per_shard
-    render = {k: v for k, v in (("samples", args.samples), ("region", args.region)) if v is not None}
+    render = {k: v for k, v in (("samples", args.samples), ("region", args.region),
+                                ("device", getattr(args, "device", None))) if v is not None}
     if render:
         overrides["render"] = render
     return load_config(args.config, overrides)
