@@ -33,6 +33,8 @@ DEFAULTS: dict[str, Any] = {
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None},
     "samples_per_shard": 64,
     "validation_fraction": 0.1,
+    # Whole objects held out (split "test_objects"): names, or a fraction drawn from the seed; none by default.
+    "holdout_objects": [],
     "min_visible_px": 64,
 }
 

@@ -27,7 +27,9 @@ import numpy as np
 SPEC_VERSION = 1
 SHARD_DIR = "shards"
 MANIFEST = "manifest.json"
-SPLITS = ("train", "val")
+# "test_objects": every view of an object held out of training and validation (config ``holdout_objects``),
+# so a model can be measured on shapes it never saw, beside the held-out views of the objects it did see.
+SPLITS = ("train", "val", "test_objects")
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ FIELDS: tuple[Field, ...] = (
     Field("background_id", "int32", (), "", "index of the background frame in its source (-1 = none)", -1),
     Field("seed", "int64", (), "", "per-sample seed of the plan", 0),
     Field("sample_index", "int64", (), "", "global index of the sample in the dataset", 0),
-    Field("split", "uint8", (), "", "0 = train, 1 = val", 0, 1),
+    Field("split", "uint8", (), "", "0 = train, 1 = val (held-out views), 2 = test_objects (held-out objects)", 0, 2),
     Field("visible_px", "int32", (), "px", "object pixels in the full frame before cropping", 0),
     Field("sequence", "int32", (), "", "source video (real data), -1 for synthetic", -1),
     Field("frame", "int32", (), "", "source frame (real data), -1 for synthetic", -1),
@@ -185,7 +187,16 @@ def manifest_entry(path: Path) -> dict:
         splits = h5["split"][()]
         n = int(h5.attrs["num_samples"])
     return {"file": path.name, "num_samples": n, "sha256": sha256_file(path),
-            "splits": {name: int((splits == code).sum()) for code, name in enumerate(SPLITS)}}
+            "splits": split_counts(splits)}
+
+
+def split_counts(splits: np.ndarray) -> dict:
+    """{split name: count} of a shard's ``split`` codes; ``test_objects`` only where present, so manifests of
+    datasets without held-out objects read as before."""
+    counts = {name: int((splits == code).sum()) for code, name in enumerate(SPLITS)}
+    if not counts["test_objects"]:
+        del counts["test_objects"]
+    return counts
 
 
 def write_json_atomic(path: Path, obj: Any) -> None:
@@ -263,7 +274,7 @@ def markdown() -> str:
              "DIR/previews/                contact_sheet.png, thickness_histogram.png, stats.json (xsection preview)", "```", "",
              "Manifest fields: `spec_version`, `source` (`synthetic` | `real`), `config`, `config_hash`, `object_names`",
              "(`object_id` indexes it), `crop_width`, `crop_height`, `planned_shards`, `complete`, `num_samples`,",
-             "`shards[]` = `{file, num_samples, sha256, splits: {train, val}}`.", "",
+             "`shards[]` = `{file, num_samples, sha256, splits: {train, val[, test_objects]}}`.", "",
              "## Datasets (leading axis N = samples in the shard)", "",
              "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]

@@ -14,7 +14,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import look_at
 
-STREAM_SAMPLE, STREAM_SPLIT = 1, 2
+STREAM_SAMPLE, STREAM_SPLIT, STREAM_HOLDOUT = 1, 2, 3
 
 
 @dataclass
@@ -60,6 +60,32 @@ def is_validation(config: dict, object_id: int, view: int) -> bool:
     return bool(np.flatnonzero(order == view)[0] < n_val)
 
 
+def held_out_objects(config: dict, object_names: list[str]) -> frozenset[int]:
+    """Object ids of config ``holdout_objects``: every view of them goes to split ``test_objects``.
+
+    A list names the objects (an unknown name is a :class:`ConfigError` naming the field); a fraction ``f``
+    holds out ``max(1, round(f * n))`` of the ``n`` objects (none for ``f == 0``), drawn from the config seed
+    alone, so the choice does not depend on view counts or shard layout. At least one object always stays in
+    training.
+    """
+    from xsection_toolkit.dataset_spec.config import ConfigError
+
+    spec = config.get("holdout_objects", [])
+    n = len(object_names)
+    if isinstance(spec, (int, float)):
+        k = 0 if spec == 0 else max(1, int(round(spec * n)))
+        ids = frozenset(int(i) for i in np.random.default_rng([config["seed"], STREAM_HOLDOUT]).permutation(n)[:k])
+    else:
+        unknown = sorted(set(spec) - set(object_names))
+        if unknown:
+            raise ConfigError(f"field 'holdout_objects': unknown object name(s) {unknown}; "
+                              f"the objects are {object_names}")
+        ids = frozenset(object_names.index(name) for name in spec)
+    if n and len(ids) >= n:
+        raise ConfigError(f"field 'holdout_objects': holds out all {n} objects; at least one must stay in training")
+    return ids
+
+
 def _uniform(rng, lo_hi) -> float:
     lo, hi = lo_hi
     return float(rng.uniform(lo, hi)) if hi > lo else float(lo)
@@ -75,10 +101,12 @@ def _random_rotation(rng) -> np.ndarray:
 
 
 def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int, K: np.ndarray,
-                attempt: int = 0) -> SamplePlan:
+                attempt: int = 0, held_out: frozenset[int] = frozenset()) -> SamplePlan:
     """Parameters of sample ``index``: object, poses, lights, material, background, split and seeds.
 
     ``attempt`` > 0 draws a fresh view for the same sample (used when a view shows too little of the object).
+    ``held_out``: object ids whose views all go to split ``test_objects`` (:func:`held_out_objects`); the
+    other draws do not depend on it.
     """
     views = config["views_per_object"]
     object_id, view = divmod(index, views)
@@ -125,6 +153,7 @@ def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int
     material = {"hue_shift": _uniform(rng, mat_cfg["hue_shift"]), "value_scale": _uniform(rng, mat_cfg["value_scale"]),
                 "roughness": _uniform(rng, mat_cfg["roughness"]), "metallic": _uniform(rng, mat_cfg["metallic"])}
     background_id = int(rng.integers(0, num_backgrounds)) if num_backgrounds > 0 else -1
-    split = "val" if is_validation(config, object_id, view) else "train"
+    split = ("test_objects" if object_id in held_out else
+             "val" if is_validation(config, object_id, view) else "train")
     return SamplePlan(index, object_id, view, seed, split, world_from_object, world_from_camera, lights, material,
                       _uniform(rng, light_cfg["world_strength"]), background_id, int(rng.integers(0, 2**16)))

@@ -34,6 +34,9 @@ def _hashed_config(config: dict) -> dict:
     out = json.loads(json.dumps(config))
     out.get("render", {}).pop("threads", None)
     out.pop("name", None)
+    # No held-out objects writes exactly what datasets made before the key existed: keep their hash.
+    if out.get("holdout_objects") in ([], 0, 0.0):
+        out.pop("holdout_objects")
     return out
 
 
@@ -57,6 +60,7 @@ class SyntheticDataset:
                 bg.setdefault("seed", config["seed"])
             self.backgrounds = load_background_source(bg)
         self.K = intrinsics(config)
+        self.held_out = plan.held_out_objects(config, [o.name for o in self.objects])
         self.width, self.height = config["image"]["width"], config["image"]["height"]
         self.camera = PinholeCamera(self.K, self.width, self.height)
         self.config_hash = spec.config_hash(_hashed_config(config))
@@ -86,7 +90,8 @@ class SyntheticDataset:
         return plan.num_shards(self.config, len(self.objects))
 
     def plan(self, index: int, attempt: int = 0) -> plan.SamplePlan:
-        return plan.plan_sample(self.config, index, len(self.objects), len(self.backgrounds or ()), self.K, attempt)
+        return plan.plan_sample(self.config, index, len(self.objects), len(self.backgrounds or ()), self.K, attempt,
+                                self.held_out)
 
     def _mesh_info(self, object_id: int):
         """(vertices (N, 3) float64 of the mesh, its bounding-box centre (3,))."""
@@ -146,7 +151,8 @@ class SyntheticDataset:
         return {"name": self.config["name"], "config": self.config, "object_names": [o.name for o in self.objects],
                 "objects": [{"name": o.name, "mesh": str(o.mesh_path), "watertight": o.watertight}
                             for o in self.objects],
-                "planned_samples": self.num_samples}
+                "planned_samples": self.num_samples,
+                "held_out_objects": sorted(self.objects[i].name for i in self.held_out)}
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:

@@ -66,7 +66,7 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 _check_field(h5, f, n, cw, ch, n_objects, where, report)
             if "split" in h5:
                 splits = h5["split"][()]
-                counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
+                counts = spec.split_counts(splits)
                 if counts != entry["splits"]:
                     report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
     extra = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.h5") if p.name not in listed)
