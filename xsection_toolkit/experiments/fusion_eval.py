@@ -2,7 +2,10 @@
 
 - **DF**: depth only (the baseline);
 - **Ours (GT thickness)**: the rendered ground-truth thickness, the upper bound of the method;
-- **Ours (predicted)**: thickness maps predicted by the trainer (``xsection predict``), if given.
+- **Ours (predicted)**: thickness maps predicted by the trainer (``xsection predict``), if given;
+- **Ours (predicted, uncertainty)**: the same maps with their ``thickness_sigma`` (a model trained with
+  ``--uncertainty``), where the prediction files hold one: pixels whose thickness is too uncertain get the DF
+  update (``TSDFVolume.integrate(thickness_sigma_m=...)``, rule in ``fusion/volume.py``).
 
 As in the paper's evaluation only the objects are fused (depth masked by their instance ids, the table left
 out), and the ground truth is the solid voxelisation of the object meshes at their poses on the TSDF grid.
@@ -50,7 +53,7 @@ def sequence_grid(description: dict, voxel_size: float, margin_m: float = 0.03) 
 
 def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path | None = None, frames: int = 50,
                       voxel_size: float = 0.004, truncation_voxels: float = 2.0, rule: str = "paper",
-                      progress: bool = True) -> dict:
+                      progress: bool = True, max_sigma_ratio: float | None = None) -> dict:
     """Run the comparison and write the report; returns ``{"table": {method: {iou, precision, recall}}, ...}``."""
     import sys
 
@@ -68,6 +71,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     object_ids = [o["instance"] for o in description["objects"]]
     with_gt = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01)
     with_pred = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01) if predictions_dir else None
+    with_unc = None  # made on the first prediction file that holds a thickness_sigma
+    unc_kwargs = {} if max_sigma_ratio is None else {"max_sigma_ratio": max_sigma_ratio}
     frame_list = list(load_frames(sequence_dir, frames))
     for i, f in enumerate(tqdm(frame_list, unit="frame", desc="fusing", disable=not progress, file=sys.stderr)):
         mask = np.isin(f["instance"], object_ids)
@@ -79,11 +84,21 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
                 raise FileNotFoundError(f"{pred_path}: no prediction for frame {i} (run xsection predict on the sequence)")
             with np.load(pred_path) as z:
                 pred = np.where(mask, z["thickness"], 0.0).astype(np.float32)
+                sigma = z["thickness_sigma"].astype(np.float32) if "thickness_sigma" in z.files else None
             with_pred.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i)
+            if sigma is not None:
+                if with_unc is None:
+                    if i:
+                        raise ValueError(f"{pred_path}: thickness_sigma appears only from frame {i} on")
+                    with_unc = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01)
+                with_unc.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i,
+                                   thickness_sigma_m=sigma, **unc_kwargs)
 
     methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}
     if with_pred is not None:
         methods["Ours (predicted)"] = (with_pred, "ours")
+    if with_unc is not None:
+        methods["Ours (predicted, uncertainty)"] = (with_unc, "ours")
     table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
     final = {name: occupancy_metrics(getattr(ev, key).occupancy(rule), gt).__dict__ for name, (ev, key) in methods.items()}
     settings = with_gt.settings
@@ -104,7 +119,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     for name, (ev, key) in methods.items():
         vol = getattr(ev, key)
         try:
-            vol.extract_mesh().export(out_dir / f"mesh_{name.split(' ')[0].lower()}_{key}{'_pred' if 'predicted' in name else ''}.ply")
+            suffix = ("_pred_unc" if "uncertainty" in name else "_pred") if "predicted" in name else ""
+            vol.extract_mesh().export(out_dir / f"mesh_{name.split(' ')[0].lower()}_{key}{suffix}.ply")
         except ValueError:
             pass  # nothing observed: no surface to extract
     result = {"table": table, "final": final, "settings": settings, "frames": len(frame_list)}

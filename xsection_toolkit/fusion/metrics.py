@@ -158,14 +158,17 @@ class FusionEvaluator:
             "methods": {"df": "depth-only TSDF averaging (DF)", "ours": "thickness-enhanced TSDF fusion"},
         }
 
-    def add_frame(self, depth_m, K, world_from_camera, thickness_m, mask=None, frame_id=None) -> dict:
+    def add_frame(self, depth_m, K, world_from_camera, thickness_m, mask=None, frame_id=None,
+                  thickness_sigma_m=None, **integrate_kwargs) -> dict:
         """Integrate one frame into both volumes (DF ignores ``thickness_m``) and record the metrics; returns the
         row ``{"frame", "frame_id", "rule", "voxels" ("all" or "region"), "df_iou", ..., "ours_recall", "df_tp",
-        ...}``."""
+        ...}``. ``thickness_sigma_m`` (and ``max_sigma_ratio`` in ``integrate_kwargs``) go to the thickness
+        volume's :meth:`TSDFVolume.integrate` (uncertainty-aware fusion)."""
         if thickness_m is None:
             raise ValueError("thickness_m: the thickness volume needs a thickness image (0 where there is none)")
         self.df.integrate(depth_m, K, world_from_camera, mask=mask)
-        self.ours.integrate(depth_m, K, world_from_camera, thickness_m=thickness_m, mask=mask)
+        self.ours.integrate(depth_m, K, world_from_camera, thickness_m=thickness_m, mask=mask,
+                            thickness_sigma_m=thickness_sigma_m, **integrate_kwargs)
         row = {"frame": len(self.rows), "frame_id": "" if frame_id is None else str(frame_id), "rule": self.rule,
                "voxels": "all" if self.region is None else "region"}
         for name, vol in (("df", self.df), ("ours", self.ours)):

@@ -30,6 +30,16 @@ Per-frame update (one pixel ray, all quantities planar z in metres, ``tau`` = ``
       back would carve occluded space (e.g. the table behind an object). ``carve_behind=True`` writes the
       literal ``+1`` for every ``z > d + t + tau`` in the frustum.
 
+    - **uncertain thickness** (``thickness_sigma_m`` given, e.g. the trainer's ``--uncertainty`` head): a pixel
+      whose predicted thickness std exceeds ``max_sigma_ratio`` times its thickness, ``sigma > r t`` (default
+      ``r = DEFAULT_MAX_SIGMA_RATIO = 0.5``), gets the **DF update**: the front-surface ramp up to ``d + tau``,
+      and no interior or back surface. Implemented by setting ``t = 0`` on such pixels before the kernel, which
+      is exactly the DF rule above (the kernel's ``t > 0`` test falls through to ``z > d + tau -> skip``, and its
+      per-tile limits use ``d + tau`` for ``t == 0``). Pixels with ``sigma <= r t`` keep the thickness update
+      unchanged; ``sigma == 0`` everywhere is the plain thickness update. Why relative: a back surface that is
+      uncertain by more than half the thickness cannot be told from the front, and writing ``-1`` up to an
+      overestimated back surface is what costs thickness fusion its precision.
+
     Frames are fused by the weighted running average ``tsdf = (w tsdf + w_new phi) / (w + w_new)``,
     ``w += w_new`` on every updated voxel, kept as its two sums ``sum(w_new phi)`` and ``sum(w_new)`` (one update =
     two additions; ``tsdf`` = their ratio, formed when read). ``tsdf`` is normalised by ``tau`` (so in
@@ -87,6 +97,7 @@ __all__ = [
 ]
 
 OCCUPANCY_RULES = ("paper", "inside")
+DEFAULT_MAX_SIGMA_RATIO = 0.5  # keep a pixel's thickness update while sigma <= this * thickness
 UNKNOWN, FREE, OCCUPIED = -1, 0, 1
 FILE_FORMAT = "xsection-tsdf"
 FILE_VERSION = 1
@@ -104,6 +115,7 @@ class IntegrationStats:
     - ``blocks_uniform`` / ``blocks_mixed``: 8^3 blocks updated as slabs / projected voxel by voxel.
     - ``fraction_outside``: share of the frame's measured surface points (a pixel grid subsample) outside the grid.
     - ``seconds``: wall time of the call.
+    - ``thickness_dropped``: thickness pixels given the DF update because their ``thickness_sigma_m`` was too large.
     """
 
     voxels_updated: int
@@ -111,6 +123,7 @@ class IntegrationStats:
     blocks_mixed: int
     fraction_outside: float
     seconds: float
+    thickness_dropped: int = 0
 
 
 class TSDFVolume:
@@ -274,7 +287,8 @@ class TSDFVolume:
 
     # --- integration --------------------------------------------------------------------------------------------
 
-    def integrate(self, depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0) -> IntegrationStats:
+    def integrate(self, depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0,
+                  thickness_sigma_m=None, max_sigma_ratio=DEFAULT_MAX_SIGMA_RATIO) -> IntegrationStats:
         """Fuse one frame.
 
         Parameters
@@ -286,12 +300,19 @@ class TSDFVolume:
         thickness_m : optional (H, W) float metres (``z_exit - z_entry``); 0 where there is none (DF update there).
         mask : optional (H, W) bool; only pixels where it is true contribute (e.g. object-only fusion).
         weight : weight ``w_new`` of this frame (> 0).
+        thickness_sigma_m : optional (H, W) float metres, the thickness's standard deviation (needs
+            ``thickness_m``); pixels with ``sigma > max_sigma_ratio * thickness`` get the DF update (module docstring,
+            "uncertain thickness").
+        max_sigma_ratio : the relative threshold (> 0) of that rule.
 
         Returns :class:`IntegrationStats`. Warns :class:`OutOfBoundsWarning` when more than ``warn_outside`` of
         the frame's measured points (a pixel grid subsample of the valid, masked depth) fall outside the grid.
         """
         t0 = time.perf_counter()
         depth, thick, mask, valid = self._check_frame(depth_m, thickness_m, mask)
+        dropped = 0
+        if thickness_sigma_m is not None:
+            thick, dropped = self._drop_uncertain(thick, thickness_sigma_m, max_sigma_ratio, valid)
         H, W = depth.shape
         K = np.asarray(K, dtype=np.float64)
         check_intrinsics(K, W, H, where="K")
@@ -308,7 +329,7 @@ class TSDFVolume:
                 OutOfBoundsWarning,
                 stacklevel=2,
             )
-        stats = IntegrationStats(0, 0, 0, frac, 0.0)
+        stats = IntegrationStats(0, 0, 0, frac, 0.0, dropped)
         if valid.any():
             voxels, uniform, mixed = self._engine.fuse(self._S, self._W, depth, thick, mask, K, cam_T_world,
                                                        self.truncation, wn, self.carve_behind)
@@ -319,6 +340,24 @@ class TSDFVolume:
             self._invalidate()
         stats.seconds = time.perf_counter() - t0
         return stats
+
+    @staticmethod
+    def _drop_uncertain(thick, thickness_sigma_m, max_sigma_ratio, valid):
+        """(thickness with 0 where ``sigma > ratio * t``, number of such measured thickness pixels)."""
+        if thick is None:
+            raise ValueError("thickness_sigma_m: given without thickness_m")
+        sigma = np.asarray(thickness_sigma_m)
+        if sigma.shape != thick.shape:
+            raise ValueError(f"thickness_sigma_m: shape {sigma.shape} does not match thickness_m {thick.shape}")
+        sigma = sigma.astype(np.float32, copy=False)
+        if not _finite_nonnegative(sigma):
+            raise ValueError(f"thickness_sigma_m: {int(np.count_nonzero(~(np.isfinite(sigma) & (sigma >= 0))))} "
+                             "NaN, infinite or negative values")
+        ratio = float(max_sigma_ratio)
+        if not (math.isfinite(ratio) and ratio > 0):
+            raise ValueError(f"max_sigma_ratio: must be a finite number > 0, got {max_sigma_ratio!r}")
+        drop = (thick > 0) & (sigma > np.float32(ratio) * thick)
+        return np.where(drop, np.float32(0), thick), int(np.count_nonzero(drop & valid))
 
     def _check_frame(self, depth_m, thickness_m, mask):
         depth = np.asarray(depth_m)
