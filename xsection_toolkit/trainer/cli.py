@@ -34,6 +34,7 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--inputs", choices=("ds", "rgbd"), help="ds = depth + silhouette, rgbd = RGB + depth "
                    "(default ds, or the --init-from checkpoint's)")
     p.add_argument("--decoder-channels", nargs=5, type=int, metavar="C", help="five decoder widths (default width/4 halving)")
+    _train_learning_arguments(p)
     p.add_argument("--pretrained", metavar="imagenet|none|PATH",
                    help="encoder init: 'imagenet' uses torchvision weights only if already in the torch hub cache "
                         "(never downloads; warns and starts random otherwise), a path loads a torchvision ResNet "
@@ -61,11 +62,36 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="start a new run even if --out has one")
 
 
+def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags beyond the paper's setting: preset, decoder, uncertainty head, schedule, early stopping, augmentation."""
+    from .train import LR_SCHEDULES, PRESETS
+
+    p.add_argument("--preset", choices=sorted(PRESETS), help="named starting point below --config and flags: 'paper' "
+                   "(the defaults: ResNet-50, plain decoder, lr 1e-5, 40 epochs) or 'small-data' (ResNet-18 U-Net, "
+                   "augmentation, lr 1e-3 cosine, early stopping: for a few hundred synthetic crops from scratch)")
+    p.add_argument("--decoder", choices=("plain", "unet"), help="plain = the paper's skip-free decoder (default); "
+                   "unet = encoder-decoder skip connections")
+    p.add_argument("--uncertainty", choices=("laplace", "gaussian"), help="add a per-pixel log-scale head trained with "
+                   "the Laplace or Gaussian negative log-likelihood (default: none)")
+    p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="learning-rate schedule (default constant)")
+    p.add_argument("--warmup-steps", type=int, metavar="N", help="linear learning-rate warm-up steps (default 0)")
+    p.add_argument("--early-stopping", type=int, metavar="E", help="stop after E epochs without a better val loss")
+    p.add_argument("--augment", action="store_const", const=True, help="training augmentation (flip, box jitter, "
+                   "depth noise and holes, silhouette erosion/dilation, colour jitter)")
+    p.add_argument("--no-augment", dest="augment", action="store_const", const=False, help="no augmentation")
+
+
 def train_config_from_args(args: argparse.Namespace):
-    """Merge dataclass defaults < ``--config`` file < explicit flags into a :class:`TrainConfig`."""
-    from .train import TrainConfig, load_config_file
+    """Merge dataclass defaults < ``--preset`` < ``--config`` file < explicit flags into a :class:`TrainConfig`."""
+    from .train import PRESETS, TrainConfig, load_config_file
 
     values = load_config_file(args.config) if getattr(args, "config", None) else {}
+    preset = getattr(args, "preset", None) or values.pop("preset", None)
+    values.pop("preset", None)
+    if preset is not None:
+        if preset not in PRESETS:
+            raise SystemExit(f"xsection train: unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        values = {**PRESETS[preset], **values}
     for f in dataclasses.fields(TrainConfig):
         v = getattr(args, f.name, None)
         if v is not None:
@@ -91,7 +117,9 @@ def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
                      "the mean-thickness baseline. Prints the table and writes JSON and a PNG sample grid.")
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="trainer checkpoint (best.pt or last.pt)")
     p.add_argument("--data", required=True, nargs="+", metavar="DIR", help="dataset folder(s) to evaluate")
-    p.add_argument("--split", default="val", choices=("train", "val"), help="split to evaluate (default val)")
+    p.add_argument("--split", default="held-out", choices=("held-out", "train", "val", "test_objects"),
+                   help="split to evaluate: held-out (default) = the held-out views (val) and, where the dataset has "
+                        "them, the held-out objects (test_objects), one table each")
     p.add_argument("--no-inpaint", dest="inpaint", action="store_false",
                    help="do not Telea-inpaint depth holes first (inpainting is the paper's test-time step)")
     p.add_argument("--baseline", type=float, metavar="M", help="baseline thickness in metres (default: the train-split "
@@ -108,18 +136,24 @@ def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def evaluate_run(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate_checkpoint
+    from .evaluate import evaluate_checkpoint, present_splits
 
     base = Path(args.checkpoint).parent
-    out_json = args.out_json or base / f"eval-{args.split}.json"
-    out_png = None if args.samples == 0 else (args.out_png or base / f"eval-{args.split}.png")
-    res = evaluate_checkpoint(args.checkpoint, args.data, split=args.split, inpaint=args.inpaint,
-                              batch_size=args.batch_size, num_workers=args.workers, device=args.device,
-                              baseline=args.baseline, baseline_data=args.baseline_data, out_json=out_json,
-                              out_png=out_png, num_samples=args.samples, max_batches=args.max_batches,
-                              progress=args.progress)
-    print(res["table"])
-    print(f"wrote {out_json}" + (f" and {out_png}" if out_png else ""))
+    splits = present_splits(args.data) if args.split == "held-out" else [args.split]
+    if not splits:
+        raise SystemExit(f"xsection eval: {args.data}: no held-out samples (no 'val' or 'test_objects' split)")
+    if len(splits) > 1 and (args.out_json or args.out_png):
+        raise SystemExit("xsection eval: --out-json/--out-png name one file; with several splits give --split")
+    for split in splits:
+        out_json = args.out_json or base / f"eval-{split}.json"
+        out_png = None if args.samples == 0 else (args.out_png or base / f"eval-{split}.png")
+        res = evaluate_checkpoint(args.checkpoint, args.data, split=split, inpaint=args.inpaint,
+                                  batch_size=args.batch_size, num_workers=args.workers, device=args.device,
+                                  baseline=args.baseline, baseline_data=args.baseline_data, out_json=out_json,
+                                  out_png=out_png, num_samples=args.samples, max_batches=args.max_batches,
+                                  progress=args.progress)
+        print(res["table"])
+        print(f"wrote {out_json}" + (f" and {out_png}" if out_png else ""))
     return 0
 
 
@@ -129,7 +163,8 @@ def predict_add_arguments(p: argparse.ArgumentParser) -> None:
                      "(rgb (H,W,3) uint8, depth (H,W) float32 m, instance (H,W) int with 0 = background, K (3,3)); "
                      "every instance is cropped to a 4:3 box, predicted and pasted back inside its mask (nearer "
                      "objects win overlaps). Writes OUT/<frame>.npz with thickness (H,W) float32 m, instance "
-                     "(H,W) int32 (the id whose prediction each pixel holds), ids, boxes and K.")
+                     "(H,W) int32 (the id whose prediction each pixel holds), ids, boxes and K, and thickness_sigma (H,W) "
+                     "float32 m for a model trained with --uncertainty.")
     p.add_argument("--checkpoint", required=True, metavar="CKPT", help="trainer checkpoint")
     p.add_argument("--frames", required=True, nargs="+", metavar="PATH", help="frame .npz files and/or folders of them")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")

@@ -61,14 +61,18 @@ class ShardDataset(Dataset):
     inputs : ``"ds"`` or ``"rgbd"`` (see :mod:`xsection_toolkit.trainer.preprocess`)
     inpaint : fill depth holes with Telea inpainting (test-time setting; False for training)
     imagenet_norm : ImageNet-normalise RGB (``rgbd`` only)
+    augment : an :class:`~xsection_toolkit.trainer.augment.AugmentConfig` to augment every read (training only;
+        None = the stored crops as they are). Draws come from ``(augment_seed, epoch, indices)``: set ``epoch``
+        before each epoch's loader is made, and a resumed run sees the same augmented batches.
 
     Item ``i``: ``(x, thickness, mask)`` = (C, H, W) float32, (1, H, W) float32 metres, (1, H, W) uint8 0/1
     (uint8 keeps the worker-to-trainer transfer small; the loss casts it).
     """
 
     def __init__(self, root: PathLike | Sequence[PathLike], split: str | None = "train", inputs: str = "ds",
-                 inpaint: bool = False, imagenet_norm: bool = False):
+                 inpaint: bool = False, imagenet_norm: bool = False, augment=None, augment_seed: int = 0):
         num_channels(inputs)
+        self.augment, self.augment_seed, self.epoch = augment, augment_seed, 0
         self.roots = _as_roots(root)
         self.split, self.inputs, self.inpaint, self.imagenet_norm = split, inputs, inpaint, imagenet_norm
         self.paths: list[Path] = []
@@ -174,7 +178,13 @@ class ShardDataset(Dataset):
             return tensors[name].numpy()
 
         raw = self.read_raw(indices, alloc=alloc)
-        x = preprocess(raw["depth"], raw["mask"], raw.get("rgb"), inputs=self.inputs, inpaint=self.inpaint,
+        mask_in = raw["mask"]
+        if self.augment is not None:
+            from .augment import augment_batch
+
+            rng = np.random.default_rng([self.augment_seed, self.epoch, *(int(i) for i in indices)])
+            mask_in = augment_batch(raw, rng, self.augment)["mask_in"]
+        x = preprocess(raw["depth"], mask_in, raw.get("rgb"), inputs=self.inputs, inpaint=self.inpaint,
                        imagenet_norm=self.imagenet_norm,
                        out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size), np.float32))
         t, m = (tensors[k] if k in tensors else torch.from_numpy(raw[k]) for k in ("thickness", "mask"))

@@ -35,6 +35,85 @@ def masked_l2(pred, target, mask):
     return ((pred - target) ** 2 * m).sum() / m.sum().clamp_min(1.0)
 
 
+def nll_loss(pred, log_scale, target, mask, family: str):
+    """Negative log-likelihood per mask pixel (constant terms dropped), pooled over the batch like :func:`masked_l2`.
+
+    ``log_scale`` s (N, 1, H, W): Laplace ``|t - p| exp(-s) + s`` (scale b = exp(s)); Gaussian
+    ``0.5 (t - p)^2 exp(-2 s) + s`` (sigma = exp(s)). Thickness in metres, so s is about log(error in m).
+    """
+    import torch
+
+    m = mask.to(pred.dtype)
+    s = log_scale.clamp(-20.0, 5.0)  # keeps exp() finite on the first steps of a bad start
+    d = pred - target
+    if family == "laplace":
+        per_px = d.abs() * torch.exp(-s) + s
+    elif family == "gaussian":
+        per_px = 0.5 * d * d * torch.exp(-2.0 * s) + s
+    else:
+        raise ValueError(f"uncertainty family must be 'laplace' or 'gaussian', got {family!r}")
+    return (per_px * m).sum() / m.sum().clamp_min(1.0)
+
+
+# Probability that |error| < k sigma (sigma = the standard deviation) under each family, k = 1, 2: what a
+# calibrated model's pixel fractions should be. Gaussian: erf(k / sqrt 2); Laplace: 1 - exp(-k sqrt 2).
+EXPECTED_WITHIN = {"gaussian": {1: math.erf(1 / math.sqrt(2)), 2: math.erf(2 / math.sqrt(2))},
+                   "laplace": {1: 1 - math.exp(-math.sqrt(2)), 2: 1 - math.exp(-2 * math.sqrt(2))}}
+RELIABILITY_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
+
+
+def _central_interval_halfwidth(level: float, family: str) -> float:
+    """k such that P(|error| < k sigma) = level, sigma the standard deviation."""
+    if family == "laplace":
+        return -math.log(1.0 - level) / math.sqrt(2.0)
+    from statistics import NormalDist
+
+    return NormalDist().inv_cdf(0.5 + level / 2.0)
+
+
+class CalibrationMetrics:
+    """Pooled calibration of predicted per-pixel standard deviations over object pixels with GT > 0.
+
+    ``compute`` gives the fraction of pixels whose error is within 1 and 2 predicted sigmas (``within_1sigma``,
+    ``within_2sigma``), what a calibrated model of the family would give (``expected_1sigma``, ...), the mean
+    predicted sigma and the RMSE (m), and the reliability curve: for each nominal central-interval level
+    (:data:`RELIABILITY_LEVELS`) the observed fraction of pixels inside it.
+    """
+
+    def __init__(self, family: str):
+        if family not in EXPECTED_WITHIN:
+            raise ValueError(f"uncertainty family must be 'laplace' or 'gaussian', got {family!r}")
+        self.family = family
+        self.k = np.array([_central_interval_halfwidth(q, family) for q in RELIABILITY_LEVELS])
+        self.n, self.inside, self.within = 0, np.zeros(len(self.k), np.int64), np.zeros(2, np.int64)
+        self.sum_sigma, self.sum_sq = 0.0, 0.0
+
+    def update(self, target: np.ndarray, pred: np.ndarray, sigma: np.ndarray, mask: np.ndarray) -> None:
+        """Arrays of one shape, e.g. (N, 1, H, W): thickness m, prediction m, predicted std m, silhouette."""
+        t = np.asarray(target, np.float64)
+        sel = np.asarray(mask).astype(bool) & (t > 0) & np.isfinite(t)
+        err = np.abs(t[sel] - np.maximum(np.asarray(pred, np.float64)[sel], 0.0))
+        sig = np.maximum(np.asarray(sigma, np.float64)[sel], 1e-12)
+        z = err / sig
+        self.n += z.size
+        self.within += np.array([(z < 1).sum(), (z < 2).sum()])
+        self.inside += (z[None, :] < self.k[:, None]).sum(axis=1)
+        self.sum_sigma += float(sig.sum())
+        self.sum_sq += float((err * err).sum())
+
+    def compute(self) -> dict:
+        n = max(self.n, 1)
+        exp = EXPECTED_WITHIN[self.family]
+        return {"family": self.family, "pixels": self.n,
+                "within_1sigma": float(self.within[0] / n) if self.n else math.nan,
+                "within_2sigma": float(self.within[1] / n) if self.n else math.nan,
+                "expected_1sigma": exp[1], "expected_2sigma": exp[2],
+                "mean_sigma_m": self.sum_sigma / n if self.n else math.nan,
+                "rmse_m": math.sqrt(self.sum_sq / n) if self.n else math.nan,
+                "reliability": {"levels": list(RELIABILITY_LEVELS),
+                                "observed": [float(v / n) if self.n else math.nan for v in self.inside]}}
+
+
 class ThicknessMetrics:
     """Pooled accumulator of the four metrics; ``update`` any number of times, then ``compute``."""
 

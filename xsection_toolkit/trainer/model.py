@@ -6,6 +6,17 @@ depth) into the 3-channel image an ImageNet ResNet expects; the ResNet without i
 ``bilinear upsample x2 -> conv3x3 -> conv3x3`` with ReLU bring it back to 96x128; the very last convolution is
 linear. There are no skip connections between encoder and decoder.
 
+Two options beside the paper's network (defaults keep it exactly):
+
+- ``decoder="unet"``: encoder-decoder skip connections, U-Net style. Each upsampling block concatenates the
+  encoder feature map of its output resolution (layer3, layer2, layer1, the stem's stride-2 map, and the blended
+  full-resolution input) before its first convolution, so detail finer than the 3x4 code reaches the output.
+  The encoder is the same module list, so ``--pretrained`` weights load into either decoder.
+- ``uncertainty="laplace" | "gaussian"``: the last convolution has a second output channel, the per-pixel log
+  scale ``s`` (Laplace: ``b = exp(s)``; Gaussian: ``sigma = exp(s)``), trained with the negative log-likelihood
+  (``metrics.nll_loss``). :meth:`XSectionNet.predict` returns the thickness and its standard deviation in metres
+  (Laplace: ``sqrt(2) b``), ``forward`` the thickness alone.
+
 The paper does not give the decoder widths. The default halves the channels from ``width / 4`` each block
 (ResNet-50: 512, 256, 128, 64, 32): starting at the full 2048 would make the decoder ~7 GFLOP per crop, seven times
 the encoder, for no stated reason. Pass ``decoder_channels`` to change it.
@@ -13,6 +24,7 @@ the encoder, for no stated reason. Pass ``decoder_channels`` to change it.
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from pathlib import Path
@@ -33,17 +45,28 @@ def default_decoder_channels(width: int) -> tuple[int, ...]:
     return tuple(max(width // 4 >> i, 16) for i in range(5))
 
 
-class UpBlock(nn.Module):
-    """Bilinear upsample x2 -> conv3x3 -> ReLU -> conv3x3 -> ReLU (the last ReLU dropped if ``linear_out``)."""
+DECODERS = ("plain", "unet")
+UNCERTAINTY = (None, "laplace", "gaussian")
+# Channels of the encoder maps a U-Net decoder block concatenates, by output resolution (stride 16, 8, 4, 2, 1):
+# layer3, layer2, layer1, the stem (conv1-bn-relu) and the 3-channel blended input.
+SKIP_CHANNELS = {"resnet18": (256, 128, 64, 64, 3), "resnet34": (256, 128, 64, 64, 3),
+                 "resnet50": (1024, 512, 256, 64, 3), "resnet101": (1024, 512, 256, 64, 3)}
 
-    def __init__(self, c_in: int, c_out: int, c_last: int | None = None, linear_out: bool = False):
+
+class UpBlock(nn.Module):
+    """Bilinear upsample x2 [-> concat skip] -> conv3x3 -> ReLU -> conv3x3 -> ReLU (last ReLU dropped if
+    ``linear_out``); ``c_skip`` > 0 adds the skip map's channels to the first convolution's input."""
+
+    def __init__(self, c_in: int, c_out: int, c_last: int | None = None, linear_out: bool = False, c_skip: int = 0):
         super().__init__()
-        self.conv1 = nn.Conv2d(c_in, c_out, 3, padding=1)
+        self.conv1 = nn.Conv2d(c_in + c_skip, c_out, 3, padding=1)
         self.conv2 = nn.Conv2d(c_out, c_last or c_out, 3, padding=1)
         self.linear_out = linear_out
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        if skip is not None:
+            x = torch.cat([x, skip], dim=1)
         x = F.relu(self.conv1(x), inplace=True)
         x = self.conv2(x)
         return x if self.linear_out else F.relu(x, inplace=True)
@@ -96,19 +119,28 @@ class XSectionNet(nn.Module):
     pretrained : None or ``"none"`` (random), ``"imagenet"`` (torchvision weights, only if already in the torch hub cache), or a
         path to a torchvision ResNet state dict; random initialisation with a warning when not available
     decoder_channels : five decoder widths; default :func:`default_decoder_channels`
+    decoder : ``"plain"`` (the paper's, no skips) or ``"unet"`` (encoder-decoder skip connections)
+    uncertainty : None, ``"laplace"`` or ``"gaussian"``: add the per-pixel log-scale output channel
 
     ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, H and W multiples of 32
-    (96 x 128 by default; the code is (N, width, H/32, W/32)).
+    (96 x 128 by default; the code is (N, width, H/32, W/32)). ``forward_all`` also returns the log scale
+    (N, 1, H, W) (None without an uncertainty head); ``predict`` the thickness and its std in metres.
     """
 
     def __init__(self, backbone: str = "resnet50", inputs: str = "ds", pretrained: str | os.PathLike | None = None,
-                 decoder_channels: tuple[int, ...] | None = None):
+                 decoder_channels: tuple[int, ...] | None = None, decoder: str = "plain",
+                 uncertainty: str | None = None):
         super().__init__()
         import torchvision.models as tvm
 
         if backbone not in BACKBONES:
             raise ValueError(f"backbone must be one of {sorted(BACKBONES)}, got {backbone!r}")
+        if decoder not in DECODERS:
+            raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
+        if uncertainty not in UNCERTAINTY:
+            raise ValueError(f"uncertainty must be one of {UNCERTAINTY}, got {uncertainty!r}")
         self.backbone, self.inputs = backbone, inputs
+        self.decoder_kind, self.uncertainty = decoder, uncertainty
         self.width = BACKBONES[backbone]
         self.decoder_channels = tuple(decoder_channels or default_decoder_channels(self.width))
         if len(self.decoder_channels) != 5:
@@ -120,19 +152,58 @@ class XSectionNet(nn.Module):
         self.encoder = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool,
                                      resnet.layer1, resnet.layer2, resnet.layer3, resnet.layer4)
         chans = (self.width, *self.decoder_channels)
-        blocks = [UpBlock(chans[i], chans[i + 1]) for i in range(4)]
-        blocks.append(UpBlock(chans[4], chans[5], c_last=1, linear_out=True))
+        skips = SKIP_CHANNELS[backbone] if decoder == "unet" else (0,) * 5
+        blocks = [UpBlock(chans[i], chans[i + 1], c_skip=skips[i]) for i in range(4)]
+        blocks.append(UpBlock(chans[4], chans[5], c_last=2 if uncertainty else 1, linear_out=True, c_skip=skips[4]))
         self.decoder = nn.Sequential(*blocks)
+        if uncertainty:
+            # Start the log scale near a few millimetres, the order of the thickness errors, so the first steps
+            # of the likelihood neither ignore nor explode on the residuals.
+            with torch.no_grad():
+                self.decoder[-1].conv2.bias[1] = math.log(0.01)
 
     def config(self) -> dict:
         """Constructor arguments that rebuild this architecture (weights aside)."""
-        return {"backbone": self.backbone, "inputs": self.inputs, "decoder_channels": list(self.decoder_channels)}
+        out = {"backbone": self.backbone, "inputs": self.inputs, "decoder_channels": list(self.decoder_channels)}
+        # Only non-default options are recorded, so checkpoints of the paper's network read as before.
+        if self.decoder_kind != "plain":
+            out["decoder"] = self.decoder_kind
+        if self.uncertainty:
+            out["uncertainty"] = self.uncertainty
+        return out
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, H, W) -> (N, width, H/32, W/32) code."""
         return self.encoder(self.blend(x))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(thickness (N, 1, H, W) m, log scale (N, 1, H, W) or None without an uncertainty head)."""
         if x.shape[-2] % 32 or x.shape[-1] % 32:
             raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. 96x128)")
-        return self.decoder(self.encode(x))
+        if self.decoder_kind == "plain":
+            y = self.decoder(self.encode(x))
+        else:
+            h = self.blend(x)
+            feats = [h]
+            for i, layer in enumerate(self.encoder):
+                h = layer(h)
+                if i in (2, 4, 5, 6):  # after the stem's ReLU, layer1, layer2, layer3
+                    feats.append(h)
+            y = h
+            for block, skip in zip(self.decoder, reversed(feats)):
+                y = block(y, skip)
+        return (y[:, :1], y[:, 1:2]) if self.uncertainty else (y, None)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.forward_all(x)[0]
+
+    def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(thickness (N, 1, H, W) m clamped at 0, std (N, 1, H, W) m or None without an uncertainty head)."""
+        t, s = self.forward_all(x)
+        return t.clamp_min(0), None if s is None else sigma_from_log_scale(s, self.uncertainty)
+
+
+def sigma_from_log_scale(log_scale: torch.Tensor, family: str) -> torch.Tensor:
+    """Standard deviation (m) of the predicted distribution: Gaussian ``exp(s)``, Laplace ``sqrt(2) exp(s)``."""
+    s = log_scale.float().clamp(-20.0, 5.0)
+    return torch.exp(s) * (math.sqrt(2.0) if family == "laplace" else 1.0)

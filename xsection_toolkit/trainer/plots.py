@@ -78,8 +78,12 @@ def training_curves(rows: list[dict], path: str | Path) -> None:
         return np.array([float(r.get(name, "nan") or "nan") for r in rows])
 
     ep = col("epoch")
-    loss = line_chart({"train loss": (ep, col("train_loss")), "val loss": (ep, col("val_loss"))},
-                      "masked L2 loss (m^2, log10)", log_y=True)
+    tl, vl = col("train_loss"), col("val_loss")
+    both = np.concatenate([tl, vl])
+    # A likelihood loss (uncertainty head) goes negative: plot it on a linear axis.
+    positive = bool(np.all(both[np.isfinite(both)] > 0))
+    loss = line_chart({"train loss": (ep, tl), "val loss": (ep, vl)},
+                      "masked L2 loss (m^2, log10)" if positive else "negative log-likelihood", log_y=positive)
     rel = line_chart({"val abs_rel": (ep, col("val_abs_rel"))}, "val absolute relative difference")
     write_png(path, np.hstack([loss, rel]))
 
@@ -93,27 +97,32 @@ def colourise(values: np.ndarray, lo: float, hi: float, valid: np.ndarray | None
     return img
 
 
-def sample_grid(depth: np.ndarray, mask: np.ndarray, gt: np.ndarray, pred: np.ndarray, scale: int = 2) -> np.ndarray:
-    """Rows of [input depth | mask | GT thickness | predicted thickness] for (N, H, W) arrays.
+def sample_grid(depth: np.ndarray, mask: np.ndarray, gt: np.ndarray, pred: np.ndarray, scale: int = 2,
+                sigma: np.ndarray | None = None) -> np.ndarray:
+    """Rows of [input depth | mask | GT thickness | predicted thickness [| predicted sigma]] for (N, H, W) arrays.
 
     Depth is scaled per row over its valid pixels; GT and prediction share one scale per row,
-    [0, max GT thickness], and both show only the object's pixels. Returns (H', W', 3) uint8 BGR.
+    [0, max GT thickness], and both show only the object's pixels; ``sigma`` (N, H, W) m, if given, is shown on
+    the same scale as |error| would be. Returns (H', W', 3) uint8 BGR.
     """
     rows = []
-    for d, m, t, p in zip(depth, mask, gt, pred):
+    for k, (d, m, t, p) in enumerate(zip(depth, mask, gt, pred)):
         m = m.astype(bool)
         ok = d > 0
         dlo, dhi = (float(d[ok].min()), float(d[ok].max())) if ok.any() else (0.0, 1.0)
         thi = float(t[m].max()) if m.any() and t[m].max() > 0 else 0.1
         tiles = [colourise(d, dlo, dhi, ok), cv2.cvtColor(m.astype(np.uint8) * 255, cv2.COLOR_GRAY2BGR),
                  colourise(t, 0, thi, m), colourise(p, 0, thi, m)]
+        if sigma is not None:
+            tiles.append(colourise(sigma[k], 0, thi / 4, m))
         tiles = [cv2.resize(x, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) for x in tiles]
         row = np.hstack([np.pad(x, ((2, 2), (2, 2), (0, 0)), constant_values=255) for x in tiles])
         cv2.putText(row, f"max {thi * 100:.1f} cm", (row.shape[1] - 120, 18), _FONT, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(row)
     header = np.full((24, rows[0].shape[1], 3), 255, np.uint8)
-    tile_w = rows[0].shape[1] // 4
-    for i, name in enumerate(("input depth", "mask", "GT thickness", "predicted")):
+    names = ("input depth", "mask", "GT thickness", "predicted") + (("sigma (0..max/4)",) if sigma is not None else ())
+    tile_w = rows[0].shape[1] // len(names)
+    for i, name in enumerate(names):
         cv2.putText(header, name, (i * tile_w + 6, 17), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([header, *rows])
 
@@ -129,3 +138,14 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     tmp.write_bytes(buf.tobytes())
     os.replace(tmp, path)
+
+
+def reliability_plot(calibration: dict, path: str | Path, title: str = "calibration") -> None:
+    """PNG of observed against nominal central-interval coverage (``CalibrationMetrics.compute()`` result):
+    a calibrated model lies on the diagonal, an over-confident one below it."""
+    levels = np.asarray(calibration["reliability"]["levels"], float)
+    observed = np.asarray(calibration["reliability"]["observed"], float)
+    img = line_chart({"ideal": (np.r_[0.0, levels, 1.0], np.r_[0.0, levels, 1.0]), "observed": (levels, observed)},
+                     f"{title}: fraction inside the central interval ({calibration['family']})",
+                     xlabel="nominal level")
+    write_png(path, img)

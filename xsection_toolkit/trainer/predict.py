@@ -87,34 +87,43 @@ def paste_crop(crop_map: np.ndarray, box, frame_shape: tuple[int, int], crop_mas
 
 @torch.no_grad()
 def predict_crops(model, depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = None, inpaint: bool = True,
-                  device: str | torch.device | None = None, batch_size: int = 50, imagenet_norm: bool = False
-                  ) -> np.ndarray:
+                  device: str | torch.device | None = None, batch_size: int = 50, imagenet_norm: bool = False,
+                  with_sigma: bool = False):
     """Network thickness for (N, h, w) crops (depth float32 m, mask uint8, rgb (N, h, w, 3) uint8).
 
-    Returns (N, h, w) float32 metres, clamped at 0.
+    Returns (N, h, w) float32 metres, clamped at 0; with ``with_sigma`` the pair (thickness, sigma), sigma the
+    predicted standard deviation (N, h, w) float32 m, or None for a model without an uncertainty head.
     """
     device = torch.device(device) if device is not None else next(model.parameters()).device
     model.eval()
-    out = []
+    out, sig = [], []
     for a in range(0, len(depth), batch_size):
         sl = slice(a, a + batch_size)
         x = preprocess(depth[sl], mask[sl], None if rgb is None else rgb[sl], inputs=model.inputs, inpaint=inpaint,
                        imagenet_norm=imagenet_norm)
         with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
-            p = model(torch.from_numpy(x).to(device))
-        out.append(p.float().clamp_min(0).cpu().numpy()[:, 0])
-    return np.concatenate(out) if out else np.zeros((0, *depth.shape[1:]), np.float32)
+            p, s = model.predict(torch.from_numpy(x).to(device))
+        out.append(p.float().cpu().numpy()[:, 0])
+        if s is not None:
+            sig.append(s.float().cpu().numpy()[:, 0])
+    empty = np.zeros((0, *depth.shape[1:]), np.float32)
+    thickness = np.concatenate(out) if out else empty
+    if not with_sigma:
+        return thickness
+    return thickness, (np.concatenate(sig) if sig else (empty if getattr(model, "uncertainty", None) else None))
 
 
 @dataclass
 class FramePrediction:
     """Per-frame result: ``thickness`` (H, W) float32 m (0 off objects), ``owner`` (H, W) int32 object id whose
-    prediction a pixel holds (0 none), ``boxes`` id -> crop box (pixel-corner), ``crops`` id -> (h, w) prediction."""
+    prediction a pixel holds (0 none), ``boxes`` id -> crop box (pixel-corner), ``crops`` id -> (h, w) prediction,
+    ``sigma`` (H, W) float32 m predicted thickness std (0 off objects; None without an uncertainty head)."""
 
     thickness: np.ndarray
     owner: np.ndarray
     boxes: dict = field(default_factory=dict)
     crops: dict = field(default_factory=dict)
+    sigma: np.ndarray | None = None
 
 
 def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mapping[int, np.ndarray] | None = None,
@@ -170,12 +179,14 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         valid = m & (filled > 0)
         keys.append(float(np.median(filled[valid])) if valid.any() else math.inf)
     thickness, owner = np.zeros((H, W), np.float32), np.zeros((H, W), np.int32)
+    sigma = np.zeros((H, W), np.float32) if getattr(model, "uncertainty", None) else None
     if not ids:
-        return FramePrediction(thickness, owner)
+        return FramePrediction(thickness, owner, sigma=sigma)
     if model.inputs == "rgbd" and rgb is None:
         raise ValueError("predict_frame: an rgbd model needs rgb")
-    pred = predict_crops(model, np.stack(crops_d), np.stack(crops_m), np.stack(crops_c) if crops_c else None,
-                         inpaint=False, device=device, imagenet_norm=imagenet_norm)
+    pred, pred_sigma = predict_crops(model, np.stack(crops_d), np.stack(crops_m),
+                                     np.stack(crops_c) if crops_c else None, inpaint=False, device=device,
+                                     imagenet_norm=imagenet_norm, with_sigma=True)
     # Far to near, so nearer objects overwrite farther ones where masks overlap.
     for k in sorted(range(len(ids)), key=lambda k: -keys[k]):
         i = ids[k]
@@ -183,7 +194,11 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         sel = np.asarray(masks[i], bool)[rs, cs] & np.isfinite(values)
         thickness[rs, cs][sel] = np.maximum(values[sel], 0)
         owner[rs, cs][sel] = i
-    return FramePrediction(thickness, owner, crop_boxes, {i: pred[k] for k, i in enumerate(ids)})
+        if sigma is not None:
+            # Pasted with the same transform and the same pixel selection as the thickness.
+            s_values, _ = paste_crop(pred_sigma[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
+            sigma[rs, cs][sel] = np.nan_to_num(np.maximum(s_values[sel], 0), nan=0.0)
+    return FramePrediction(thickness, owner, crop_boxes, {i: pred[k] for k, i in enumerate(ids)}, sigma)
 
 
 
@@ -211,13 +226,16 @@ def masks_from_instance(instance: np.ndarray, ids=None) -> dict[int, np.ndarray]
 
 def save_prediction(path: str | os.PathLike, pred: FramePrediction, K: np.ndarray | None = None) -> None:
     """Write ``thickness`` (H, W) float32 m, ``instance`` (H, W) int32 (owner), ``ids`` (M,) int32,
-    ``boxes`` (M, 4) float64 and ``K`` (3, 3) (if known) to an ``.npz``, atomically."""
+    ``boxes`` (M, 4) float64, ``K`` (3, 3) (if known) and ``thickness_sigma`` (H, W) float32 m (models with an
+    uncertainty head) to an ``.npz``, atomically."""
     path = Path(path)
     ids = np.array(sorted(pred.boxes), np.int32)
     arrays = {"thickness": pred.thickness, "instance": pred.owner, "ids": ids,
               "boxes": np.array([pred.boxes[i] for i in ids], np.float64).reshape(-1, 4)}
     if K is not None:
         arrays["K"] = np.asarray(K, np.float64)
+    if pred.sigma is not None:
+        arrays["thickness_sigma"] = pred.sigma.astype(np.float32)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     with open(tmp, "wb") as fh:
         np.savez_compressed(fh, **arrays)

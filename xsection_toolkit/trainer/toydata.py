@@ -84,7 +84,7 @@ def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20
                       seed: int = 0, width: int = 128, height: int = 96, hole_fraction: float = 0.0,
                       split: str | None = None) -> Path:
     """Write ``num_shards`` shards of ``per_shard`` ellipsoid crops plus the manifest; every ``val_every``-th
-    sample is in the val split (0: none), or all of them in ``split`` if given. Returns ``root``.
+    sample is in the val split (0: none), or all of them in ``split`` (a name of ``SPLITS``) if given. Returns ``root``.
 
     The crops depend only on ``seed`` and the sample index, so two folders written with the same seed and
     different ``split`` hold the same crops (e.g. to measure overfitting on the training crops themselves)."""
@@ -96,15 +96,15 @@ def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20
             index = s * per_shard + r
             sample_seed = seed * 1_000_003 + index
             crop = ellipsoid_crop(np.random.default_rng(sample_seed), width, height, hole_fraction=hole_fraction)
-            in_val = split == "val" if split else bool(val_every) and index % val_every == val_every - 1
-            records.append(_sample_record(crop, index, sample_seed, int(in_val), width, height))
+            in_val = bool(val_every) and index % val_every == val_every - 1
+            code = spec.SPLITS.index(split) if split else int(in_val)
+            records.append(_sample_record(crop, index, sample_seed, code, width, height))
         name = spec.shard_name(s)
         attrs = {"source": "synthetic", "config_hash": spec.config_hash({"toy": seed}), "tool_version": "toy",
                  "blender_version": "none (analytic)", "shard_index": s, "object_names": '["ellipsoid"]'}
         digest = spec.write_shard(root / spec.SHARD_DIR / name, records, attrs, width, height)
-        n_val = sum(int(rec["split"]) for rec in records)
         entries.append({"file": name, "num_samples": per_shard, "sha256": digest,
-                        "splits": {"train": per_shard - n_val, "val": n_val}})
+                        "splits": spec.split_counts(np.array([rec["split"] for rec in records]))})
     manifest = {"spec_version": spec.SPEC_VERSION, "shards": entries, "object_names": ["ellipsoid"],
                 "crop_width": width, "crop_height": height, "source": "synthetic (analytic ellipsoids)"}
     spec.write_json_atomic(root / spec.MANIFEST, manifest)

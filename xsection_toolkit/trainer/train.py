@@ -10,6 +10,13 @@ YCB-Video-aligned shards is ``init_from=<synthetic run>/best.pt`` with e.g. ``ep
     init_from: runs/synthetic/best.pt
     epochs: 10
 
+Beyond the paper (all off by default, so the defaults stay the paper's; ``PRESETS`` names both settings):
+a learning-rate schedule (``lr_schedule`` cosine or step, with linear warm-up), early stopping after
+``early_stopping`` epochs without a better validation loss, training augmentation (``augment``, see
+:mod:`~xsection_toolkit.trainer.augment`), the U-Net decoder (``decoder="unet"``) and the per-pixel uncertainty
+head (``uncertainty="laplace" | "gaussian"``, trained with the negative log-likelihood; its validation loss is
+then the NLL, and best.pt / early stopping follow it).
+
 Reproducibility: one seed sets torch, numpy and ``random``; the batch order of epoch ``e`` depends only on
 ``(seed, e)`` and DataLoader worker seeds on ``(seed, e)`` too, so ``resume`` from ``last.pt`` (saved at the end
 of each epoch and when ``max_steps`` stops a run, possibly mid-epoch) replays exactly the batches an uninterrupted
@@ -34,13 +41,27 @@ import torch
 
 from . import checkpoint as ckpt_io
 from .data import EpochBatchSampler, ShardDataset, make_loader
-from .metrics import ThicknessMetrics, masked_l2
+from .metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
+from .augment import AugmentConfig
 from .model import XSectionNet
 from .preprocess import DEPTH_SCALE
 from .plots import training_curves
 
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_rel", "val_rmse", "val_rmse_log",
               "lr", "seconds")
+LR_SCHEDULES = ("constant", "cosine", "step")
+
+# Named starting points for TrainConfig (below a config file and explicit flags). "paper" is the dataclass
+# defaults, spelled out; "small-data" is what the learning benchmark (benchmarks/bench_learning.py) measured to
+# generalise from a few hundred synthetic crops trained from scratch on a CPU: a ResNet-18 with skip
+# connections, augmentation, a higher learning rate with cosine decay, and early stopping.
+PRESETS = {
+    "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
+              "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
+    "small-data": {"backbone": "resnet18", "decoder": "unet", "pretrained": None, "epochs": 40, "lr": 1e-3,
+                   "batch_size": 32, "weight_decay": 1e-4, "lr_schedule": "cosine", "warmup_steps": 20,
+                   "augment": True, "early_stopping": 8},
+}
 
 
 @dataclass
@@ -53,12 +74,21 @@ class TrainConfig:
     backbone: str | None = None                           # resnet18/34/50/101; None: resnet50 or init_from's
     inputs: str | None = None                             # "ds" or "rgbd"; None: "ds" or init_from's
     decoder_channels: list[int] | None = None             # five decoder widths; None: model default
+    decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
+    uncertainty: str | None = None                        # None, "laplace" or "gaussian": log-scale head + NLL loss
     pretrained: str | None = "imagenet"                   # "imagenet" (cache only), a .pth path, or None
     init_from: str | None = None                          # checkpoint to fine-tune from (weights only)
     epochs: int = 40
     lr: float = 1e-5
     batch_size: int = 50
     weight_decay: float = 0.0
+    lr_schedule: str = "constant"                         # "constant", "cosine" (to lr_min_factor * lr), "step"
+    lr_min_factor: float = 0.01                           # cosine: final lr / lr
+    lr_step_epochs: int = 10                              # step: multiply lr by lr_step_gamma every this many epochs
+    lr_step_gamma: float = 0.1
+    warmup_steps: int = 0                                 # linear warm-up from 0 over this many steps
+    early_stopping: int | None = None                     # stop after this many epochs without a better val loss
+    augment: bool | dict = False                          # training augmentation (trainer/augment.py AugmentConfig)
     steps_per_epoch: int | None = None                    # cap batches per epoch (quick runs)
     max_steps: int | None = None                          # stop after this many steps in total (resumable)
     val_batches: int | None = None                        # cap validation batches per epoch
@@ -87,6 +117,23 @@ class TrainConfig:
     def from_file(cls, path: str | os.PathLike) -> "TrainConfig":
         """Read a YAML (``.yaml``/``.yml``) or JSON config whose keys are this class's field names."""
         return cls.from_dict(load_config_file(path))
+
+
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    """The learning rate of optimiser step ``step`` (0-based): a pure function of the step, so a resumed run
+    continues the same schedule. ``steps_per_epoch`` sets the schedule's length (``epochs * steps_per_epoch``)."""
+    if config.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"train config: field 'lr_schedule' must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}")
+    lr = config.lr
+    if config.warmup_steps and step < config.warmup_steps:
+        return lr * (step + 1) / config.warmup_steps
+    if config.lr_schedule == "cosine":
+        total = max(config.epochs * steps_per_epoch - config.warmup_steps, 1)
+        frac = min(max(step - config.warmup_steps, 0) / total, 1.0)
+        return lr * (config.lr_min_factor + (1 - config.lr_min_factor) * 0.5 * (1 + math.cos(math.pi * frac)))
+    if config.lr_schedule == "step":
+        return lr * config.lr_step_gamma ** (step // max(config.lr_step_epochs * steps_per_epoch, 1))
+    return lr
 
 
 def load_config_file(path: str | os.PathLike) -> dict:
@@ -125,28 +172,44 @@ def validate(model: XSectionNet, loader, device: torch.device, amp: bool = False
     """Pooled masked L2 loss and the four metrics over a loader; ``keep`` > 0 also returns the first samples.
 
     Returns ``{loss, abs_rel, sq_rel, rmse, rmse_log, pixels}`` (+ ``samples`` = dict of (keep, H, W) arrays).
+    ``loss`` is the training objective: the masked L2 (m^2), or with an uncertainty head the pooled negative
+    log-likelihood, and then ``l2`` (m^2) and ``calibration`` (:class:`CalibrationMetrics`) too; ``samples``
+    then holds ``sigma`` (keep, H, W) m as well.
     """
     from tqdm import tqdm
 
+    from .model import sigma_from_log_scale
+
     model.eval()
-    acc, sq, n, kept_n = ThicknessMetrics(), 0.0, 0, 0
-    kept: dict[str, list] = {"x": [], "thickness": [], "mask": [], "pred": []}
+    family = getattr(model, "uncertainty", None)
+    acc, sq, nll, n, kept_n = ThicknessMetrics(), 0.0, 0.0, 0, 0
+    cal = CalibrationMetrics(family) if family else None
+    kept: dict[str, list] = {"x": [], "thickness": [], "mask": [], "pred": [], **({"sigma": []} if family else {})}
     for b, (x, t, m) in enumerate(tqdm(loader, desc="validate", leave=False, disable=not progress)):
         if max_batches is not None and b >= max_batches:
             break
         x = x.to(device, non_blocking=True)
         with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
-            p = model(x)
+            p, s = model.forward_all(x)
         p = p.float().cpu()
         mf = m.float()
         sq += float(((p - t) ** 2 * mf).sum(dtype=torch.float64))
         n += int(mf.sum())
         acc.update(t.numpy(), p.numpy(), m.numpy())
+        sigma = None
+        if family:
+            s = s.float().cpu()
+            nll += float(nll_loss(p, s, t, m, family)) * float(mf.sum())
+            sigma = sigma_from_log_scale(s, family)
+            cal.update(t.numpy(), p.numpy(), sigma.numpy(), m.numpy())
         if kept_n < keep:
-            for k, v in (("x", x.cpu()), ("thickness", t), ("mask", m), ("pred", p)):
-                kept[k].append(v[:, 0].numpy() if k != "x" else v.numpy())
+            for k, v in (("x", x.cpu()), ("thickness", t), ("mask", m), ("pred", p), ("sigma", sigma)):
+                if k in kept:
+                    kept[k].append(v[:, 0].numpy() if k != "x" else v.numpy())
             kept_n += len(x)
     out = {"loss": sq / n if n else math.nan, **acc.compute()}
+    if family:
+        out.update(loss=nll / n if n else math.nan, l2=sq / n if n else math.nan, calibration=cal.compute())
     if keep and kept["x"]:
         out["samples"] = {k: np.concatenate(v)[:keep] for k, v in kept.items()}
     return out
@@ -210,16 +273,27 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     init = ckpt_io.load(config.init_from) if (config.init_from and not resume) else None
     arch = dict(init["model_config"]) if init else {}
-    for key, default in (("backbone", "resnet50"), ("inputs", "ds")):
+    for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain")):
         want = getattr(config, key)
-        if init and want is not None and want != arch[key]:
-            raise ValueError(f"init_from {config.init_from}: checkpoint has {key}={arch[key]!r}, config asks {want!r}")
-        setattr(config, key, want or arch.get(key, default))
+        have = arch.get(key, default)
+        if init and want is not None and want != have:
+            raise ValueError(f"init_from {config.init_from}: checkpoint has {key}={have!r}, config asks {want!r}")
+        setattr(config, key, want or have)
     if config.decoder_channels is None and init:
         config.decoder_channels = arch["decoder_channels"]
+    augment = AugmentConfig.from_value(config.augment)  # checks the field before any work
 
     model = XSectionNet(config.backbone, config.inputs, pretrained=None if (init or resume) else config.pretrained,
-                        decoder_channels=config.decoder_channels)
+                        decoder_channels=config.decoder_channels, decoder=config.decoder,
+                        uncertainty=config.uncertainty)
+    if init:
+        # A fine-tuning run may add an uncertainty head to a checkpoint without one: the head's extra output
+        # channel then starts from this model's fresh initialisation.
+        own = model.state_dict()
+        for k, v in init["model"].items():
+            if k in own and own[k].shape != v.shape and k.startswith("decoder.4.conv2"):
+                own[k][: v.shape[0]] = v
+                init["model"][k] = own[k]
     if init:
         model.load_state_dict(init["model"])
     config.decoder_channels = list(model.decoder_channels)
@@ -227,7 +301,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
-    train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm)
+    train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm,
+                            augment=augment, augment_seed=config.seed)
     val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm)
     if len(train_ds) == 0:
         raise ValueError(f"{config.data}: no samples in the 'train' split")
@@ -235,7 +310,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         warnings.warn(f"{config.val_data or config.data}: no samples in the 'val' split; validation metrics are "
                       f"NaN and best.pt simply follows last.pt", stacklevel=2)
 
-    epoch, batch_in_epoch, step, best = 0, 0, 0, math.inf
+    epoch, batch_in_epoch, step, best, stale_epochs = 0, 0, 0, math.inf, 0
     weights_source = model.weights_source if not init else f"init_from {config.init_from}"
     if resume:
         model.load_state_dict(state["model"])
@@ -243,6 +318,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         scaler.load_state_dict(state["scaler"])
         epoch, batch_in_epoch, step = state["epoch"], state["batch_in_epoch"], state["step"]
         best, baseline = state["best_val_loss"], state["train_mean_thickness"]
+        stale_epochs = state.get("stale_epochs", 0)
         weights_source = state.get("weights_source", "unknown")
         ckpt_io.set_rng_state(state["rng"])
     else:
@@ -258,15 +334,20 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 "epoch": done_epoch, "batch_in_epoch": in_epoch, "step": step, "best_val_loss": best,
                 "rng": ckpt_io.rng_state(), "config": dataclasses.asdict(config), "model_config": model.config(),
                 "train_mean_thickness": baseline, "crop_size": list(train_ds.crop_size), "depth_scale": DEPTH_SCALE,
-                "crop_margin": train_ds.crop_margin,
+                "crop_margin": train_ds.crop_margin, "stale_epochs": stale_epochs,
                 "weights_source": weights_source}
 
     last_val: dict = {}
     bad_steps = 0
+    stopped_early = False
     while epoch < config.epochs and (config.max_steps is None or step < config.max_steps):
+        if config.early_stopping and stale_epochs >= config.early_stopping:
+            stopped_early = True
+            break
         sampler = EpochBatchSampler(len(train_ds), config.batch_size, config.seed, epoch,
                                     start_batch=batch_in_epoch, max_batches=config.steps_per_epoch,
                                     block=config.read_block)
+        train_ds.epoch = epoch  # augmentation draws follow (seed, epoch, indices), as the batch order does
         loader = make_loader(train_ds, sampler, num_workers=config.num_workers,
                              seed=config.seed * 100_003 + epoch, pin_memory=device.type == "cuda")
         model.train()
@@ -275,9 +356,13 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                    initial=batch_in_epoch, total=sampler.num_batches())
         for x, t, m in bar:
             x, t, m = (v.to(device, non_blocking=True) for v in (x, t, m))
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(config, step, sampler.num_batches())
             with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
-                p = model(x)
-            loss = masked_l2(p.float(), t, m)  # the loss itself in float32
+                p, s = model.forward_all(x)
+            # The loss itself in float32.
+            loss = (nll_loss(p.float(), s.float(), t, m, config.uncertainty) if config.uncertainty
+                    else masked_l2(p.float(), t, m))
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
@@ -310,6 +395,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         improved = last_val["loss"] < best or not len(val_ds)
         if improved and len(val_ds):
             best = last_val["loss"]
+        if epoch_done:
+            stale_epochs = 0 if improved else stale_epochs + 1
         ckpt_io.save(last_path, payload(epoch, batch_in_epoch))
         if improved:
             ckpt_io.link_or_copy(last_path, best_path)
@@ -326,5 +413,5 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                        f"abs_rel {r['val_abs_rel']:.4g}  rmse {r['val_rmse']:.4g} m")
 
     return {"out": str(out), "last": str(last_path), "best": str(best_path) if best_path.exists() else None,
-            "step": step, "epoch": epoch, "best_val_loss": best, "val": last_val,
+            "step": step, "epoch": epoch, "best_val_loss": best, "val": last_val, "stopped_early": stopped_early,
             "train_mean_thickness": baseline, "seconds": run_seconds}
