@@ -102,7 +102,9 @@ def predict_crops(model, depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | 
         x = preprocess(depth[sl], mask[sl], None if rgb is None else rgb[sl], inputs=model.inputs, inpaint=inpaint,
                        imagenet_norm=imagenet_norm)
         with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
-            p, s = model.predict(torch.from_numpy(x).to(device))
+            xt = torch.from_numpy(x).to(device)
+            # Any module mapping (N, C, h, w) to (N, 1, h, w) thickness works; XSectionNet.predict adds sigma.
+            p, s = model.predict(xt) if hasattr(model, "predict") else (model(xt).clamp_min(0), None)
         out.append(p.float().cpu().numpy()[:, 0])
         if s is not None:
             sig.append(s.float().cpu().numpy()[:, 0])

@@ -52,9 +52,10 @@ CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_
 LR_SCHEDULES = ("constant", "cosine", "step")
 
 # Named starting points for TrainConfig (below a config file and explicit flags). "paper" is the dataclass
-# defaults, spelled out; "small-data" is what the learning benchmark (benchmarks/bench_learning.py) measured to
-# generalise from a few hundred synthetic crops trained from scratch on a CPU: a ResNet-18 with skip
-# connections, augmentation, a higher learning rate with cosine decay, and early stopping.
+# defaults, spelled out; "small-data" is the setting of the learning benchmark (benchmarks/bench_learning.py) for
+# a few hundred synthetic crops trained from scratch on a CPU: a ResNet-18 with skip connections, augmentation,
+# a higher learning rate (random initialisation tolerates it; the paper's 1e-5 is for a pretrained encoder) with
+# cosine decay, and early stopping. BENCHMARKS.md has what it measured.
 PRESETS = {
     "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
               "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
