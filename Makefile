@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 OUT    ?= out
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv test test-fast bench demo validate preview clean
+.PHONY: help setup dataset dataset-ycbv test test-fast bench bench-learning demo validate preview clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -14,6 +14,7 @@ help:
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
+	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -45,6 +46,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run_all.py
+
+# Not part of `make bench`: it renders a dataset and trains several networks (about an hour or more on 2 cores).
+bench-learning: $(STAMP)
+	$(BIN)/python benchmarks/bench_learning.py --data $(OUT)/learn-data --tabletop $(OUT)/learn-tabletop --out $(OUT)/bench-learning
 
 clean:
 	rm -rf $(OUT)
