@@ -9,7 +9,7 @@ DATASET ?= $(OUT)/dataset
 # (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench demo validate preview addon clean
+.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench bench-learning demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -22,6 +22,7 @@ help:
 	@echo "make demo          dataset -> training -> tabletop sequence -> prediction -> fusion report"
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
 	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
+	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -70,6 +71,10 @@ preview: $(STAMP)
 
 addon: $(STAMP)
 	$(BIN)/python scripts/build_addon.py $(OUT)/addon
+
+# Not part of `make bench`: it renders a dataset and trains several networks (about an hour or more on 2 cores).
+bench-learning: $(STAMP)
+	$(BIN)/python benchmarks/bench_learning.py --data $(OUT)/learn-data --tabletop $(OUT)/learn-tabletop --out $(OUT)/bench-learning
 
 clean:
 	rm -rf $(OUT)

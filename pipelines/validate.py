@@ -80,7 +80,7 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 _check_samples(h5, manifest.get("source"), where, report)
             if "split" in h5:
                 splits = h5["split"][()]
-                counts = {s: int((splits == i).sum()) for i, s in enumerate(spec.SPLITS)}
+                counts = spec.split_counts(splits)
                 if counts != entry["splits"]:
                     report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
     listed_total = sum(e["num_samples"] for e in manifest["shards"])
