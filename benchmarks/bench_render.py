@@ -19,9 +19,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
+from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at  # noqa: E402
 from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene  # noqa: E402
 from xsection_toolkit.pipelines.objects import embedded_objects  # noqa: E402
-from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at  # noqa: E402
 
 
 def make_scene(objects, samples: int, crop=None, passes=("rgb", "depth", "instance", "thickness"), angle=0.0) -> Scene:

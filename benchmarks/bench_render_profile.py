@@ -24,9 +24,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import write_result  # noqa: E402
-
 import bpy  # noqa: E402
+from common import write_result  # noqa: E402
 
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402

@@ -11,9 +11,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
-from xsection_toolkit.pipelines.ycbv_fixture import write_fixture  # noqa: E402
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
 from xsection_toolkit.pipelines import ycbv_pipeline  # noqa: E402
+from xsection_toolkit.pipelines.ycbv_fixture import write_fixture  # noqa: E402
 from xsection_toolkit.pipelines.ycbv_pipeline import YCBVConfig, blender_depth_fn  # noqa: E402
 
 

@@ -28,10 +28,10 @@ import numpy as np
 import OpenEXR
 import trimesh
 
+from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import PASSES, Scene, SceneError
 from xsection_toolkit.shaders import ID_STRIDE, THICKNESS_GRAPH
-from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
 
 from . import compat
 from .nodegraph import build_material

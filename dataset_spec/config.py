@@ -9,7 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from xsection_toolkit.dataset_spec.camera import NYU_K, YCBV_K_0000_0059, CameraError, check_intrinsics, scale_intrinsics
+from xsection_toolkit.dataset_spec.camera import (
+    NYU_K,
+    YCBV_K_0000_0059,
+    CameraError,
+    check_intrinsics,
+    scale_intrinsics,
+)
 from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
 
 SCHEMA_PATH = Path(__file__).with_name("config.schema.json")

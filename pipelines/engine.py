@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import shlex
 import subprocess
 import sys
 import time
-import os
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,7 +43,8 @@ class ShardJob(Protocol):
     device: str  # Cycles device: auto | cpu | cuda | optix (blender_addon.compat.select_device)
 
     @property
-    def num_shards(self) -> int: ...
+    def num_shards(self) -> int:
+        """How many shards the dataset has."""
 
     def shard_items(self, shard: int) -> Sequence[Any]:
         """The items (sample indices, frames, ...) that shard ``shard`` is rendered from, in order."""
@@ -62,6 +63,7 @@ JobFactory = Callable[[], ShardJob]
 
 
 def shard_path(out: Path, shard: int) -> Path:
+    """``out/shards/shard-<k:05d>.h5``, the final name of shard ``shard``."""
     return Path(out) / spec.SHARD_DIR / spec.shard_name(shard)
 
 
@@ -154,8 +156,9 @@ WARNINGS_ATTR = "warnings"
 
 def shard_warnings(out: Path, entries: list[dict]) -> list[str]:
     """The distinct warnings recorded in the listed shards (``WARNINGS_ATTR``), sorted, for the manifest."""
-    import h5py
     import json
+
+    import h5py
 
     seen: set[str] = set()
     for e in entries:
@@ -520,6 +523,7 @@ def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=No
 
 
 def print_preview(out: Path) -> None:
+    """Write the dataset's contact sheet and statistics and print their paths."""
     from .dataset_preview import write_preview
 
     for path in write_preview(Path(out)):

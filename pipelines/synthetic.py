@@ -148,6 +148,7 @@ class SyntheticDataset:
 
     @property
     def device(self) -> str:
+        """Cycles device of the config (``render.device``: auto, cpu, cuda or optix)."""
         return self.config["render"]["device"]
 
     def shard_items(self, shard: int) -> range:

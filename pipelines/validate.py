@@ -10,7 +10,6 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec import shards as spec
 
-
 #: A sample whose mask has more than this fraction of pixels with thickness 0 is reported: thickness is
 #: resampled over object pixels only, so a closed, aligned object has thickness on all of its mask (open
 #: meshes, inside-out meshes and misaligned real poses leave gaps).
@@ -22,6 +21,8 @@ MIN_DEPTH_ON_OBJECT = 0.5
 
 @dataclass
 class Report:
+    """What :func:`validate_dataset` found: problems (the dataset fails) and warnings, one line each."""
+
     problems: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     shards: int = 0
@@ -29,6 +30,7 @@ class Report:
 
     @property
     def ok(self) -> bool:
+        """True when there is no problem."""
         return not self.problems
 
 
@@ -180,11 +182,13 @@ def _check_samples(h5, source: str | None, where: str, report: Report) -> None:
 
 
 def cli_add_arguments(p) -> None:
+    """Arguments of ``xsection validate``."""
     p.add_argument("dataset", help="dataset folder (with manifest.json)")
     p.add_argument("--no-checksums", action="store_true", help="skip sha256 checks (faster on big datasets)")
 
 
 def cli_run(args) -> int:
+    """``xsection validate``: print the report; exit 1 on any problem."""
     report = validate_dataset(Path(args.dataset), checksums=not args.no_checksums)
     for w in report.warnings:
         print(f"warning: {w}")

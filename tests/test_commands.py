@@ -16,9 +16,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import require
 from PIL import Image
 
-from conftest import require
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.pipelines.validate import validate_dataset
 from xsection_toolkit.trainer.toydata import write_toy_dataset

@@ -217,14 +217,14 @@ def one_object_scene(mesh: Path, eye=(0.25, -0.3, 0.3)):
                             "render": {"samples": 2, "seed": 1, "denoise": False}}, source="fault scene")
 
 
-def inside_out_box() -> "trimesh.Trimesh":
+def inside_out_box():
     import trimesh
 
     box = trimesh.creation.box((0.1, 0.08, 0.06))
     return trimesh.Trimesh(box.vertices, box.faces[:, ::-1], process=False)
 
 
-def open_box() -> "trimesh.Trimesh":
+def open_box():
     import trimesh
 
     box = trimesh.creation.box((0.1, 0.08, 0.06))

@@ -14,7 +14,6 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import require
 
 from xsection_toolkit.dataset_spec.camera import CameraError, look_at

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
 from xsection_toolkit.experiments.fusion_eval import evaluate_sequence
+from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
 
 pytestmark = pytest.mark.blender
 

@@ -14,9 +14,9 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from xsection_toolkit.dataset_spec.scene import SceneError, load_scene, scene_from_dict
 from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, look_at, project, scale_intrinsics, transform_points
 from xsection_toolkit.dataset_spec.raycast import raycast
+from xsection_toolkit.dataset_spec.scene import SceneError, load_scene, scene_from_dict
 
 pytestmark = pytest.mark.blender
 

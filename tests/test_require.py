@@ -5,9 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import conftest
+import pytest
 
 
 def test_missing_module_skips_locally(monkeypatch):
@@ -31,8 +30,11 @@ def test_any_skip_fails_under_require_all(tmp_path):
     (tmp_path / "conftest.py").write_text(Path(conftest.__file__).read_text())
     (tmp_path / "test_a.py").write_text("import pytest\n\n@pytest.mark.skip(reason='x')\ndef test_skipped():\n    pass\n")
     (tmp_path / "test_b.py").write_text("import pytest\npytest.importorskip('no_such_module_xsection')\n")
-    run = lambda env: subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path)],
-                                     capture_output=True, text=True, env=env, cwd=tmp_path)
+
+    def run(env):
+        return subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(tmp_path)],
+                              capture_output=True, text=True, env=env, cwd=tmp_path)
+
     base = {k: v for k, v in os.environ.items() if not k.startswith("XSECTION_REQUIRE")}
     local = run(base)
     assert local.returncode == 0 and "2 skipped" in local.stdout, local.stdout

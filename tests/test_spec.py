@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec import crop
+from xsection_toolkit.dataset_spec import shards as spec
 
 
 def test_spec_md_is_generated_from_the_code():

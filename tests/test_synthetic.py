@@ -17,8 +17,8 @@ import yaml
 
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.config import ConfigError, load_config
-from xsection_toolkit.pipelines import synthetic
 from xsection_toolkit.dataset_spec.crop import crop_object
+from xsection_toolkit.pipelines import synthetic
 from xsection_toolkit.pipelines.validate import validate_dataset
 
 pytestmark = pytest.mark.blender

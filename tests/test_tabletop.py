@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import trimesh
 
+from xsection_toolkit.dataset_spec.raycast import raycast
 from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
 from xsection_toolkit.pipelines.tabletop import TabletopConfig, render_sequence
-from xsection_toolkit.dataset_spec.raycast import raycast
 
 pytestmark = pytest.mark.blender
 

@@ -12,7 +12,6 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from conftest import require  # noqa: E402 - skips here, fails in CI (XSECTION_REQUIRE_ALL) without torch
 
 torch = require("torch", "pip install -e '.[train]'")

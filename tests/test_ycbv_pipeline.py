@@ -9,10 +9,10 @@ import scipy.io
 
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.crop import crop_and_resize
+from xsection_toolkit.pipelines import ycbv_pipeline
 from xsection_toolkit.pipelines.validate import validate_dataset
 from xsection_toolkit.pipelines.ycbv import YCBVideo, YCBVideoError
 from xsection_toolkit.pipelines.ycbv_fixture import write_fixture
-from xsection_toolkit.pipelines import ycbv_pipeline
 from xsection_toolkit.pipelines.ycbv_pipeline import YCBVConfig, YCBVPipeline, blender_depth_fn
 
 pytestmark = pytest.mark.blender

@@ -100,6 +100,7 @@ def train_config_from_args(args: argparse.Namespace):
 
 
 def train_run(args: argparse.Namespace) -> int:
+    """``xsection train``."""
     from .train import train
 
     config = train_config_from_args(args)
@@ -112,6 +113,7 @@ def train_run(args: argparse.Namespace) -> int:
 
 # -- eval -----------------------------------------------------------------------------------------------------
 def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``xsection eval``."""
     p.description = ("2-D evaluation of a checkpoint in the layout of the paper's Table 1 (absolute / squared "
                      "relative difference, RMSE linear and log, pooled over all object pixels with GT > 0) against "
                      "the mean-thickness baseline. Prints the table and writes JSON and a PNG sample grid.")
@@ -136,6 +138,7 @@ def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def evaluate_run(args: argparse.Namespace) -> int:
+    """``xsection eval``."""
     from .evaluate import evaluate_checkpoint, present_splits
 
     base = Path(args.checkpoint).parent
@@ -172,6 +175,7 @@ def prediction_image(rgb, thickness):
 
 
 def predict_add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``xsection predict``."""
     p.description = ("Predict full-frame thickness maps. Each input frame is an .npz in the render-scene output format "
                      "(rgb (H,W,3) uint8, depth (H,W) float32 m, instance (H,W) int with 0 = background, K (3,3)); "
                      "every instance is cropped to a 4:3 box, predicted and pasted back inside its mask (nearer "
@@ -205,6 +209,7 @@ def _frame_files(paths) -> list[Path]:
 
 
 def predict_run(args: argparse.Namespace) -> int:
+    """``xsection predict``."""
     from tqdm import tqdm
 
     from xsection_toolkit.dataset_spec.preview import write_png

@@ -240,6 +240,7 @@ class EpochBatchSampler(Sampler):
         self.shuffle, self.start_batch, self.max_batches, self.block = shuffle, start_batch, max_batches, max(block, 1)
 
     def num_batches(self) -> int:
+        """Batches per epoch (the last may be short), capped by ``max_batches``."""
         full = -(-self.n // self.batch_size)
         return full if self.max_batches is None else min(full, self.max_batches)
 

@@ -63,7 +63,7 @@ RELIABILITY_LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)
 
 
 def _central_interval_halfwidth(level: float, family: str) -> float:
-    """k such that P(|error| < k sigma) = level, sigma the standard deviation."""
+    """K such that P(|error| < k sigma) = level, sigma the standard deviation."""
     if family == "laplace":
         return -math.log(1.0 - level) / math.sqrt(2.0)
     from statistics import NormalDist
@@ -102,6 +102,7 @@ class CalibrationMetrics:
         self.sum_sq += float((err * err).sum())
 
     def compute(self) -> dict:
+        """The calibration figures of the pixels added so far."""
         n = max(self.n, 1)
         exp = EXPECTED_WITHIN[self.family]
         return {"family": self.family, "pixels": self.n,

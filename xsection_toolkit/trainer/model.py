@@ -64,6 +64,7 @@ class UpBlock(nn.Module):
         self.linear_out = linear_out
 
     def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
+        """Upsample ``x`` by 2, concatenate ``skip`` if given, and convolve."""
         x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
         if skip is not None:
             x = torch.cat([x, skip], dim=1)
@@ -195,6 +196,7 @@ class XSectionNet(nn.Module):
         return (y[:, :1], y[:, 1:2]) if self.uncertainty else (y, None)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Thickness (B, 1, H, W) of a batch (the scale head, if any, is in :meth:`forward_all`)."""
         return self.forward_all(x)[0]
 
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:

@@ -21,10 +21,10 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from .preprocess import inpaint_depth, preprocess
-
 # The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
 from xsection_toolkit.dataset_spec.crop import crop_box_4x3, crop_object, paste_back
+
+from .preprocess import inpaint_depth, preprocess
 
 CROP_SIZE = (128, 96)  # (width, height)
 
@@ -143,7 +143,7 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         owner[rs, cs][sel] = i
         if sigma is not None:
             # Pasted with the same transform and the same pixel selection as the thickness.
-            s_values, _ = paste_crop(pred_sigma[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
+            s_values, _ = paste_back(pred_sigma[k], crop_boxes[i], (H, W), crop_mask=crops_m[k])
             sigma[rs, cs][sel] = np.nan_to_num(np.maximum(s_values[sel], 0), nan=0.0)
     return FramePrediction(thickness, owner, crop_boxes, {i: pred[k] for k, i in enumerate(ids)}, sigma)
 
@@ -166,7 +166,7 @@ def load_frame(path: str | os.PathLike) -> dict:
 
 
 def masks_from_instance(instance: np.ndarray, ids=None) -> dict[int, np.ndarray]:
-    """id -> (H, W) bool for each nonzero id of an instance image (or only ``ids``)."""
+    """Id -> (H, W) bool for each nonzero id of an instance image (or only ``ids``)."""
     present = [int(i) for i in np.unique(instance) if i != 0]
     return {i: instance == i for i in present if ids is None or i in ids}
 

@@ -40,12 +40,12 @@ import numpy as np
 import torch
 
 from . import checkpoint as ckpt_io
+from .augment import AugmentConfig
 from .data import EpochBatchSampler, ShardDataset, make_loader
 from .metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
-from .augment import AugmentConfig
 from .model import XSectionNet
-from .preprocess import DEPTH_SCALE
 from .plots import training_curves
+from .preprocess import DEPTH_SCALE
 
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_rel", "val_rmse", "val_rmse_log",
               "lr", "seconds")
@@ -104,6 +104,7 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """A config from a dict of field values; unknown keys are an error naming them."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
@@ -138,6 +139,7 @@ def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float
 
 
 def load_config_file(path: str | os.PathLike) -> dict:
+    """The fields of a YAML or JSON training config file."""
     path = Path(path)
     text = path.read_text()
     if path.suffix.lower() in (".yaml", ".yml"):
@@ -152,12 +154,14 @@ def load_config_file(path: str | os.PathLike) -> dict:
 
 
 def pick_device(name: str = "auto") -> torch.device:
+    """``auto``: CUDA when torch sees it, else the CPU; any other name as torch spells it."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
 
 
 def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
