@@ -109,6 +109,8 @@ def _check_content(h5, where: str, report: Report) -> None:
         report.problems.append(f"{where}: data unreadable ({exc})")
         return
     for name in bad:
+        if name != "content_sha256" and name not in h5:
+            continue  # a missing dataset is reported once, by the field check
         if name == "content_sha256":
             report.problems.append(f"{where}: 'content_sha256' missing or inconsistent with 'field_sha256' "
                                    f"(not written by this writer, or attributes changed)")

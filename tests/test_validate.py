@@ -59,10 +59,20 @@ def save_manifest(root: Path, m: dict) -> None:
 
 
 def reseal(root: Path) -> None:
-    """Recompute the manifest's checksums, so only the content checks can catch a corruption."""
+    """Recompute the shards' content checksums and the manifest's file checksums, so only the check under test
+    can catch a corruption (the checksums have tests of their own)."""
     m = manifest(root)
     for e in m["shards"]:
-        e["sha256"] = spec.sha256_file(root / spec.SHARD_DIR / e["file"])
+        path = root / spec.SHARD_DIR / e["file"]
+        with h5py.File(path, "a") as h5:
+            if "field_sha256" in h5.attrs and "content_sha256" in h5.attrs:  # a test may delete them on purpose
+                digests = json.loads(h5.attrs["field_sha256"])
+                for f in spec.FIELDS:
+                    if f.name in h5:
+                        digests[f.name] = spec.field_digest(f, h5[f.name][()])
+                h5.attrs["field_sha256"] = json.dumps(digests, sort_keys=True)
+                h5.attrs["content_sha256"] = spec.content_digest(digests)
+        e["sha256"] = spec.sha256_file(path)
     save_manifest(root, m)
 
 
@@ -245,16 +255,21 @@ def test_manifest_total_differs_from_the_shards(ds):
 
 def test_checksum_mismatch(ds):
     data = read(shard(ds), "thickness")
-    data[ROW, 0, 0] += 0.001  # valid values: only the checksum can tell
+    v, u = np.argwhere(read(shard(ds), "mask")[ROW] > 0)[0]
+    data[ROW, v, u] += 0.001  # valid values on the object: only the checksums can tell
     replace_dataset(shard(ds), "thickness", data)
-    assert problems_after(ds) == [f"{shard(ds)}: sha256 differs from the manifest (file changed or corrupt)"]
+    assert problems_after(ds) == [f"{shard(ds)}: sha256 differs from the manifest (file changed or corrupt)",
+                                  f"{shard(ds)}: 'thickness': data differ from the content checksum written with the "
+                                  f"shard (changed or corrupt)"]
     assert validate_dataset(ds, checksums=False).ok
 
 
 def test_truncated_file(ds):
     path = shard(ds)
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    assert problems_after(ds) == [f"{path}: sha256 differs from the manifest (file changed or corrupt)"]
+    got = problems_after(ds)
+    assert got[0] == f"{path}: sha256 differs from the manifest (file changed or corrupt)"
+    assert len(got) == 2 and got[1].startswith(f"{path}: not a readable HDF5 file (")
     got = problems_after(ds, checksums=False)
     assert len(got) == 1 and got[0].startswith(f"{path}: not a readable HDF5 file (")
 
