@@ -186,3 +186,50 @@ def test_trainer_reads_real_shards_with_holes_for_inpainting(dataset):
     x, t, m = train[0]
     assert tuple(x.shape) == (2, 96, 128) and tuple(t.shape) == (1, 96, 128) and tuple(m.shape) == (1, 96, 128)
     assert float(t[m > 0].mean()) > 0.01
+
+
+def _fields(out) -> dict:
+    got = {}
+    for path in spec.shard_paths(out):
+        with h5py.File(path, "r") as h5:
+            got[path.name] = {f: h5[f][()] for f in ("depth", "mask", "thickness", "crop_box", "sample_index")}
+    return got
+
+
+def _assert_same_shards(a, b) -> None:
+    ga, gb = _fields(a), _fields(b)
+    assert ga.keys() == gb.keys() and ga
+    for shard, fields in ga.items():
+        for name, value in fields.items():
+            np.testing.assert_array_equal(value, gb[shard][name], err_msg=f"{shard} {name}")
+
+
+def test_workers_render_the_same_shards_as_one_process(dataset, fixture_root, tmp_path):
+    """The one shard engine gives YCB-Video what it gives the synthetic pipeline: ``--workers``."""
+    root, _ = fixture_root
+    out, _, _ = dataset
+    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100)
+    report = ycbv_pipeline.run(root, config, tmp_path / "par", workers=2, progress=False)
+    assert report["complete"] and report["items_rendered"] == 6
+    assert validate_dataset(tmp_path / "par").ok
+    _assert_same_shards(out, tmp_path / "par")
+
+
+@pytest.mark.slurm
+def test_slurm_array_renders_the_same_shards_as_one_process(dataset, fixture_root, tmp_path):
+    """... and ``--slurm``: a real array job on the cluster .ci/run starts."""
+    from conftest import missing
+    from test_cluster import slurm_up
+
+    from xsection_toolkit.pipelines import engine
+
+    if not slurm_up():
+        missing("a SLURM cluster", "sinfo does not answer (scripts/slurm-up.sh starts one)")
+    root, _ = fixture_root
+    out, _, _ = dataset
+    config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100)
+    report = engine.run_on_slurm(ycbv_pipeline.job(root, config), tmp_path / "cluster",
+                                 options=engine.SlurmOptions(tasks=2, cpus_per_task=1), name="xsection-ycbv-test",
+                                 progress=False)
+    assert report["complete"] and validate_dataset(tmp_path / "cluster").ok
+    _assert_same_shards(out, tmp_path / "cluster")
