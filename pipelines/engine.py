@@ -305,11 +305,25 @@ def _count_items(job: ShardJob, shards: Sequence[int]) -> int:
 def _run_pool(factory: JobFactory, out: Path, todo: list[int], workers: int, threads: int | None) -> list[dict]:
     """Render ``todo`` in ``workers`` spawned processes; each writes its progress file, none draws a bar (the
     caller's :class:`~.progress.Monitor` draws the one total bar)."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
     threads = threads or max(1, mp.cpu_count() // workers)
     chunks = [todo[i::workers] for i in range(workers)]
-    with mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(os.getpid(),)) as pool:
-        pending = pool.map_async(_worker, [(factory, out, c, threads, i, False) for i, c in enumerate(chunks)])
-        return pending.get()
+    # An executor, not multiprocessing.Pool: a Pool replaces a worker that died (a crash, the OOM killer) and
+    # waits forever for its lost task; the executor notices the death and fails the run.
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                             initargs=(os.getpid(),)) as pool:
+        try:
+            return list(pool.map(_worker, [(factory, out, c, threads, i, False) for i, c in enumerate(chunks)]))
+        except BrokenProcessPool as exc:
+            left = pending_shards(factory(), out, todo)
+            raise WorkerDiedError(f"a --workers process died while rendering ({exc}); shards not written: {left}; "
+                                  f"complete shards are kept: rerun the same command to finish") from None
+
+
+class WorkerDiedError(RuntimeError):
+    """A ``--workers`` process ended without finishing its shards (killed or crashed)."""
 
 
 @dataclass
@@ -519,7 +533,10 @@ def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=No
             return run_on_slurm(factory, Path(args.out), args.shards, options, name=name, progress=not args.quiet)
         except SlurmRunError as exc:
             raise SystemExit(f"error: {exc}") from None
-    return run(factory, Path(args.out), args.shards, args.workers, progress=not args.quiet, renderer=renderer)
+    try:
+        return run(factory, Path(args.out), args.shards, args.workers, progress=not args.quiet, renderer=renderer)
+    except WorkerDiedError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def print_preview(out: Path) -> None:

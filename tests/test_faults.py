@@ -465,3 +465,37 @@ def test_workers_die_with_their_killed_parent_and_the_rerun_sweeps_its_temporari
     live.unlink()
     result = validate_dataset(out)
     assert result.ok and result.samples == 4, result.problems
+
+
+def test_a_killed_worker_fails_the_run_instead_of_hanging_and_the_rerun_finishes(tmp_path):
+    """A worker that dies (a crash, the OOM killer) must end the run with an error, not leave it waiting."""
+    import os
+    import signal
+    import time
+
+    cfg = write_config(tmp_path, views_per_object=4, render={"samples": 16, "denoise": False})
+    out = tmp_path / "out"
+    parent = subprocess.Popen([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg),
+                               "--out", str(out), "--workers", "2", "--quiet"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    workers: list[int] = []
+    while time.time() < deadline and parent.poll() is None:
+        workers = [c for c in _children(parent.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        if len(workers) >= 2:
+            break
+        time.sleep(0.2)
+    assert parent.poll() is None and len(workers) >= 2, "the workers never started"
+    time.sleep(3)
+    os.kill(workers[0], signal.SIGKILL)
+    try:
+        _, err = parent.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        parent.kill()
+        raise AssertionError("the run still waits for a worker that was killed") from None
+    assert parent.returncode != 0
+    assert "a --workers process died" in err and "rerun the same command to finish" in err, err
+    r = xsection("dataset", "--config", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    result = validate_dataset(out)
+    assert result.ok and result.samples == 4, result.problems
