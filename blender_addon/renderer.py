@@ -9,7 +9,9 @@ Per view it renders up to two passes:
   (``shaders/README.md``).
 
 Only the crop region is rendered when ``render.crop`` is set (Cycles render border, cropped to it). Meshes
-are loaded once per session and reused; everything else a scene creates is removed before the next one.
+are loaded once per session (reloaded when their file changes) and reused, each with its own Blender objects,
+so an object never changes its mesh between views: Cycles' persistent data keys geometry by datablock address,
+and swapping or freeing meshes under it can leave it rendering the old geometry.
 """
 
 from __future__ import annotations
@@ -97,6 +99,8 @@ class _CachedMesh:
     watertight: bool
     trimesh: trimesh.Trimesh
     last_used: float
+    version: tuple  # (inode, size, mtime, ctime) of the mesh file and of its texture when it was loaded
+    objects: list = field(default_factory=list)  # Blender objects showing this mesh, created on demand
     notes: tuple = ()  # what was fixed when the mesh was loaded (inside-out faces flipped)
     problem: str = ""  # what is wrong with it (dataset_spec.meshes.SolidCheck.describe), empty for a solid
 
@@ -137,10 +141,10 @@ class BlenderRenderer:
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.threads = threads
         self._meshes: dict[str, _CachedMesh] = {}
-        # Mesh and light objects are kept between views and re-parameterised (hidden when a view needs fewer),
-        # so Cycles' persistent data sees edits, not new datablocks.
-        self._object_pool: list = []
+        # Objects (per mesh, see _CachedMesh.objects) and lights are kept between views and re-parameterised
+        # (hidden when a view needs fewer), so Cycles' persistent data sees edits, not new datablocks.
         self._light_pool: list = []
+        self._persistent_data_stale = False  # set when a datablock Cycles may still hold was freed
         self.views_rendered = 0
         self._requested_device = device
         try:
@@ -201,15 +205,24 @@ class BlenderRenderer:
 
     # -- meshes ------------------------------------------------------------------------------------
 
-    def _mesh(self, path: Path, texture: Path | None, where: str) -> _CachedMesh:
+    def _mesh(self, path: Path, texture: Path | None, where: str, in_use: set) -> _CachedMesh:
+        """The cached mesh of ``path`` (+ ``texture``), loaded if new or if either file changed on disk.
+
+        ``in_use``: keys of the meshes the scene being built already took; they are never evicted.
+        """
         key = f"{Path(path).resolve()}|{texture}"
+        version = (_file_version(path), _file_version(texture) if texture else None)
         cached = self._meshes.get(key)
+        if cached is not None and cached.version != version:
+            self._drop_mesh(key)  # rewritten since it was loaded: the cached copy is not what the file holds
+            cached = None
+        in_use.add(key)
         if cached is not None:
             cached.last_used = time.monotonic()
             return cached
-        if len(self._meshes) >= MAX_CACHED_MESHES:
-            oldest = min(self._meshes, key=lambda k: self._meshes[k].last_used)
-            self._drop_mesh(oldest)
+        evictable = [k for k in self._meshes if k not in in_use]
+        if len(self._meshes) >= MAX_CACHED_MESHES and evictable:
+            self._drop_mesh(min(evictable, key=lambda k: self._meshes[k].last_used))
         tm, image = _load_trimesh(path, where)
         check = check_solid(tm)
         notes = ()
@@ -221,16 +234,19 @@ class BlenderRenderer:
         material = self._surface_material(Path(path).stem, texture, image)
         data.materials.append(material)
         data.use_fake_user = True
-        cached = _CachedMesh(data, material, check.closed, tm, time.monotonic(), notes, check.describe())
+        cached = _CachedMesh(data, material, check.closed, tm, time.monotonic(), version, notes=notes,
+                             problem=check.describe())
         self._meshes[key] = cached
         return cached
 
     def _drop_mesh(self, key: str) -> None:
         cached = self._meshes.pop(key)
-        for obj in [o for o in self._object_pool if o.data == cached.data]:
-            self._object_pool.remove(obj)
+        for obj in cached.objects:
             bpy.data.objects.remove(obj, do_unlink=True)
+        cached.objects.clear()
         bpy.data.meshes.remove(cached.data)
+        # A datablock allocated later at a freed one's address would look unchanged to Cycles' persistent data.
+        self._persistent_data_stale = True
         tree_images = [n.image for n in cached.material.node_tree.nodes if getattr(n, "image", None)]
         bpy.data.materials.remove(cached.material)
         for img in tree_images:
@@ -288,12 +304,12 @@ class BlenderRenderer:
     # -- scenes ------------------------------------------------------------------------------------
 
     def _clear_pools(self) -> None:
-        for obj in self._object_pool + self._light_pool:
+        for key in list(self._meshes):
+            self._drop_mesh(key)
+        for obj in self._light_pool:
             data = obj.data
             bpy.data.objects.remove(obj, do_unlink=True)
-            if isinstance(data, bpy.types.Light):
-                bpy.data.lights.remove(data)
-        self._object_pool.clear()
+            bpy.data.lights.remove(data)
         self._light_pool.clear()
 
     def _pooled(self, pool: list, i: int, make) -> object:
@@ -314,13 +330,13 @@ class BlenderRenderer:
 
     def build(self, scene: Scene) -> list[_CachedMesh]:
         """Make the session's scene ``scene``; returns the cached mesh of each object."""
-        meshes = []
+        meshes, in_use, shown = [], set(), {}
         for i, spec in enumerate(scene.objects):
             where = f"{scene.source}: field 'objects[{i}].mesh'"
-            cached = self._mesh(spec.mesh, spec.texture, where)
-            obj = self._pooled(self._object_pool, i, lambda n: bpy.data.objects.new(f"object_{n}", cached.data))
-            if obj.data != cached.data:
-                obj.data = cached.data
+            cached = self._mesh(spec.mesh, spec.texture, where, in_use)
+            k = shown.get(id(cached), 0)
+            shown[id(cached)] = k + 1
+            obj = self._pooled(cached.objects, k, lambda n: bpy.data.objects.new(f"{cached.data.name}_{n}", cached.data))
             obj.matrix_world = _mat(spec.world_from_object)
             obj.pass_index = i + 1
             m = spec.material
@@ -330,7 +346,8 @@ class BlenderRenderer:
             obj["xs_roughness"] = float(m.get("roughness", 0.5))
             obj["xs_metallic"] = float(m.get("metallic", 0.0))
             meshes.append(cached)
-        self._hide_rest(self._object_pool, len(scene.objects))
+        for cached in self._meshes.values():
+            self._hide_rest(cached.objects, shown.get(id(cached), 0))
         for i, light in enumerate(scene.lights):
             obj = self._pooled(self._light_pool, i, _new_light)
             data = obj.data
@@ -405,6 +422,11 @@ class BlenderRenderer:
             raise SceneError(f"{scene.source}: field 'render.passes': unknown {sorted(unknown)}; known {PASSES}")
         meshes = self.build(scene)
         self._check_camera_outside(scene, meshes)
+        if self._persistent_data_stale:
+            # Turning persistent data off frees Cycles' copy of the scene; the next render rebuilds it whole.
+            self.scene.render.use_persistent_data = False
+            self.scene.render.use_persistent_data = True
+            self._persistent_data_stale = False
         cam = scene.camera
         crop = tuple(int(v) for v in (scene.render.crop or (0, 0, cam.width, cam.height)))
         result = RenderResult(crop=crop, full_size=(cam.width, cam.height))
@@ -530,6 +552,15 @@ def _look_from(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     from xsection_toolkit.dataset_spec.camera import look_at
 
     return look_at(eye, target) @ BLENDER_FROM_OPENCV
+
+
+def _file_version(path) -> tuple | None:
+    """(inode, size, mtime_ns, ctime_ns) of ``path``, None if it cannot be read (the loader then reports it)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
 def _load_trimesh(path: Path, where: str):

@@ -319,6 +319,54 @@ def test_many_views_do_not_grow_the_session(renderer, meshes):
     gc.collect()
 
 
+def _depth_only(K, size, objects, source):
+    from xsection_toolkit.dataset_spec.camera import PinholeCamera
+    from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
+
+    return Scene(PinholeCamera(K, *size), np.eye(4), [ObjectSpec(p, T, p.stem) for p, T in objects], [],
+                 RenderSettings(samples=1, denoise=False, passes=("depth", "instance")), source=source)
+
+
+def test_a_mesh_file_rewritten_in_place_is_reloaded(renderer, tmp_path):
+    """A long session (a notebook, the YCB-Video fixture writer) may rewrite a mesh file between views."""
+    K = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    path = tmp_path / "box.ply"
+    for size in (0.05, 0.1):
+        box = trimesh.creation.box((size,) * 3)
+        box.apply_translation((0, 0, 0.5))
+        box.export(path)
+        depth = renderer.render(_depth_only(K, (64, 48), [(path, np.eye(4))], "rewrite")).depth
+        want = raycast([box], K, 64, 48, np.eye(4), thickness=False).depth
+        assert np.abs(depth - want).max() < 1e-4, f"box of {size} m rendered as the file's previous content"
+
+
+def test_mesh_cache_eviction_and_reuse_match_the_oracle(renderer, tmp_path, monkeypatch):
+    """Meshes evicted, reloaded, swapped between object slots and shown twice in one view: every view must show
+    exactly its own geometry (Cycles' persistent data must never keep a freed mesh's geometry)."""
+    from xsection_toolkit.blender_addon import renderer as render_core
+
+    monkeypatch.setattr(render_core, "MAX_CACHED_MESHES", 4)
+    K = np.array([[70.0, 0, 31.5], [0, 70.0, 23.5], [0, 0, 1]])
+    rng = np.random.default_rng(7)
+    shapes = [trimesh.creation.box(rng.uniform(0.03, 0.08, 3)) for _ in range(3)]
+    shapes += [trimesh.creation.icosphere(2, r) for r in (0.025, 0.035, 0.045)]
+    paths = []
+    for i, m in enumerate(shapes):
+        paths.append(tmp_path / f"shape{i}.ply")
+        m.export(paths[-1])
+    for view in range(12):
+        picks = rng.choice(len(shapes), size=3, replace=view % 4 == 0)  # every 4th view shows a mesh twice
+        objects, world = [], []
+        for k, j in enumerate(picks):
+            T = pose(tuple(rng.uniform(0, 90, 3)), (-0.09 + 0.09 * k, rng.uniform(-0.03, 0.03), 0.45))
+            objects.append((paths[j], T))
+            world.append(shapes[j].copy().apply_transform(T))
+        got = renderer.render(_depth_only(K, (64, 48), objects, f"view {view}"))
+        want = raycast(world, K, 64, 48, np.eye(4))
+        wrong = (np.abs(got.depth - want.depth) > 1e-3) | (got.instance != want.instance)
+        assert wrong.sum() <= 3, f"view {view} ({picks}): {wrong.sum()} px differ from the oracle"
+
+
 @pytest.mark.parametrize("mutate, match", [
     (lambda d: d["objects"][0].update(mesh="missing.obj"), r"objects\[0\]\.mesh'.*not found"),
     (lambda d: d["camera"].update(K=[[0, 0, 80], [0, 100, 60], [0, 0, 1]]), r"camera.*focal lengths must be positive"),
