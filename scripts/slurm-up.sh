@@ -25,6 +25,7 @@ else
 fi
 logs=/var/log/slurm
 mkdir -p "$logs"
+trap 'echo "slurm: scripts/slurm-up.sh failed at line $LINENO (logs in $logs/)" >&2' ERR
 
 fail() {  # fail MESSAGE [LOG...]: the message, then the end of each log that exists
   echo "slurm: $1" >&2; shift
@@ -33,7 +34,7 @@ fail() {  # fail MESSAGE [LOG...]: the message, then the end of each log that ex
   done
   exit 1
 }
-running_storage() { scontrol show config 2>/dev/null | awk -F' *= *' '$1 == "AccountingStorageType" {print $2}'; }
+running_storage() { { scontrol show config 2>/dev/null || true; } | awk -F' *= *' '$1 == "AccountingStorageType" {print $2}'; }
 node_state() { sinfo -h -o %T 2>/dev/null | head -n1 || true; }
 accounting_answers() { sacct --noheader -X --starttime now >/dev/null 2>&1; }
 up_as_asked() {
@@ -104,17 +105,20 @@ NodeName=${host} CPUs=${cpus} RealMemory=${mem} State=UNKNOWN
 PartitionName=main Nodes=${host} Default=YES MaxTime=INFINITE State=UP OverSubscribe=YES
 CONF
 )
-# The accounting storage of a running slurmctld (and slurmd's gatherer) change only with a restart.
+# The accounting storage of a running slurmctld (and slurmd's gatherer) change only with a restart, which
+# must not take queued jobs with it; the check comes before slurm.conf changes, so a refusal leaves it as it was.
 restart=0
-if [ "$new_conf" != "$(cat /etc/slurm/slurm.conf 2>/dev/null)" ]; then
-  printf '%s\n' "$new_conf" > /etc/slurm/slurm.conf.new && mv /etc/slurm/slurm.conf.new /etc/slurm/slurm.conf
-  restart=1
-fi
+[ "$new_conf" != "$(cat /etc/slurm/slurm.conf 2>/dev/null)" ] && restart=1
 running=$(running_storage)
 [ -n "$running" ] && [ "$running" != "$storage" ] && restart=1
 if [ "$restart" = 1 ] && ! { gone slurmctld && gone slurmd; }; then
   queued=$(squeue -h 2>/dev/null | wc -l || echo 0)
   [ "$queued" = 0 ] || fail "$queued job(s) in the queue; cancel them or let them end before switching the cluster kind"
+fi
+if [ "$new_conf" != "$(cat /etc/slurm/slurm.conf 2>/dev/null)" ]; then
+  printf '%s\n' "$new_conf" > /etc/slurm/slurm.conf.new && mv /etc/slurm/slurm.conf.new /etc/slurm/slurm.conf
+fi
+if [ "$restart" = 1 ] && ! { gone slurmctld && gone slurmd; }; then
   scontrol shutdown >/dev/null 2>&1 || true
   wait_for 30 gone slurmctld || fail "slurmctld did not stop" "$logs/slurmctld.log"
   wait_for 30 gone slurmd || fail "slurmd did not stop" "$logs/slurmd.log"
@@ -131,9 +135,11 @@ if [ "$accounting" = 1 ]; then
       mariadb-install-db --user=mysql --datadir=/var/lib/mysql >>"$db_log" 2>&1 || fail "mariadb-install-db failed" "$db_log"
     fi
     setsid /usr/sbin/mariadbd --user=mysql --log-error="$db_log" </dev/null >>"$db_log" 2>&1 &
-    echo $! > /run/mysqld/mariadb-by-slurm-up
+    db_pid=$!
+    echo "$db_pid" > /run/mysqld/mariadb-by-slurm-up
     db_up() { mariadb-admin --silent ping >/dev/null 2>&1; }
-    wait_for 60 db_up || fail "MariaDB did not start" "$db_log"
+    up_or_dead() { db_up || ! kill -0 "$db_pid" 2>/dev/null; }  # a server that exits will not come up
+    wait_for 60 up_or_dead && db_up || fail "MariaDB did not start" "$db_log"
   fi
   # The database password lives only in slurmdbd.conf (root-only); made once, kept across runs.
   dbd_conf=/etc/slurm/slurmdbd.conf
