@@ -18,6 +18,19 @@ def set_float_exr(image_settings) -> None:
     image_settings.color_depth = "32"
 
 
+def set_multilayer_exr(image_settings) -> None:
+    """Multilayer float32 EXR holding every pass and AOV, written as one interleaved part.
+
+    The multi-part writer of 5.0.1 fails ("Conflicting attributes found for header ... 'pixelAspectRatio'")
+    whenever the pixel aspect is not 1; the interleaved (single-part) writer does not.
+    """
+    if "media_type" in image_settings.bl_rna.properties:
+        image_settings.media_type = "MULTI_LAYER_IMAGE"
+    image_settings.file_format = "OPEN_EXR_MULTILAYER"
+    image_settings.color_depth = "32"
+    image_settings.use_exr_interleave = True
+
+
 def new_node_material(name: str):
     """A material with an empty node tree (5.0 always has one; 4.2 needs use_nodes)."""
     mat = bpy.data.materials.new(name)

@@ -1,12 +1,15 @@
 """The render core: one warm Blender (Cycles, CPU) session that renders scenes to numpy arrays.
 
-Per view it renders up to two passes:
+Per view it renders up to two images:
 
 - an **RGB** render with the scene's lights and materials, ``render.samples`` samples, the configured
   denoiser and the Standard view transform;
 - a **data** render at 1 sample per pixel with a 0.01 px pixel filter and the thickness shader as the view
   layer's material override, which yields depth, instance ids and thickness exactly per pixel
-  (``shaders/README.md``).
+  (``shaders/README.md``). When the ``"amodal"`` or ``"layers"`` pass is asked for, this data render uses the
+  all-hits shader instead: the ray passes through every surface and shader AOVs record the first hits and
+  every object the ray meets, which yields the same depth, instance and thickness plus amodal masks and the
+  first L solid intervals, still in one render call.
 
 Only the crop region is rendered when ``render.crop`` is set (Cycles render border, cropped to it). Meshes
 are loaded once per session and reused; everything else a scene creates is removed before the next one.
@@ -30,14 +33,18 @@ import trimesh
 
 from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
-from xsection_toolkit.dataset_spec.scene import PASSES, Scene, SceneError
-from xsection_toolkit.shaders import ID_STRIDE, THICKNESS_GRAPH
+from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
+from xsection_toolkit.shaders import HITS_GRAPH, ID_STRIDE, THICKNESS_GRAPH
 
 from . import compat
-from .nodegraph import build_material
+from .nodegraph import build_material, graph_aovs, load_graph
 
 DATA_FILTER_WIDTH_PX = 0.01
 MAX_CACHED_MESHES = 64
+# Transparent bounces of the all-hits render: the ray must reach every object behind any number of walls.
+HITS_MAX_TRANSPARENT_BOUNCES = 1024
+# Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
+HITS_SPARE = 2
 
 
 @dataclass
@@ -49,6 +56,11 @@ class RenderResult:
     - ``depth``: (h, w) float32 metres, planar z, 0 where no surface;
     - ``instance``: (h, w) int32, 0 background, object index + 1 otherwise;
     - ``thickness``: (h, w) float32 metres, ``z_exit - z_entry``, 0 where no object or no exit;
+    - ``amodal``: (N_objects, h, w) uint8, 1 where the ray meets object i at all (its silhouette as if no other
+      object were there), object order as in the scene; ``instance == i + 1`` implies ``amodal[i] == 1``;
+    - ``layers``: (h, w, L, 2) float32 metres, planar z: ``layers[..., k, :]`` = (z_entry, z_exit) of the k-th
+      interval along the ray inside matter (the union of all objects), zeros where the ray has fewer than
+      k + 1 intervals; ``layers[..., 0, :]`` = (depth, depth + thickness) where no other object overlaps it;
     - ``crop``: (x0, y0, x1, y1) of the region in full-frame pixel-corner coordinates;
     - ``stats``: timings and per-object diagnostics (watertight, pixels, pixels without an exit).
     """
@@ -60,22 +72,28 @@ class RenderResult:
     depth: np.ndarray | None = None
     instance: np.ndarray | None = None
     thickness: np.ndarray | None = None
+    amodal: np.ndarray | None = None
+    layers: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
 
     def arrays(self) -> dict:
         """The rendered (h, w) arrays of the region by name, leaving out passes that were not rendered."""
-        return {k: getattr(self, k) for k in ("rgb", "alpha", "depth", "instance", "thickness")
+        return {k: getattr(self, k) for k in ("rgb", "alpha", "depth", "instance", "thickness", "amodal", "layers")
                 if getattr(self, k) is not None}
 
     def full_frame(self) -> dict:
-        """The arrays pasted into zero-filled (H, W) full-frame arrays."""
+        """The arrays pasted into zero-filled full-frame arrays: (H, W, ...), and (N_objects, H, W) for amodal."""
         w, h = self.full_size
         x0, y0, x1, y1 = self.crop
         out = {}
         for key, a in self.arrays().items():
-            full = np.zeros((h, w, *a.shape[2:]), a.dtype)
-            full[y0:y1, x0:x1] = a
+            if key == "amodal":
+                full = np.zeros((a.shape[0], h, w), a.dtype)
+                full[:, y0:y1, x0:x1] = a
+            else:
+                full = np.zeros((h, w, *a.shape[2:]), a.dtype)
+                full[y0:y1, x0:x1] = a
             out[key] = full
         return out
 
@@ -143,6 +161,7 @@ class BlenderRenderer:
         self._light_pool: list = []
         self.views_rendered = 0
         self._requested_device = device
+        self._hits_materials: dict[tuple, tuple] = {}  # (hits, objects) -> (material, AOVs of the view layer)
         try:
             self._setup()
         except Exception:
@@ -175,6 +194,9 @@ class BlenderRenderer:
         compat.disable_compositing(sc)
         compat.set_float_exr(sc.render.image_settings)
         self.view_layer = sc.view_layers[0]
+        # Data passes and AOVs are written at every surface whose alpha is below this, so the all-hits shader
+        # (alpha 0 everywhere) gets AOVs from every hit; any opaque surface ends them.
+        self.view_layer.pass_alpha_threshold = 0.5
         self.data_material = build_material(THICKNESS_GRAPH, "xsection_data")
         self.data_material.use_fake_user = True
 
@@ -397,12 +419,22 @@ class BlenderRenderer:
     # -- rendering ---------------------------------------------------------------------------------
 
     def render(self, scene: Scene, passes: tuple | None = None) -> RenderResult:
-        """Build ``scene`` and render ``passes`` (default ``scene.render.passes``) of its region."""
+        """Build ``scene`` and render ``passes`` (default ``scene.render.passes``) of its region.
+
+        ``"layers"`` is also rendered when ``scene.render.layers`` > 1. ``"amodal"`` and ``"layers"`` switch the
+        data render to the all-hits shader (one render call either way); without them the data render is the
+        first-exit thickness shader, as fast as before.
+        """
         t0 = time.perf_counter()
         passes = tuple(passes or scene.render.passes)
-        unknown = set(passes) - set(PASSES)
+        unknown = set(passes) - set(KNOWN_PASSES)
         if unknown:
-            raise SceneError(f"{scene.source}: field 'render.passes': unknown {sorted(unknown)}; known {PASSES}")
+            raise SceneError(f"{scene.source}: field 'render.passes': unknown {sorted(unknown)}; known {KNOWN_PASSES}")
+        n_layers = scene.render.layers
+        if isinstance(n_layers, bool) or not isinstance(n_layers, (int, np.integer)) or n_layers < 1:
+            raise SceneError(f"{scene.source}: field 'render.layers': {n_layers!r} is not an integer >= 1")
+        if n_layers > 1 and "layers" not in passes:
+            passes += ("layers",)
         meshes = self.build(scene)
         self._check_camera_outside(scene, meshes)
         cam = scene.camera
@@ -415,7 +447,25 @@ class BlenderRenderer:
             rgba = self._render_pass("rgb", scene, size)
             result.rgb, result.alpha = _rgba_to_srgb8(rgba)
             result.stats["rgb_s"] = time.perf_counter() - t
-        if {"depth", "instance", "thickness"} & set(passes):
+        all_hits = bool({"amodal", "layers"} & set(passes))
+        if all_hits:
+            t = time.perf_counter()
+            hits, counts, amodal = self._render_hits(scene, size, 2 * int(n_layers) + HITS_SPARE)
+            data = _hits_to_data(hits)
+            self._decode_data(data, scene, meshes, passes, result)
+            if "amodal" in passes:
+                result.amodal = amodal
+            if "layers" in passes:
+                result.layers, unclosed = _intervals(hits, int(n_layers))
+                # Pixels whose ray met more surfaces than were recorded and whose L-th interval is still open.
+                truncated = unclosed & (counts > hits.shape[2])
+                result.stats["layers_truncated_px"] = int(truncated.sum())
+                if truncated.any():
+                    result.warnings.append(f"{int(truncated.sum())} pixels met more than {hits.shape[2]} surfaces "
+                                           f"before their interval {int(n_layers)} closed; its later intervals "
+                                           f"are 0 there")
+            result.stats["data_s"] = time.perf_counter() - t
+        elif {"depth", "instance", "thickness"} & set(passes):
             t = time.perf_counter()
             data = self._render_pass("data", scene, size)
             self._decode_data(data, scene, meshes, passes, result)
@@ -424,7 +474,47 @@ class BlenderRenderer:
         self.views_rendered += 1
         return result
 
-    def _render_pass(self, kind: str, scene: Scene, size: tuple) -> np.ndarray:
+    def _hits_material(self, hits: int, objects: int) -> tuple:
+        key = (hits, objects)
+        if key not in self._hits_materials:
+            graph = load_graph(HITS_GRAPH, {"hits": hits, "objects": objects})
+            mat = build_material(graph, f"xsection_hits_{hits}_{objects}")
+            mat.use_fake_user = True
+            self._hits_materials[key] = (mat, graph_aovs(graph))
+        return self._hits_materials[key]
+
+    def _render_hits(self, scene: Scene, size: tuple, n_hits: int) -> tuple:
+        """The all-hits data render of the region (``shaders/hits_nodes.json``).
+
+        Returns ``hits`` (h, w, n_hits, 3) float32 (planar z m, backfacing 0/1, object index; zeros after the
+        ray's last surface), ``counts`` (h, w) int32 surfaces met by the ray, and ``amodal``
+        (N_objects, h, w) uint8.
+        """
+        mat, aovs = self._hits_material(n_hits, len(scene.objects))
+        vl, cyc, settings = self.view_layer, self.scene.cycles, self.scene.render.image_settings
+        for name, kind in aovs:
+            aov = vl.aovs.add()
+            aov.name, aov.type = name, kind
+        interleave = settings.use_exr_interleave
+        compat.set_multilayer_exr(settings)
+        bounces = cyc.transparent_max_bounces
+        cyc.transparent_max_bounces = HITS_MAX_TRANSPARENT_BOUNCES
+        try:
+            channels = self._render_pass("data", scene, size, material=mat, multilayer=True)
+        finally:
+            # AOVs would otherwise be allocated and written by every later render, RGB included.
+            for aov in list(vl.aovs):
+                vl.aovs.remove(aov)
+            cyc.transparent_max_bounces = bounces
+            compat.set_float_exr(settings)
+            settings.use_exr_interleave = interleave
+        hits = np.stack([np.stack([channels[f"xs_hit_{k}.{c}"] for c in "RGB"], -1) for k in range(n_hits)], 2)
+        counts = np.rint(channels["xs_hits.X"]).astype(np.int32)
+        amodal = np.stack([channels[f"xs_amodal_{j + 1}.X"] > 0.5 for j in range(len(scene.objects))]) \
+            if scene.objects else np.zeros((0, *size), bool)
+        return hits, counts, amodal.astype(np.uint8)
+
+    def _render_pass(self, kind: str, scene: Scene, size: tuple, material=None, multilayer: bool = False):
         sc, cyc = self.scene, self.scene.cycles
         if kind == "rgb":
             self.view_layer.material_override = None
@@ -440,7 +530,7 @@ class BlenderRenderer:
             if rs.denoise:
                 compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:
-            self.view_layer.material_override = self.data_material
+            self.view_layer.material_override = material or self.data_material
             cyc.samples = 1
             cyc.use_denoising = False
             cyc.filter_width = DATA_FILTER_WIDTH_PX
@@ -451,9 +541,14 @@ class BlenderRenderer:
         sc.render.filepath = str(path)
         with _quiet_stdout():
             bpy.ops.render.render(write_still=True)
-        pixels = _read_exr_rgba(path)
-        if pixels.shape[:2] != size:
-            raise RuntimeError(f"Blender rendered {pixels.shape[1]}x{pixels.shape[0]} px for a "
+        if multilayer:
+            pixels = _read_exr_layers(path)
+            got = next(iter(pixels.values())).shape
+        else:
+            pixels = _read_exr_rgba(path)
+            got = pixels.shape
+        if got[:2] != size:
+            raise RuntimeError(f"Blender rendered {got[1]}x{got[0]} px for a "
                                f"{size[1]}x{size[0]} region; render border rounding is off")
         return pixels
 
@@ -571,6 +666,65 @@ def _read_exr_rgba(path: Path) -> np.ndarray:
     with OpenEXR.File(str(path), separate_channels=True) as f:
         channels = f.parts[0].channels
         return np.stack([channels[c].pixels for c in "RGBA"], axis=-1).astype(np.float32)
+
+
+def _read_exr_layers(path: Path) -> dict:
+    """{"<pass>.<channel>": (h, w) float32} of a multilayer EXR, without the view layer's name, row 0 at the top."""
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        return {name.split(".", 1)[1]: np.asarray(c.pixels, np.float32)
+                for part in f.parts for name, c in part.channels.items()}
+
+
+def _hits_to_data(hits: np.ndarray) -> np.ndarray:
+    """The thickness shader's (h, w, 4) data encoding (``shaders/README.md``) derived from recorded hits.
+
+    ``hits``: (h, w, M, 3) float32 (planar z m, backfacing, object index) per surface in ray order. Channel 0 is
+    the first hit's z if it is a front face, channel 1 the first back face's z after it (or the first hit's z
+    when that is a back face), channel 2 front id + ID_STRIDE * exit id, as :meth:`_decode_data` reads them.
+    """
+    z, back, obj = hits[..., 0], hits[..., 1] > 0.5, np.rint(hits[..., 2]).astype(np.int64)
+    valid = z > 0
+    front0 = valid[..., 0] & ~back[..., 0]
+    exits = valid & back
+    first_exit = np.argmax(exits, axis=-1)
+    has_exit = np.take_along_axis(exits, first_exit[..., None], -1)[..., 0]
+    z_exit = np.where(has_exit, np.take_along_axis(z, first_exit[..., None], -1)[..., 0], 0.0)
+    exit_id = np.where(has_exit, np.take_along_axis(obj, first_exit[..., None], -1)[..., 0], 0)
+    front_id = np.where(front0, obj[..., 0], 0)
+    out = np.zeros((*z.shape[:2], 4), np.float32)
+    out[..., 0] = np.where(front0, z[..., 0], 0.0)
+    out[..., 1] = z_exit
+    out[..., 2] = front_id + ID_STRIDE * exit_id
+    return out
+
+
+def _intervals(hits: np.ndarray, n_layers: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``n_layers`` intervals inside the union of all objects from recorded hits.
+
+    ``hits``: (h, w, M, 3) as :func:`_hits_to_data` reads them. A front face raises the ray's inside count, a back
+    face lowers it; an interval runs from the hit that raises it from 0 to the hit that lowers it back to 0. A
+    back face met outside all matter (open or inside-out mesh) is skipped. Returns ``layers`` (h, w, L, 2)
+    float32 metres and ``unclosed`` (h, w) bool: fewer than L intervals were closed and the ray was still inside
+    matter after the last recorded hit.
+    """
+    h, w, m, _ = hits.shape
+    layers = np.zeros((h, w, n_layers, 2), np.float32)
+    inside = np.zeros((h, w), np.int32)
+    found = np.zeros((h, w), np.int64)
+    entry = np.zeros((h, w), np.float32)
+    rows, cols = np.indices((h, w))
+    for k in range(m):
+        z, back = hits[..., k, 0], hits[..., k, 1] > 0.5
+        valid = z > 0
+        opens = valid & ~back & (inside == 0)
+        entry = np.where(opens, z, entry)
+        closes = valid & back & (inside == 1)
+        inside = inside + (valid & ~back) - (valid & back & (inside > 0))
+        put = closes & (found < n_layers)
+        layers[rows[put], cols[put], found[put], 0] = entry[put]
+        layers[rows[put], cols[put], found[put], 1] = z[put]
+        found = found + closes
+    return layers, (found < n_layers) & (inside > 0)
 
 
 def _rgba_to_srgb8(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

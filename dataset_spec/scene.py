@@ -18,7 +18,12 @@ from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, che
 from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
+#: The passes rendered by default: one RGB render and one data render.
 PASSES = ("rgb", "depth", "instance", "thickness")
+#: Passes rendered only when asked for (``render.passes``, or ``layers`` > 1 for ``"layers"``): they cost one
+#: data render that follows each ray through every surface (shaders/README.md).
+EXTRA_PASSES = ("amodal", "layers")
+KNOWN_PASSES = PASSES + EXTRA_PASSES
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 
 
@@ -99,7 +104,12 @@ class RenderSettings:
         Render region in pixel-corner coordinates (``x1``/``y1`` exclusive, inside the frame); None renders the
         full frame. Outputs are still full-frame arrays, zero outside the region.
     passes : tuple of str
-        Passes to render, a subset of ``PASSES`` (``"rgb"``, ``"depth"``, ``"instance"``, ``"thickness"``).
+        Passes to render, a subset of ``KNOWN_PASSES``: ``"rgb"``, ``"depth"``, ``"instance"``, ``"thickness"``
+        (the default, ``PASSES``) and the extra ``"amodal"`` (per-object silhouettes as if no other object were
+        there) and ``"layers"`` (the first ``layers`` solid intervals along each ray).
+    layers : int
+        Number L >= 1 of solid intervals per pixel in the ``"layers"`` pass; L > 1 renders that pass even when
+        ``passes`` does not name it. 1 (the default) with ``"layers"`` not asked for renders nothing extra.
     world_color : (3,) tuple of float
         Linear RGB of the uniform world (environment) light.
     world_strength : float
@@ -113,6 +123,7 @@ class RenderSettings:
     passes: tuple = PASSES
     world_color: tuple = (0.05, 0.05, 0.05)
     world_strength: float = 1.0
+    layers: int = 1
     # Path tracing and denoising of the RGB pass (the data pass is always 1 spp without a denoiser);
     # BENCHMARKS.md measures each against a 512-spp reference.
     max_bounces: int = 4
@@ -205,7 +216,7 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
         samples=r.get("samples", 16), seed=r.get("seed", 0), denoise=r.get("denoise", True),
         crop=tuple(r["crop"]) if "crop" in r else None, passes=tuple(r.get("passes", PASSES)),
         world_color=tuple(r.get("world_color", (0.05, 0.05, 0.05))), world_strength=r.get("world_strength", 1.0),
-        **{k: r[k] for k in SAMPLING_FIELDS if k in r})
+        layers=int(r.get("layers", 1)), **{k: r[k] for k in SAMPLING_FIELDS if k in r})
     if render.crop is not None:
         x0, y0, x1, y1 = render.crop
         if not (0 <= x0 < x1 <= camera.width and 0 <= y0 < y1 <= camera.height):

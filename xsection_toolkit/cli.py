@@ -23,6 +23,10 @@ def _render_scene(args) -> int:
         if args.samples < 1:
             raise SceneError(f"--samples {args.samples}: must be at least 1")
         scene.render.samples = args.samples
+    if args.layers is not None:
+        if args.layers < 1:
+            raise SceneError(f"--layers {args.layers}: must be at least 1")
+        scene.render.layers = args.layers
     with BlenderRenderer(threads=args.threads) as renderer:
         result = renderer.render(scene, passes=tuple(args.passes) if args.passes else None)
     arrays = result.full_frame() if args.full_frame else result.arrays()
@@ -59,16 +63,24 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
                     "network on them and fuse thickness into TSDF volumes.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("render-scene", help="render one scene JSON to arrays (rgb, depth, instance, thickness)",
+    p = sub.add_parser("render-scene", help="render one scene JSON to arrays (rgb, depth, instance, thickness, "
+                                            "amodal, layers)",
                        description="Render a scene description (dataset_spec/scene.schema.json) with Cycles on "
                                    "the CPU and write its arrays: rgb (H,W,3) uint8 straight alpha, alpha, "
                                    "depth (H,W) float32 m planar z, instance (H,W) int32, thickness (H,W) "
-                                   "float32 m, plus K, world_from_camera and the rendered crop box.")
+                                   "float32 m, plus K, world_from_camera and the rendered crop box. When asked "
+                                   "for (--passes, or render.passes / render.layers > 1 in the scene): amodal "
+                                   "(N_objects,H,W) uint8, 1 inside object i's silhouette as if no other object "
+                                   "were there, in scene order; layers (H,W,L,2) float32 m planar z, the first L "
+                                   "solid intervals (z_entry, z_exit) along each pixel ray across all objects, "
+                                   "0 where none.")
     p.add_argument("scene", help="scene JSON file; relative mesh paths resolve against its folder")
     p.add_argument("--out", required=True, help="output .npz or .h5 file (written atomically)")
     p.add_argument("--previews", metavar="DIR", help="also write PNG previews (RGB, depth, thickness, instances)")
-    p.add_argument("--passes", nargs="+", choices=["rgb", "depth", "instance", "thickness"],
-                   help="passes to render (default: the scene's render.passes, or all)")
+    p.add_argument("--passes", nargs="+", choices=["rgb", "depth", "instance", "thickness", "amodal", "layers"],
+                   help="passes to render (default: the scene's render.passes, or rgb depth instance thickness)")
+    p.add_argument("--layers", type=int, metavar="L",
+                   help="override render.layers: solid intervals per pixel in 'layers' (L > 1 renders it)")
     p.add_argument("--samples", type=int, help="override render.samples of the RGB pass")
     p.add_argument("--full-frame", action="store_true", help="paste a cropped render into full-frame arrays")
     p.add_argument("--threads", type=int, help="Cycles CPU threads (default: all cores)")
