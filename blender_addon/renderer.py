@@ -536,6 +536,9 @@ class BlenderRenderer:
             cyc.filter_width = DATA_FILTER_WIDTH_PX
             cyc.max_bounces = 0
             cyc.use_adaptive_sampling = False
+            # No light is sampled at 0 bounces, but with the light tree on Cycles rebuilds it over every
+            # emissive triangle of the thickness shader each view: about 5x the whole data render's time here.
+            cyc.use_light_tree = False
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)
