@@ -335,14 +335,18 @@ def test_interpenetrating_objects_form_one_interval(renderer, meshes):
     """Two spheres that overlap in space: inside matter is their union, one interval where the ray crosses both."""
     objects = [("sphere.ply", pose(t=(0.0, 0.0, 0.02))), ("small_sphere.ply", pose(t=along_view(0.12)))]
     res = render(renderer, meshes, objects, passes=(*BASIC, "layers"), layers=2)
-    ref = raycast_intervals(world_meshes(meshes, objects), K, W, H, CAM, 2)
     _, f_exit, fhit = sphere_interval(along_view(0.12), 0.025)
     b_entry, b_exit, _ = sphere_interval((0.0, 0.0, 0.02), 0.05)
+    ys, xs = np.nonzero(ndimage.binary_dilation(fhit, iterations=3))  # the oracle is slow: cast where it matters
+    x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+    ref = np.zeros_like(res.layers)
+    ref[y0:y1, x0:x1] = raycast_intervals(world_meshes(meshes, objects), K, W, H, CAM, 2, crop=(x0, y0, x1, y1))
     overlap = interior(fhit) & (f_exit > b_entry)  # the front sphere's exit lies inside the big one
     assert overlap.sum() > 100
     assert np.all(res.layers[overlap, 1] == 0)
     assert_close("union exit vs analytic", res.layers[..., 0, 1], b_exit, overlap, ANALYTIC_TOL)
     hit = (res.layers[..., 0, 0] > 0) & (ref[..., 0, 0] > 0)
+    assert hit.sum() > 0.9 * ndimage.binary_erosion(fhit, iterations=1).sum()
     assert_close("union entry vs ray-cast", res.layers[..., 0, 0], ref[..., 0, 0], hit, ORACLE_TOL)
     assert_close("union exit vs ray-cast", res.layers[..., 0, 1], ref[..., 0, 1], hit, ORACLE_TOL)
 
