@@ -95,14 +95,15 @@ class NumbaEngine:
         """A zeroed (padded) float32 storage array."""
         return np.full(self.storage_shape, 0.0, dtype=np.float32)
 
-    def fuse(self, S, Wt, depth, thick, mask, K, cam_T_world, tau, wn, carve_behind):
+    def fuse(self, S, Wt, depth, thick, mask, K, cam_T_world, tau, wn, carve_behind, intervals=None):
         """Add one frame to the storage ``S`` (``sum(w phi)``) and ``Wt`` (``sum(w)``) in place.
 
         ``depth``: (H, W) float32 metres, 0 = no measurement; ``thick``: (H, W) float32 or None; ``mask``: (H, W)
         bool or None; ``K``: (3, 3) float64; ``cam_T_world``: (4, 4) float64 rigid; ``tau``: truncation (metres);
-        ``wn``: frame weight; ``carve_behind``: see :class:`~xsection_toolkit.fusion.TSDFVolume`. Inputs are
-        checked by the volume. Returns ``(voxels updated, blocks updated uniformly, blocks projected voxel by
-        voxel)``.
+        ``wn``: frame weight; ``carve_behind``: see :class:`~xsection_toolkit.fusion.TSDFVolume`; ``intervals``:
+        (H, W, L, 2) float32 solid intervals or None (then ``depth`` is their first entry and ``thick`` is None).
+        Inputs are checked by the volume. Returns ``(voxels updated, blocks updated uniformly, blocks projected
+        voxel by voxel)``.
         """
         H, W = depth.shape
         c0, steps = frame_placement(self.grid, cam_T_world)
@@ -110,6 +111,8 @@ class NumbaEngine:
         depth = np.ascontiguousarray(depth)
         thick = np.zeros((0, 0), np.float32) if thick is None else np.ascontiguousarray(thick)
         mask = np.zeros((0, 0), bool) if mask is None else np.ascontiguousarray(mask)
+        # One array type for both routes (one compiled kernel): an empty (0, 0, 1, 2) block means "no intervals".
+        ivals = np.zeros((0, 0, 1, 2), np.float32) if intervals is None else np.ascontiguousarray(intervals)
         carve_behind = bool(carve_behind)
         offsets, widths, heights = kernels.pyramid_shape(H, W)
         n_tiles = int(offsets[-1] + heights[-1] * widths[-1])
@@ -117,12 +120,12 @@ class NumbaEngine:
         if table is None or len(table) != n_tiles:
             table = self._buffers["pyramid"] = np.empty((n_tiles, kernels.CHANNELS))
         self._split(kernels.pyramid_tiles, int(heights[0]),
-                    (depth, thick, mask, tau, carve_behind), lead=(table, int(widths[0])))
+                    (depth, thick, mask, ivals, tau, carve_behind), lead=(table, int(widths[0])))
         z_top = kernels.pyramid_levels(table, offsets, widths, heights)
         shape = np.array(self.grid.shape, dtype=np.int64)
         counts = self._split(kernels.fuse_blocks, self._nb[0],
                              (shape, c0, steps, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), depth,
-                              thick, mask, tau, wn, carve_behind, table, offsets, widths, z_top),
+                              thick, mask, ivals, tau, wn, carve_behind, table, offsets, widths, z_top),
                              lead=(S, Wt))
         voxels, uniform, mixed = np.sum(counts, axis=0).tolist()
         return voxels, uniform, mixed

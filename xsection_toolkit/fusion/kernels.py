@@ -4,9 +4,11 @@ Per frame, :func:`pyramid_tiles` and :func:`pyramid_levels` reduce the per-pixel
 pyramids (4x4-pixel tiles and up). :func:`fuse_blocks` then visits the 8^3-voxel blocks of the grid and classifies
 each from its 8 corners: outside the frustum's side planes or behind every update limit of the pyramid tiles that
 cover its projection (skipped), in front of every surface band (``phi = +1`` on every voxel, written without
-projecting), inside a thickness interior (``phi = -1``), or mixed. Only mixed blocks (near surfaces, silhouettes,
+projecting), inside a thickness interior (``phi = -1``; with solid intervals, the first one's), or mixed. Only mixed blocks (near surfaces, silhouettes,
 the image's edges and the camera plane) run the exact per-voxel rule (float64 projection, nearest pixel). The
-classification is conservative, so the volume is the per-voxel rule on every voxel.
+classification is conservative, so the volume is the per-voxel rule on every voxel. Solid intervals
+(``intervals_m``) reuse the same pyramid: their first entry is the depth, the first exit bounds the interior
+class, and the last interval's exit (or entry, if it has no back) sets the update limit and the carve class.
 
 The kernels release the GIL: :class:`~xsection_toolkit.fusion.engine.NumbaEngine` (what
 :meth:`TSDFVolume.integrate` dispatches to) gives each worker thread an interleaved share of the
@@ -64,24 +66,59 @@ def pyramid_shape(H, W):
     return (np.array(offsets, np.int64), np.array(widths, np.int64), np.array(heights, np.int64))
 
 
-def _pyramid_tiles(table, w0, ty0, ty1, ty_step, depth, thick, mask, tau, carve):
+def _put_pixel(col, x, valid, d, b_first, has_first, e_last, b_last, has_last, tau, carve):
+    """Fold one pixel into the tile-row column maxima ``col`` (CHANNELS, n) at column ``x``.
+
+    ``d``: the first entry (depth); ``b_first``: the first exit (valid only where ``has_first``); ``e_last``,
+    ``b_last``: entry and exit of the ray's last interval (``has_last``: that interval has a back surface).
+    """
+    inf = np.inf
+    limit = (inf if carve else b_last + tau) if has_last else e_last + tau
+    col[_LIMIT, x] = max(col[_LIMIT, x], limit if valid else -inf)
+    col[_DMAX, x] = max(col[_DMAX, x], d if valid else -inf)
+    col[_BMAX, x] = max(col[_BMAX, x], b_last + tau if has_last else inf)
+    col[_NDMIN, x] = max(col[_NDMIN, x], -d if valid else inf)
+    col[_NBMIN, x] = max(col[_NBMIN, x], tau - b_first if has_first else inf)
+
+
+def _pyramid_tiles(table, w0, ty0, ty1, ty_step, depth, thick, mask, ivals, tau, carve):
     """Fill the rows ``ty`` in ``range(ty0, ty1, ty_step)`` of the finest level of ``table`` (n, 5) float64.
 
     ``depth``: (H, W) float32 metres, 0 = no measurement; ``thick``: (H, W) float32 metres or (0, 0) for none;
-    ``mask``: (H, W) bool or (0, 0) for all pixels; ``tau``: truncation (metres); ``carve``: no limit behind
-    thickness pixels.
+    ``mask``: (H, W) bool or (0, 0) for all pixels; ``ivals``: (H, W, L, 2) float32 solid intervals (checked by
+    the volume; ``depth`` is then their first entry) or (0, 0, 1, 2) for none; ``tau``: truncation (metres);
+    ``carve``: no limit behind the last back surface.
     """
     H, W = depth.shape
     has_thick = thick.shape[0] > 0
+    has_iv = ivals.shape[0] > 0
+    n_iv = ivals.shape[2]
     has_mask = mask.shape[0] > 0
     inf = np.inf
     T = 1 << FIRST_LEVEL
     # Column maxima over a tile row's pixel rows first (a branch-free pass the compiler vectorises), then the
-    # maxima of T consecutive columns; the padding columns stay -inf (neutral).
+    # maxima of T consecutive columns; the padding columns stay -inf (neutral). The interval route loops over
+    # the pixel's intervals, so it has its own pass and leaves the thickness pass as it was.
     col = np.empty((CHANNELS, w0 * T))
     for ty in range(ty0, ty1, ty_step):
         col[:] = -inf
         for y in range(ty * T, min(ty * T + T, H)):
+            if has_iv:
+                for x in range(W):
+                    d = np.float64(depth[y, x])
+                    valid = d > 0.0
+                    if has_mask:
+                        valid &= mask[y, x]
+                    b_first = np.float64(ivals[y, x, 0, 1])
+                    e_last, b_last = d, b_first
+                    for k in range(1, n_iv):
+                        e = np.float64(ivals[y, x, k, 0])
+                        if e <= 0.0:
+                            break
+                        e_last, b_last = e, np.float64(ivals[y, x, k, 1])
+                    _put_pixel(col, x, valid, d, b_first, valid & (b_first > d), e_last, b_last,
+                               valid & (b_last > e_last), tau, carve)
+                continue
             for x in range(W):
                 d = np.float64(depth[y, x])
                 t = np.float64(thick[y, x]) if has_thick else 0.0
@@ -89,12 +126,7 @@ def _pyramid_tiles(table, w0, ty0, ty1, ty_step, depth, thick, mask, tau, carve)
                 if has_mask:
                     valid &= mask[y, x]
                 has_back = valid & (t > 0.0)
-                limit = (inf if carve else d + t + tau) if has_back else d + tau
-                col[_LIMIT, x] = max(col[_LIMIT, x], limit if valid else -inf)
-                col[_DMAX, x] = max(col[_DMAX, x], d if valid else -inf)
-                col[_BMAX, x] = max(col[_BMAX, x], d + t + tau if has_back else inf)
-                col[_NDMIN, x] = max(col[_NDMIN, x], -d if valid else inf)
-                col[_NBMIN, x] = max(col[_NBMIN, x], tau - (d + t) if has_back else inf)
+                _put_pixel(col, x, valid, d, d + t, has_back, d, d + t, has_back, tau, carve)
         for tx in range(w0):
             c = ty * w0 + tx
             for ch in range(CHANNELS):
@@ -144,8 +176,8 @@ def _rect_max(table, ch, lv, u0, u1, v0, v1, offsets, widths):
     return out
 
 
-def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth, thick, mask, tau, wn, carve,
-                zbuf, pbuf):
+def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth, thick, mask, ivals, tau, wn,
+                carve, zbuf, pbuf):
     """The exact per-voxel rule on the block of BLOCK^3 voxels from ``(i0, j0, k0)`` (those inside ``shape``), whose
     first voxel centre is at camera coordinates ``(ox, oy, oz)``; returns the count updated.
 
@@ -154,6 +186,8 @@ def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, dep
     """
     H, W = depth.shape
     has_thick = thick.shape[0] > 0
+    has_iv = ivals.shape[0] > 0
+    n_iv = ivals.shape[2]
     has_mask = mask.shape[0] > 0
     inv_tau = 1.0 / tau
     wn32 = np.float32(wn)
@@ -173,6 +207,7 @@ def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, dep
         pbuf[n] = np.int64(v if ok else 0.0) * W + np.int64(u if ok else 0.0) if ok else -1
         zbuf[n] = z
     dflat, tflat, mflat = depth.reshape(-1), thick.reshape(-1), mask.reshape(-1)
+    ivflat = ivals.reshape(ivals.shape[0] * ivals.shape[1], n_iv, 2)
     count = 0
     for n in range(BLOCK**3):
         p = pbuf[n]
@@ -182,6 +217,32 @@ def _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, dep
         if d <= 0.0 or (has_mask and not mflat[p]):
             continue
         z = zbuf[n]
+        if has_iv:
+            # The union of the intervals: each one's profile max(front ramp, back ramp) (a front ramp only for a
+            # zero-length last interval), their minimum, clipped; the thickness rule below for L = 1.
+            phi = np.inf
+            e_last, b_last = d, d
+            for m in range(n_iv):
+                e = np.float64(ivflat[p, m, 0])
+                if e <= 0.0:
+                    break
+                b = np.float64(ivflat[p, m, 1])
+                a = (e - z) * inv_tau
+                if b > e:
+                    a = max(a, (z - b) * inv_tau)
+                phi = min(phi, a)
+                e_last, b_last = e, b
+            if b_last > e_last:
+                if not carve and z > b_last + tau:
+                    continue
+            elif z > e_last + tau:
+                continue
+            phi = min(1.0, max(-1.0, phi))
+            i, j, k = i0 + (n >> (2 * sh)), j0 + ((n >> sh) & low), k0 + (n & low)
+            S[i, j, k] += np.float32(wn * phi)
+            Wt[i, j, k] += wn32
+            count += 1
+            continue
         t = np.float64(tflat[p]) if has_thick else 0.0
         phi = min(1.0, max(-1.0, (d - z) * inv_tau))
         if t > 0.0:
@@ -274,21 +335,21 @@ def _classify(ox, oy, oz, corner, W, H, fx, fy, cx, cy, tau, has_thick, carve, t
     return 3
 
 
-def _fuse_blocks(S, Wt, b0, b1, b_step, shape, c0, steps, fx, fy, cx, cy, depth, thick, mask, tau, wn, carve,
-                 table, offsets, widths, z_top):
+def _fuse_blocks(S, Wt, b0, b1, b_step, shape, c0, steps, fx, fy, cx, cy, depth, thick, mask, ivals, tau, wn,
+                 carve, table, offsets, widths, z_top):
     """Update the blocks ``bi`` in ``range(b0, b1, b_step)`` along x (all blocks along y and z) for one frame.
 
     - ``S``, ``Wt``: (px, py, pz) float32 padded storage of ``sum(w phi)`` and ``sum(w)``, updated in place;
       ``shape``: (3,) int64 grid shape ``(nx, ny, nz)`` (the padding is never touched).
     - ``c0``: (3,) float64 camera coordinates of voxel (0, 0, 0)'s centre; ``steps``: (3, 3) float64, column ``a``
       the camera-frame displacement of one voxel along world axis ``a`` (metres).
-    - ``fx, fy, cx, cy``: intrinsics (pixels, integer pixel centres); ``depth``, ``thick``, ``mask``, ``tau``,
-      ``carve``: as for :func:`pyramid_tiles`; ``table``, ``offsets``, ``widths``, ``z_top``: the pyramid;
+    - ``fx, fy, cx, cy``: intrinsics (pixels, integer pixel centres); ``depth``, ``thick``, ``mask``, ``ivals``,
+      ``tau``, ``carve``: as for :func:`pyramid_tiles`; ``table``, ``offsets``, ``widths``, ``z_top``: the pyramid;
       ``wn``: the frame weight.
     - Returns (3,) int64: voxels updated, blocks updated uniformly, blocks projected voxel by voxel.
     """
     H, W = depth.shape
-    has_thick = thick.shape[0] > 0
+    has_thick = thick.shape[0] > 0 or ivals.shape[0] > 0  # both have interiors and back surfaces
     nx, ny, nz = shape[0], shape[1], shape[2]
     B = BLOCK
     block_corner = _corners(steps, B)
@@ -313,7 +374,7 @@ def _fuse_blocks(S, Wt, b0, b1, b_step, shape, c0, steps, fx, fy, cx, cy, depth,
                     continue
                 out[2] += 1
                 out[0] += _fuse_block(S, Wt, i0, j0, k0, shape, ox, oy, oz, steps, fx, fy, cx, cy, depth,
-                                      thick, mask, tau, wn, carve, zbuf, pbuf)
+                                      thick, mask, ivals, tau, wn, carve, zbuf, pbuf)
     return out
 
 
@@ -327,6 +388,7 @@ if numba is not None:
     _rect_max = _inline(_rect_max)
     _fuse_block = _inline(_fuse_block)
     _fill = _inline(_fill)
+    _put_pixel = _inline(_put_pixel)
     _corners = _jit(_corners)
     _classify = _inline(_classify)
     pyramid_tiles = _jit(_pyramid_tiles)

@@ -135,6 +135,42 @@ def render(K, width, height, world_from_camera, spheres=(), boxes=(), planes=())
     )
 
 
+def render_intervals(K, width, height, world_from_camera, layers, spheres=(), boxes=()) -> np.ndarray:
+    """The first ``layers`` solid intervals along each pixel ray: (height, width, layers, 2) float32 metres, planar z
+    ``(z_entry, z_exit)`` sorted front to back, ``(0, 0)`` where there is none (the layout of
+    ``TSDFVolume.integrate(intervals_m=...)`` and of a render's ``layers``).
+
+    The intervals are those of the union of the solids: overlapping spheres and boxes merge into one interval,
+    touching ones stay two. Only solids wholly in front of the camera count (entry > 0), as in :func:`render`;
+    grazing hits whose entry and exit round to the same float32 are no interval. Planes have no interior and are
+    not taken.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    check_intrinsics(K, width, height, where="render_intervals")
+    T = check_pose(world_from_camera, "world_from_camera")
+    if isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1:
+        raise ValueError(f"layers: must be an integer >= 1, got {layers!r}")
+    rays = pixel_rays(K, width, height).reshape(-1, 3)
+    o = T[:3, 3]
+    d = rays @ T[:3, :3].T
+    hits = [_sphere_hits(o, d, s) for s in spheres] + [_box_hits(o, d, b) for b in boxes]
+    out = np.zeros((len(d), layers, 2), np.float32)
+    if not hits:
+        return out.reshape(height, width, layers, 2)
+    entry = np.stack([h[0] for h in hits], axis=1).astype(np.float32)  # NaN where missed
+    exit_ = np.stack([h[1] for h in hits], axis=1).astype(np.float32)
+    for r in np.flatnonzero(np.any(entry > 0, axis=1)):
+        merged = []
+        for a, b in sorted((a, b) for a, b in zip(entry[r], exit_[r]) if a > 0 and b > a):
+            if merged and a < merged[-1][1]:
+                merged[-1][1] = max(merged[-1][1], b)
+            else:
+                merged.append([a, b])
+        for k, (a, b) in enumerate(merged[:layers]):
+            out[r, k] = (a, b)
+    return out.reshape(height, width, layers, 2)
+
+
 def orbit_poses(target, radius, n, elevation_deg=30.0, up=(0.0, 0.0, 1.0), start_deg=0.0) -> list[np.ndarray]:
     """``n`` (4, 4) ``world_from_camera`` poses on a circle of ``radius`` metres around ``target``, looking at it.
 

@@ -40,6 +40,22 @@ Per-frame update (one pixel ray, all quantities planar z in metres, ``tau`` = ``
       uncertain by more than half the thickness cannot be told from the front, and writing ``-1`` up to an
       overestimated back surface is what costs thickness fusion its precision.
 
+    - **solid intervals** (``intervals_m`` (H, W, L, 2), e.g. a renderer's ``layers``: the first L spans
+      ``(z_entry, z_exit)`` along the ray where it is inside matter, planar z in metres, sorted, zeros where there
+      is none): each interval ``(e_k, x_k)`` with ``x_k > e_k`` has the thickness profile
+      ``phi_k = max((e_k - z) / tau, (z - x_k) / tau)`` (front ramp, ``-1`` inside, back ramp), and the ray takes
+      the union, ``phi = clip(min_k phi_k, -1, 1)``: ``+1`` in front of the first entry, the paper's ramps at
+      every entry and exit, ``-1`` inside each interval, **free space** (``+1``) between an exit and the next
+      entry once they are more than ``2 tau`` apart (a closer gap is a "Λ" with its zero crossings at the exit
+      and the entry, the mirror of the overlap case above), and **unknown** (not updated) behind
+      ``x_last + tau``, the last interval's back ramp (``carve_behind=True`` writes ``+1`` there, as above).
+      A **zero-length** interval ``e == x > 0`` is a surface whose back is not known, allowed only as the ray's
+      last interval: its front ramp only, and nothing updated behind ``e + tau`` (the DF rule). The first entry
+      is the depth (the volume reads it from ``intervals_m[..., 0, 0]``, 0 = no measurement); ``mask`` applies
+      as for depth. With ``L = 1`` and intervals ``(d, d + t)`` (``(d, d)`` where ``t == 0``) this is exactly the
+      thickness rule above. Intervals replace ``thickness_m``; ``thickness_sigma_m`` does not combine with them
+      (it describes one thickness per pixel, not each interval's ends) and is refused.
+
     Frames are fused by the weighted running average ``tsdf = (w tsdf + w_new phi) / (w + w_new)``,
     ``w += w_new`` on every updated voxel, kept as its two sums ``sum(w_new phi)`` and ``sum(w_new)`` (one update =
     two additions; ``tsdf`` = their ratio, formed when read). ``tsdf`` is normalised by ``tau`` (so in
@@ -294,13 +310,13 @@ class TSDFVolume:
     # --- integration --------------------------------------------------------------------------------------------
 
     def integrate(self, depth_m, K, world_from_camera, thickness_m=None, mask=None, weight=1.0,
-                  thickness_sigma_m=None, max_sigma_ratio=DEFAULT_MAX_SIGMA_RATIO) -> IntegrationStats:
+                  thickness_sigma_m=None, max_sigma_ratio=DEFAULT_MAX_SIGMA_RATIO, intervals_m=None) -> IntegrationStats:
         """Fuse one frame.
 
         Parameters
         ----------
         depth_m : (H, W) float, planar depth in metres; 0 = no measurement (skipped). NaN, infinite or negative
-            values are an error.
+            values are an error. Must be None when ``intervals_m`` is given (their first entries are the depth).
         K : (3, 3) intrinsics, pixels, pixel centres at integer coordinates.
         world_from_camera : (4, 4) rigid pose, OpenCV camera axes.
         thickness_m : optional (H, W) float metres (``z_exit - z_entry``); 0 where there is none (DF update there).
@@ -310,11 +326,29 @@ class TSDFVolume:
             ``thickness_m``); pixels with ``sigma > max_sigma_ratio * thickness`` get the DF update (module docstring,
             "uncertain thickness").
         max_sigma_ratio : the relative threshold (> 0) of that rule.
+        intervals_m : optional (H, W, L, 2) float, metres, planar z: per pixel the first L solid intervals
+            ``(z_entry, z_exit)`` along its ray, sorted front to back, ``(0, 0)`` where there is none (module
+            docstring, "solid intervals"). Checked: finite and >= 0, ``entry <= exit``, no exit without an entry,
+            no interval after a missing one, ``entry_k+1 >= exit_k`` (no overlap; touching is allowed), a
+            zero-length interval only as the last. Excludes ``depth_m``, ``thickness_m`` and ``thickness_sigma_m``.
 
         Returns :class:`IntegrationStats`. Warns :class:`OutOfBoundsWarning` when more than ``warn_outside`` of
         the frame's measured points (a pixel grid subsample of the valid, masked depth) fall outside the grid.
         """
         t0 = time.perf_counter()
+        intervals = None
+        if intervals_m is not None:
+            for name, val in (("depth_m", depth_m), ("thickness_m", thickness_m),
+                              ("thickness_sigma_m", thickness_sigma_m)):
+                if val is not None:
+                    hint = (" (pass depth_m=None: the intervals' first entries are the depth)" if name == "depth_m"
+                            else " (it describes one thickness per pixel, not the ends of each interval)"
+                            if name == "thickness_sigma_m" else " (the intervals hold the back surfaces)")
+                    raise ValueError(f"{name}: cannot be combined with intervals_m{hint}")
+            intervals = _check_intervals(intervals_m)
+            depth_m = np.ascontiguousarray(intervals[..., 0, 0])
+        elif depth_m is None:
+            raise ValueError("depth_m: required (an (H, W) image) unless intervals_m is given")
         depth, thick, mask, valid = self._check_frame(depth_m, thickness_m, mask)
         dropped = 0
         if thickness_sigma_m is not None:
@@ -338,7 +372,7 @@ class TSDFVolume:
         stats = IntegrationStats(0, 0, 0, frac, 0.0, dropped)
         if valid.any():
             voxels, uniform, mixed = self._engine.fuse(self._S, self._W, depth, thick, mask, K, cam_T_world,
-                                                       self.truncation, wn, self.carve_behind)
+                                                       self.truncation, wn, self.carve_behind, intervals)
             stats.voxels_updated += voxels
             stats.blocks_uniform += uniform
             stats.blocks_mixed += mixed
@@ -501,6 +535,40 @@ class TSDFVolume:
             f"bounds_min={self.bounds_min.tolist()}, bounds_max={self.bounds_max.tolist()}, "
             f"engine={self._engine.name!r}, frames={self.frames_integrated})"
         )
+
+
+def _check_intervals(intervals_m) -> np.ndarray:
+    """``intervals_m`` as a C-contiguous (H, W, L, 2) float32 array, or ``ValueError`` naming what is wrong (the
+    count and the first offending pixel ``[row, col, layer]``)."""
+    iv = np.asarray(intervals_m)
+    if iv.ndim != 4 or iv.shape[3] != 2 or iv.shape[2] < 1:
+        raise ValueError(f"intervals_m: expected shape (H, W, L, 2) with L >= 1 (z_entry, z_exit per layer), got "
+                         f"{iv.shape}")
+    if not (np.issubdtype(iv.dtype, np.floating) or np.issubdtype(iv.dtype, np.integer)):
+        raise ValueError(f"intervals_m: expected a float array, got dtype {iv.dtype}")
+    iv = np.ascontiguousarray(iv, dtype=np.float32)
+
+    def fail(bad, what, layer_offset=0):
+        n = int(np.count_nonzero(bad))
+        if n:
+            first = [int(i) for i in np.argwhere(bad)[0][:3]]
+            first[2] += layer_offset
+            raise ValueError(f"intervals_m: {n} {what} (first at [row, col, layer] = {first})")
+
+    if not _finite_nonnegative(iv):
+        fail(~np.isfinite(iv), "NaN or infinite values")
+        fail(iv < 0, "negative values (planar z >= 0; 0 = no interval)")
+    entry, exit_ = iv[..., 0], iv[..., 1]
+    fail(entry > exit_, "intervals with entry > exit")
+    fail((entry == 0) & (exit_ > 0), "exits without an entry (an interval is (0, 0) or starts at z > 0)")
+    present = entry > 0
+    fail(present[:, :, 1:] & ~present[:, :, :-1], "intervals after a missing one (zeros come last)", 1)
+    fail(present[:, :, 1:] & (entry[:, :, 1:] < exit_[:, :, :-1]),
+         "overlapping or unsorted intervals (entry < the previous interval's exit)", 1)
+    fail(present[:, :, 1:] & (exit_[:, :, :-1] == entry[:, :, :-1]),
+         "zero-length intervals (entry == exit: a surface with an unknown back) before another interval; "
+         "one is allowed only as the last")
+    return iv
 
 
 def _finite_nonnegative(a: np.ndarray) -> bool:
