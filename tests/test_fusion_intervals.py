@@ -283,3 +283,29 @@ def test_render_intervals_merges_overlapping_solids():
     np.testing.assert_allclose(iv[59, 79], [[0.7, 1.05], [1.25, 1.35], [0, 0]], atol=1e-6)
     np.testing.assert_array_equal(syn.render_intervals(K, W, H, pose, 1, s[:1])[..., 0, 0],
                                   syn.render(K, W, H, pose, s[:1]).depth)
+
+
+@COLUMN
+def test_object_intervals_drop_the_table_follow_the_depth_and_mend_rounding():
+    from xsection_toolkit.experiments.fusion_eval import object_intervals
+
+    layers = np.zeros((1, 5, 3, 2), np.float32)
+    layers[0, 0] = [(1.0, 1.1), (1.3, 1.4), (1.5, 1.54)]  # mug walls, then the table (top at 1.5)
+    layers[0, 1] = [(1.0, 1.1), (1.3, 1.4), (0, 0)]
+    layers[0, 2] = [(1.0, 1.2), (1.19999, 1.4), (1.5, 1.6)]  # consecutive intervals overlapping by rounding
+    layers[0, 3] = [(1.0, 1.1), (1.2, 1.3), (0, 0)]  # outside the mask
+    layers[0, 4] = [(1.0, 1.1), (1.2, 1.2), (1.3, 1.4)]  # a grazing zero-length interval in the middle
+    depth = np.array([[1.0, 1.01, 1.0, 1.0, 1.0]], np.float32)  # pixel 1: 1 cm of depth noise
+    mask = np.array([[True, True, True, False, True]])
+    cut = np.full((1, 5), 1.5)
+    iv, mended = object_intervals(layers, depth, mask, cut)
+    np.testing.assert_allclose(iv[0, 0], [(1.0, 1.1), (1.3, 1.4), (0, 0)], atol=1e-6)
+    np.testing.assert_allclose(iv[0, 1], [(1.01, 1.11), (1.31, 1.41), (0, 0)], atol=1e-6)
+    np.testing.assert_allclose(iv[0, 2], [(1.0, 1.19999), (1.19999, 1.4), (0, 0)], atol=1e-6)
+    assert np.all(iv[0, 3] == 0)
+    np.testing.assert_allclose(iv[0, 4], [(1.0, 1.1), (1.3, 1.4), (0, 0)], atol=1e-6)
+    assert mended == 1
+    vol = column_volume(0.05)
+    for j in range(5):  # every result is a valid integrate() input
+        vol.integrate(None, K, np.eye(4), intervals_m=np.broadcast_to(iv[:, j:j + 1], (H, W, 3, 2)))
+    assert vol.frames_integrated == 4  # pixel 3 (outside the mask) has no interval

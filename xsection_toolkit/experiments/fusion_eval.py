@@ -5,12 +5,23 @@
 - **Ours (predicted)**: thickness maps predicted by the trainer (``xsection predict``), if given;
 - **Ours (predicted, uncertainty)**: the same maps with their ``thickness_sigma`` (a model trained with
   ``--uncertainty``), where the prediction files hold one: pixels whose thickness is too uncertain get the DF
-  update (``TSDFVolume.integrate(thickness_sigma_m=...)``, rule in ``fusion/volume.py``).
+  update (``TSDFVolume.integrate(thickness_sigma_m=...)``, rule in ``fusion/volume.py``);
+- **L-layer GT thickness (L=k)**: where the sequence stores ``layers`` (rendered with ``layers: L > 1``), the
+  first k rendered solid intervals of each object pixel's ray (``TSDFVolume.integrate(intervals_m=...)``): free
+  space between a wall's exit and the next entry, so a mug or bowl seen from the side keeps its far wall and its
+  empty inside. Intervals on or behind the table's top plane are dropped (the table is not evaluated), and each
+  ray's intervals are moved along it so that the first entry is the frame's (possibly noisy) depth, so all
+  methods fuse the same depth frames.
 
 As in the paper's evaluation only the objects are fused (depth masked by their instance ids, the table left
 out), and the ground truth is the solid voxelisation of the object meshes at their poses on the TSDF grid.
-Outputs: ``report.md`` (the paper's Table 3 layout, one column per method), ``metrics.csv``/``.json`` per
-frame, ``curves.png`` (the paper's Figure 8: metric against frames fused) and the final meshes as PLY.
+Outputs: ``report.md`` (the paper's Table 3 layout, one column per method; with layers also per object),
+``metrics.csv``/``.json`` per frame, ``curves.png`` (the paper's Figure 8: metric against frames fused) and the
+final meshes as PLY.
+
+Per-object figures: every voxel within ``object_margin_m`` of an object's ground-truth voxels belongs to its
+nearest object; an object's IoU / precision / recall count only its own voxels (its ground truth against the
+prediction there), so a neighbour's false positives are charged to the neighbour they are nearest to.
 """
 
 from __future__ import annotations
@@ -21,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import transform_points
-from xsection_toolkit.fusion import VoxelGrid
+from xsection_toolkit.fusion import TSDFVolume, VoxelGrid
 from xsection_toolkit.fusion.groundtruth import voxelize_meshes
-from xsection_toolkit.fusion.metrics import FusionEvaluator, occupancy_metrics
+from xsection_toolkit.fusion.metrics import FusionEvaluator, occupancy_metrics, plot_curves
 
 
 def metrics_table(values: dict) -> list[str]:
@@ -52,10 +63,83 @@ def sequence_grid(description: dict, voxel_size: float, margin_m: float = 0.03) 
     return VoxelGrid.from_bounds(pts.min(0) - margin_m, pts.max(0) + margin_m, voxel_size), meshes, poses
 
 
+def table_top_depth(description: dict, K: np.ndarray, world_from_camera: np.ndarray, shape: tuple) -> np.ndarray:
+    """(H, W) float64 planar z at which each pixel ray meets the plane of the table's top face (``inf`` where it
+    does not in front of the camera); the table is described in ``sequence.json`` (mesh and pose)."""
+    import trimesh
+
+    from xsection_toolkit.dataset_spec.camera import pixel_rays
+
+    table = description["table"]
+    T = np.array(table["world_from_object"], dtype=np.float64)
+    top = trimesh.load(table["mesh"], force="mesh").bounds[1, 2]
+    normal, point = T[:3, 2], T[:3, :3] @ np.array([0.0, 0.0, top]) + T[:3, 3]
+    rays = pixel_rays(K, shape[1], shape[0]) @ world_from_camera[:3, :3].T  # world directions, camera z = 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (point - world_from_camera[:3, 3]) @ normal / (rays @ normal)
+    return np.where(np.isfinite(s) & (s > 0), s, np.inf)
+
+
+def object_intervals(layers: np.ndarray, depth: np.ndarray, mask: np.ndarray, cut_z: np.ndarray,
+                     tolerance_m: float = 2e-5) -> tuple[np.ndarray, int]:
+    """The rendered intervals of the objects only, as ``TSDFVolume.integrate(intervals_m=...)`` takes them.
+
+    ``layers``: (H, W, L, 2) float32 metres, the render's solid intervals across all objects (the table too);
+    ``depth``: (H, W) float32 metres, the frame's depth (0 = hole); ``mask``: (H, W) bool object pixels;
+    ``cut_z``: (H, W) planar z of the table top (:func:`table_top_depth`). Drops intervals that start on or behind
+    the table top (within ``tolerance_m``) and ends the others there; moves each ray's intervals by
+    ``depth - first entry`` (so the first entry is the measured depth); removes empty intervals; where two
+    consecutive intervals overlap by rounding, ends the first at the second's entry. Pixels without depth or
+    outside ``mask`` get no interval; one whose intervals all vanish keeps its depth as a zero-length interval (the
+    DF update). Returns (intervals (H, W, L, 2) float32, number of rounding overlaps ended).
+    """
+    iv = np.asarray(layers, dtype=np.float64).copy()
+    e, x = iv[..., 0], iv[..., 1]
+    cut = cut_z[..., None]
+    keep = (e > 0) & (e < cut - tolerance_m)
+    x = np.minimum(x, cut)
+    present = (depth > 0) & mask & (e[..., 0] > 0)
+    shift = np.where(present, depth - e[..., 0], 0.0)[..., None]
+    e, x = e + shift, x + shift
+    keep &= (x > e) & present[..., None]
+    order = np.argsort(~keep, axis=-1, kind="stable")  # kept intervals first, in their order
+    e, x, keep = (np.take_along_axis(a, order, -1) for a in (e, x, keep))
+    e, x = np.where(keep, e, 0.0), np.where(keep, x, 0.0)
+    nxt = np.concatenate([e[..., 1:], np.zeros_like(e[..., :1])], axis=-1)
+    overlap = keep & (nxt > 0) & (nxt < x)
+    x = np.where(overlap, nxt, x)
+    dead = present & ~keep[..., 0]
+    e[..., 0] = np.where(dead, depth, e[..., 0])
+    x[..., 0] = np.where(dead, depth, x[..., 0])
+    return np.stack([e, x], axis=-1).astype(np.float32), int(np.count_nonzero(overlap))
+
+
+def object_regions(grid: VoxelGrid, meshes, poses, margin_m: float) -> np.ndarray:
+    """(nx, ny, nz) int16: for each voxel within ``margin_m`` of some object's solid voxelisation, the index of the
+    nearest object (ties: the lower index), -1 elsewhere."""
+    from scipy import ndimage
+
+    from xsection_toolkit.fusion.groundtruth import voxelize_mesh
+
+    labels = np.full(grid.shape, -1, np.int16)
+    for i, (m, T) in enumerate(zip(meshes, poses)):
+        occ = voxelize_mesh(m, grid, T)
+        labels[occ & (labels < 0)] = i
+    dist, idx = ndimage.distance_transform_edt(labels < 0, return_indices=True)
+    near = labels[tuple(idx)]
+    return np.where(dist * grid.voxel_size <= margin_m, near, -1).astype(np.int16)
+
+
 def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path | None = None, frames: int = 50,
                       voxel_size: float = 0.004, truncation_voxels: float = 2.0, rule: str = "paper",
-                      progress: bool = True, max_sigma_ratio: float | None = None) -> dict:
-    """Run the comparison and write the report; returns ``{"table": {method: {iou, precision, recall}}, ...}``."""
+                      progress: bool = True, max_sigma_ratio: float | None = None, layers=None,
+                      object_margin_m: float = 0.02) -> dict:
+    """Run the comparison and write the report; returns ``{"table": {method: {iou, precision, recall}}, "final":
+    ..., "per_object": {method: {object: {...}}}, ...}``.
+
+    ``layers``: layer counts k of the "L-layer GT thickness (L=k)" methods (each <= the sequence's stored L);
+    None: one method with every stored layer, where the sequence stores layers with L > 1.
+    """
     import sys
 
     from tqdm import tqdm
@@ -74,10 +158,29 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     with_unc = None  # made on the first prediction file that holds a thickness_sigma
     unc_kwargs = {} if max_sigma_ratio is None else {"max_sigma_ratio": max_sigma_ratio}
     frame_list = list(load_frames(sequence_dir, frames))
+    stored = frame_list[0]["layers"].shape[2] if frame_list and "layers" in frame_list[0] else 0
+    if layers is None:
+        layers = (stored,) if stored > 1 else ()
+    layers = tuple(int(k) for k in layers)
+    if any(k < 1 or k > stored for k in layers):
+        raise ValueError(f"layers: {layers} asks for more layers than {sequence_dir} stores ({stored}; render the "
+                         "sequence with --layers L)")
+    multi = {k: TSDFVolume.from_grid(grid, tau, warn_outside=1.01) for k in layers}
+    multi_rows = {k: [] for k in layers}
+    overlaps = 0
     for i, f in enumerate(tqdm(frame_list, unit="frame", desc="fusing", disable=not progress, file=sys.stderr)):
         mask = np.isin(f["instance"], object_ids)
         thickness = np.where(mask, f["thickness"], 0.0).astype(np.float32)
         with_gt.add_frame(f["depth"], f["K"], f["world_from_camera"], thickness, mask=mask, frame_id=i)
+        if multi:
+            if "layers" not in f:
+                raise ValueError(f"{sequence_dir} frame {i}: no 'layers' (every frame must store them)")
+            cut = table_top_depth(description, f["K"], f["world_from_camera"], f["depth"].shape)
+            for k, vol in multi.items():
+                iv, n = object_intervals(f["layers"][:, :, :k], f["depth"], mask, cut)
+                overlaps += n
+                vol.integrate(None, f["K"], f["world_from_camera"], intervals_m=iv)
+                multi_rows[k].append(occupancy_metrics(vol.occupancy(rule), gt).__dict__)
         if with_pred is not None:
             pred_path = Path(predictions_dir) / f"{i:06d}.npz"
             if not pred_path.exists():
@@ -101,18 +204,45 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
         methods["Ours (predicted, uncertainty)"] = (with_unc, "ours")
     table = {name: ev.summary("mean")[key] for name, (ev, key) in methods.items()}
     final = {name: occupancy_metrics(getattr(ev, key).occupancy(rule), gt).__dict__ for name, (ev, key) in methods.items()}
+    volumes = {name: getattr(ev, key) for name, (ev, key) in methods.items()}
+    for k, rows in multi_rows.items():
+        name = f"L-layer GT thickness (L={k})"
+        table[name] = {m: float(np.nanmean([r[m] for r in rows])) for m in ("iou", "precision", "recall")}
+        final[name] = rows[-1]
+        volumes[name] = multi[k]
+    names = [o["name"] for o in description["objects"]]
+    per_object = {}
+    if multi:
+        regions = object_regions(grid, meshes, poses, object_margin_m)
+        for name, vol in volumes.items():
+            occ = vol.occupancy(rule)
+            per_object[name] = {n: occupancy_metrics(occ, gt, regions == j).__dict__ for j, n in enumerate(names)}
     settings = with_gt.settings
     report = [f"# Fusion of {sequence_dir.name}: {len(frame_list)} frames", "",
               "Mean over the frames fused so far, after each frame (the paper's Table 3 averages the first 50 frames).", "",
-              *metrics_table(table), "", "After the last frame:", "", *metrics_table(final), "",
-              f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
-              f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
-              f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
-              "- DF and 'Ours' fuse the same depth frames; only the thickness differs", ""]
+              *metrics_table(table), "", "After the last frame:", "", *metrics_table(final), ""]
+    if per_object:
+        report += [f"Per object after the last frame (voxels within {object_margin_m * 1000:.0f} mm of an object, "
+                   "each given to its nearest object):", ""]
+        for n in names:
+            report += [f"**{n}**", "", *metrics_table({m: per_object[m][n] for m in per_object}), ""]
+    report += [f"- occupancy: {settings['occupancy_rule_text']}", f"- voxels: {settings['voxels']}",
+               f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
+               f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
+               "- all methods fuse the same depth frames; only the thickness (or the intervals) differs", ""]
     (out_dir / "report.md").write_text("\n".join(report))
     with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
     with_gt.to_json(out_dir / "metrics_gt_thickness.json")
     with_gt.plot(out_dir / "curves_gt_thickness.png", title="DF vs Ours (GT thickness)")
+    if multi:
+        series = {m: {k: [r[f"{m}_{k}"] for r in with_gt.rows] for k in ("iou", "precision", "recall")}
+                  for m in ("df", "ours")}
+        labels = {"df": "DF", "ours": "first layer"}
+        for k, rows in multi_rows.items():
+            series[f"L{k}"] = {m: [r[m] for r in rows] for m in ("iou", "precision", "recall")}
+            labels[f"L{k}"] = f"{k} layers"
+        plot_curves(out_dir / "curves_layers.png", series, f"{sequence_dir.name}: DF, first-layer and L-layer GT "
+                    "thickness (all objects)", labels)
     if with_pred is not None:
         with_pred.to_csv(out_dir / "metrics_predicted.csv")
         with_pred.plot(out_dir / "curves_predicted.png", title="DF vs Ours (predicted thickness)")
@@ -123,7 +253,15 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
             vol.extract_mesh().export(out_dir / f"mesh_{name.split(' ')[0].lower()}_{key}{suffix}.ply")
         except ValueError:
             pass  # nothing observed: no surface to extract
+    for k, vol in multi.items():
+        try:
+            vol.extract_mesh().export(out_dir / f"mesh_layers{k}.ply")
+        except ValueError:
+            pass
     result = {"table": table, "final": final, "settings": settings, "frames": len(frame_list)}
+    if multi:
+        result.update(per_object=per_object, layers_stored=stored, interval_rounding_overlaps=overlaps,
+                      object_margin_m=object_margin_m)
     (out_dir / "summary.json").write_text(json.dumps(result, indent=2, default=float))
     return result
 
@@ -220,6 +358,9 @@ def fuse_add_arguments(p) -> None:
     p.add_argument("--frames", type=int, default=50, help="first N frames (default 50, as the paper)")
     p.add_argument("--voxel-size", type=float, default=0.004, help="metres (default 0.004)")
     p.add_argument("--truncation-voxels", type=float, default=2.0, help="tau in voxels (default 2)")
+    p.add_argument("--layers", type=int, nargs="+",
+                   help="with --sequence: fuse the first k rendered layers for each k given (default: all stored "
+                   "layers, if the sequence stores more than one)")
     p.add_argument("--rule", choices=["paper", "inside"], default="paper",
                    help="occupancy: 'paper' = observed and tsdf < tau (normalised < 1), 'inside' = tsdf < 0")
     p.add_argument("--quiet", action="store_true")
@@ -240,6 +381,7 @@ def fuse_run(args) -> int:
             print((Path(args.out) / f"{v:04d}" / "report.md").read_text())
         return 0
     result = evaluate_sequence(Path(args.sequence), Path(args.out), Path(args.predictions) if args.predictions else None,
-                               args.frames, args.voxel_size, args.truncation_voxels, args.rule, progress=not args.quiet)
+                               args.frames, args.voxel_size, args.truncation_voxels, args.rule, progress=not args.quiet,
+                               layers=args.layers)
     print((Path(args.out) / "report.md").read_text())
     return 0 if result["frames"] else 1

@@ -30,7 +30,7 @@ import numpy as np
 from xsection_toolkit.fusion.grid import VoxelGrid
 from xsection_toolkit.fusion.volume import OCCUPANCY_RULES, TSDFVolume
 
-__all__ = ["OccupancyMetrics", "occupancy_metrics", "FusionEvaluator", "RULE_TEXT"]
+__all__ = ["OccupancyMetrics", "occupancy_metrics", "FusionEvaluator", "RULE_TEXT", "plot_curves"]
 
 RULE_TEXT = {
     "paper": "observed (weight > 0) and TSDF < 1, i.e. below the truncation value tau in normalised units "
@@ -247,19 +247,33 @@ class FusionEvaluator:
         dashed (drawn with OpenCV)."""
         if not self.rows:
             raise ValueError("plot: no frames added yet")
-        import cv2
-
         series = {meth: {k: [r[f"{meth}_{k}"] for r in self.rows] for k in METRICS} for meth in METHODS}
-        img = _plot_panels(series, title or f"rule '{self.rule}', {self.settings['voxels'].split(';')[0]}")
-        ok, png = cv2.imencode(".png", img)
-        if not ok:
-            raise RuntimeError("plot: PNG encoding failed")
-        _atomic_write(path, png.tobytes())
+        plot_curves(path, series, title or f"rule '{self.rule}', {self.settings['voxels'].split(';')[0]}")
 
 
-def _plot_panels(series: dict, title: str) -> np.ndarray:
+# Further methods of :func:`plot_curves` (BGR), after Ours (red) and DF (blue): green, violet, orange, teal.
+_EXTRA_COLOURS = ((40, 160, 40), (160, 40, 160), (0, 140, 255), (140, 140, 0))
+
+
+def plot_curves(path, series: dict, title: str, labels: dict | None = None) -> None:
+    """PNG like the paper's Figure 8 for any methods: ``series`` {method: {"iou"|"precision"|"recall": [value per
+    frame]}} (equal lengths), ``labels`` {method: legend text} (default: the key). "df" is drawn blue dashed,
+    "ours" red solid, others solid in further colours, in ``series`` order."""
+    import cv2
+
+    img = _plot_panels(series, title, labels)
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise RuntimeError("plot: PNG encoding failed")
+    _atomic_write(path, png.tobytes())
+
+
+def _plot_panels(series: dict, title: str, labels: dict | None = None) -> np.ndarray:
     """Three stacked panels (one per metric), y in [0, 1], x = frame index; BGR uint8 image."""
     import cv2
+
+    labels = {m: (labels or {}).get(m, METHOD_LABEL.get(m, m)) for m in series}
+    extra = iter(_EXTRA_COLOURS * 4)
 
     W, PH, L, R, T, B = 900, 230, 70, 20, 40, 40
     H = T + 3 * PH + B
@@ -267,7 +281,7 @@ def _plot_panels(series: dict, title: str) -> np.ndarray:
     font = cv2.FONT_HERSHEY_SIMPLEX
     n = len(next(iter(series.values()))["iou"])
     xmax = max(n - 1, 1)
-    colour = {"ours": (0, 0, 220), "df": (200, 80, 0)}
+    colour = {m: {"ours": (0, 0, 220), "df": (200, 80, 0)}.get(m) or next(extra) for m in series}
     cv2.putText(img, title[:110], (L, 25), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     for p, k in enumerate(METRICS):
         y0, y1 = T + p * PH + 10, T + (p + 1) * PH - 20
@@ -288,7 +302,7 @@ def _plot_panels(series: dict, title: str) -> np.ndarray:
             cv2.putText(img, str(i), (X(i) - 6, y1 + 16), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
         cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
         cv2.putText(img, METRIC_LABEL[k], (x0 + 8, y0 + 18), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
-        for meth in ("df", "ours"):
+        for meth in series:
             vals = series[meth][k]
             pts = [(X(i), Y(v)) for i, v in enumerate(vals) if v is not None and math.isfinite(v)]
             if len(pts) == 1:
@@ -298,13 +312,14 @@ def _plot_panels(series: dict, title: str) -> np.ndarray:
             else:
                 cv2.polylines(img, [np.array(pts, np.int32)], False, colour[meth], 2, cv2.LINE_AA)
         if p == 0:
-            for j, meth in enumerate(("ours", "df")):
+            lx = x1 - 100 - 8 * max(len(labels[m]) for m in series)
+            for j, meth in enumerate(sorted(series, key=lambda m: m == "df")):  # DF last, as before
                 ly = y0 + 15 + 18 * j
                 if meth == "df":
-                    _dashed(img, [(x1 - 140, ly), (x1 - 100, ly)], colour[meth])
+                    _dashed(img, [(lx, ly), (lx + 40, ly)], colour[meth])
                 else:
-                    cv2.line(img, (x1 - 140, ly), (x1 - 100, ly), colour[meth], 2, cv2.LINE_AA)
-                cv2.putText(img, METHOD_LABEL[meth], (x1 - 92, ly + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+                    cv2.line(img, (lx, ly), (lx + 40, ly), colour[meth], 2, cv2.LINE_AA)
+                cv2.putText(img, labels[meth], (lx + 48, ly + 4), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "frame", (W // 2 - 20, H - 8), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     return img
 
