@@ -9,7 +9,7 @@ DATASET ?= $(OUT)/dataset
 # (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench bench-learning demo validate preview addon clean
+.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-fusion-layers demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -23,6 +23,7 @@ help:
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
 	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
 	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
+	@echo "make bench-fusion-layers  cluttered tabletop with a mug and a bowl: DF, first-layer and L-layer fusion"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -75,6 +76,10 @@ addon: $(STAMP)
 # Not part of `make bench`: it renders a dataset and trains several networks (about an hour or more on 2 cores).
 bench-learning: $(STAMP)
 	$(BIN)/python benchmarks/bench_learning.py --data $(OUT)/learn-data --tabletop $(OUT)/learn-tabletop --out $(OUT)/bench-learning
+
+# A few minutes on 2 cores: renders a 24-frame 320x240 orbit with layers: 4 and fuses it 5 ways under 2 rules.
+bench-fusion-layers: $(STAMP)
+	$(BIN)/python benchmarks/bench_fusion_layers.py --out $(OUT)/bench-fusion-layers
 
 clean:
 	rm -rf $(OUT)

@@ -7,7 +7,10 @@ A sequence is a folder::
       frames/000000.npz ...  # per frame: rgb (H, W, 3) uint8, depth (H, W) float32 m (with the configured
                              # noise and holes), depth_clean (H, W) float32 m (the exact render), instance
                              # (H, W) int32 (0 = background), thickness (H, W) float32 m, K (3, 3) float64,
-                             # world_from_camera (4, 4) float64 (OpenCV axes)
+                             # world_from_camera (4, 4) float64 (OpenCV axes); with layers: L > 1 also
+                             # layers (H, W, L, 2) float32 m, planar z: the first L solid intervals
+                             # (z_entry, z_exit) along each pixel ray across all objects (the table too),
+                             # zeros where there is none
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Tabletop sequences for fusion experiments: embedded objects on a table, a camera orbit, ground truth per frame.
 
-Each frame is rendered with the render core (RGB, depth, instance ids, thickness) and stored as
-``frames/<i:06d>.npz`` (keys ``rgb``, ``depth``, ``depth_clean``, ``instance``, ``thickness``, ``K``,
-``world_from_camera``); ``sequence.json`` lists the objects with their meshes and poses (for the solid
+Each frame is rendered with the render core (RGB, depth, instance ids, thickness, and with ``layers: L > 1``
+the first L solid intervals per pixel) and stored as ``frames/<i:06d>.npz`` (keys ``rgb``, ``depth``,
+``depth_clean``, ``instance``, ``thickness``, ``K``, ``world_from_camera``, ``layers``); ``sequence.json`` lists the objects with their meshes and poses (for the solid
 ground-truth voxelisation) and which instance id is the table (``table_instance``), so fusion can be restricted
 to the objects as in the paper's evaluation. Optional Kinect-like depth noise and holes go into ``depth``;
 ``depth_clean`` keeps the exact render.
@@ -52,6 +52,13 @@ class TabletopConfig:
         Fraction of silhouette-edge pixels that lose their depth, in [0, 1].
     render_rgb : bool
         Render the RGB pass too (False: depth, instance and thickness only).
+    slots : tuple of (x, y) or None
+        Table positions (metres, world frame) of the objects, one per object; None: the fixed ``SLOTS``. Close
+        positions give clutter (objects occluding each other over the orbit); footprints (each object's largest
+        horizontal distance from its origin) may not overlap.
+    layers : int
+        Solid intervals per pixel (``render.layers``); L > 1 also stores ``layers`` (H, W, L, 2) per frame, the
+        first L intervals along each ray across all objects and the table (for multi-layer fusion).
     """
 
     objects: tuple = ("master_chef_can", "cracker_box", "bowl", "mustard_bottle")
@@ -66,6 +73,8 @@ class TabletopConfig:
     depth_noise_m: float = 0.0
     hole_fraction: float = 0.0
     render_rgb: bool = True
+    slots: tuple | None = None
+    layers: int = 1
 
 
 def _table_mesh(folder: Path) -> Path:
@@ -77,6 +86,20 @@ def _table_mesh(folder: Path) -> Path:
     return path
 
 
+def _check_footprints(models, slots) -> None:
+    """ValueError naming the first two objects whose footprint discs (any yaw) at ``slots`` overlap."""
+    import trimesh
+
+    radii = [float(np.linalg.norm(trimesh.load(m.mesh_path, force="mesh").vertices[:, :2], axis=1).max())
+             for m in models]
+    for i in range(len(models)):
+        for j in range(i):
+            gap = float(np.hypot(slots[i][0] - slots[j][0], slots[i][1] - slots[j][1])) - radii[i] - radii[j]
+            if gap < 0:
+                raise ValueError(f"slots: {models[j].name} at {slots[j]} and {models[i].name} at {slots[i]} may "
+                                 f"intersect (footprints overlap by {-gap * 1000:.1f} mm); move them apart")
+
+
 def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], dict]:
     """The per-frame scenes and the sequence description (objects, poses, table id)."""
     from .objects import embedded_objects
@@ -85,11 +108,18 @@ def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], 
     missing = [n for n in config.objects if n not in models]
     if missing:
         raise ValueError(f"tabletop objects {missing} are not embedded objects; choose from {sorted(models)}")
-    if len(config.objects) > len(SLOTS):
+    slots = SLOTS if config.slots is None else tuple(tuple(float(c) for c in xy) for xy in config.slots)
+    if isinstance(config.layers, bool) or not isinstance(config.layers, (int, np.integer)) or config.layers < 1:
+        raise ValueError(f"layers: must be an integer >= 1, got {config.layers!r}")
+    if config.slots is not None:
+        if len(slots) != len(config.objects) or any(len(xy) != 2 for xy in slots):
+            raise ValueError(f"slots: expected one (x, y) per object ({len(config.objects)}), got {config.slots!r}")
+        _check_footprints([models[n] for n in config.objects], slots)
+    elif len(config.objects) > len(SLOTS):
         raise ValueError(f"at most {len(SLOTS)} objects fit on the table")
     rng = np.random.default_rng(config.seed)
     objects, described = [], []
-    for name, (x, y) in zip(config.objects, SLOTS):
+    for name, (x, y) in zip(config.objects, slots):
         m = models[name]
         yaw = rng.uniform(0, 2 * np.pi)
         T = np.eye(4)
@@ -113,7 +143,8 @@ def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], 
         eye = [config.radius_m * np.cos(a), config.radius_m * np.sin(a), config.height_m]
         passes = ("rgb", "depth", "instance", "thickness") if config.render_rgb else ("depth", "instance", "thickness")
         scenes.append(Scene(camera, look_at(eye, [0.0, 0.0, 0.05]), objects, lights,
-                            RenderSettings(samples=config.samples, seed=config.seed + i, denoise=True, passes=passes),
+                            RenderSettings(samples=config.samples, seed=config.seed + i, denoise=True, passes=passes,
+                                           layers=int(config.layers)),
                             source=f"tabletop frame {i}"))
     description = {"config": asdict(config), "K": K.tolist(), "width": config.width, "height": config.height,
                    "objects": described, "table_instance": len(objects),
@@ -149,6 +180,8 @@ def _render_frames(config: TabletopConfig, out: Path, progress: bool, renderer) 
                   "K": scene.camera.K, "world_from_camera": scene.world_from_camera}
         if r.rgb is not None:
             arrays["rgb"] = r.rgb
+        if config.layers > 1:
+            arrays["layers"] = r.layers
         tmp = path.with_name(path.stem + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         tmp.replace(path)
@@ -170,6 +203,10 @@ def cli_add_arguments(p) -> None:
     p.add_argument("--depth-noise", type=float, default=0.0, help="depth noise std at 1 m (metres)")
     p.add_argument("--holes", type=float, default=0.0, help="fraction of silhouette-edge pixels that lose depth")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--layers", type=int, default=1,
+                   help="solid intervals per pixel to store as 'layers' (default 1: none stored)")
+    p.add_argument("--slots", type=float, nargs="+", metavar="X Y",
+                   help="table positions x1 y1 x2 y2 ... (metres), one pair per object (default: the fixed slots)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -177,7 +214,17 @@ def cli_run(args) -> int:
     """Run ``xsection tabletop`` with parsed ``args``; returns the exit status."""
     cfg = TabletopConfig(tuple(args.objects), args.frames, args.width, args.height, arc_deg=args.arc_deg,
                          samples=args.samples, seed=args.seed, depth_noise_m=args.depth_noise,
-                         hole_fraction=args.holes, render_rgb=not args.no_rgb)
+                         hole_fraction=args.holes, render_rgb=not args.no_rgb, layers=args.layers,
+                         slots=_pairs(args.slots))
     out = render_sequence(cfg, Path(args.out), progress=not args.quiet)
     print(f"wrote {out}: {args.frames} frames and sequence.json")
     return 0
+
+
+def _pairs(values):
+    """``[x1, y1, x2, y2, ...]`` -> ``((x1, y1), ...)``; None stays None."""
+    if values is None:
+        return None
+    if len(values) % 2:
+        raise ValueError(f"--slots: expected x y pairs, got {len(values)} numbers")
+    return tuple(zip(values[::2], values[1::2]))

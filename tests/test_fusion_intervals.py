@@ -309,3 +309,16 @@ def test_object_intervals_drop_the_table_follow_the_depth_and_mend_rounding():
     for j in range(5):  # every result is a valid integrate() input
         vol.integrate(None, K, np.eye(4), intervals_m=np.broadcast_to(iv[:, j:j + 1], (H, W, 3, 2)))
     assert vol.frames_integrated == 4  # pixel 3 (outside the mask) has no interval
+
+
+def test_tabletop_slots_refuse_intersecting_objects(tmp_path):
+    from xsection_toolkit.pipelines.tabletop import TabletopConfig, sequence_scenes
+
+    cfg = TabletopConfig(objects=("bowl", "mug"), frames=2, layers=3, slots=((0.0, 0.0), (0.12, 0.0)))
+    with pytest.raises(ValueError, match=r"slots: bowl at \(0.0, 0.0\) and mug at \(0.12, 0.0\) may intersect"):
+        sequence_scenes(cfg, tmp_path)
+    scenes, _ = sequence_scenes(TabletopConfig(objects=("bowl", "mug"), frames=2, layers=3,
+                                               slots=((0.0, 0.0), (0.15, 0.0))), tmp_path)
+    assert scenes[0].render.layers == 3
+    with pytest.raises(ValueError, match="layers: must be an integer >= 1"):
+        sequence_scenes(TabletopConfig(layers=0), tmp_path)

@@ -29,3 +29,26 @@ def test_gt_thickness_quadruples_iou_and_recall_of_df(renderer, tmp_path, noise)
     assert any(n.startswith("mesh_") and n.endswith(".ply") for n in written)
     rows = json.loads((tmp_path / "report" / "metrics_gt_thickness.json").read_text())
     assert "occupancy_rule" in json.dumps(rows)
+
+
+def test_layers_sequence_and_l_layer_fusion_beat_the_first_layer_on_a_mug_and_a_bowl(renderer, tmp_path):
+    import numpy as np
+
+    from xsection_toolkit.dataset_spec.sequence import load_frames
+
+    cfg = TabletopConfig(objects=("bowl", "mug", "master_chef_can"), frames=6, width=160, height=120,
+                         render_rgb=False, arc_deg=150, layers=3, slots=((0.0, 0.0), (0.15, 0.0), (-0.03, 0.145)))
+    seq = render_sequence(cfg, tmp_path / "seq", progress=False, renderer=renderer)
+    f = next(load_frames(seq, 1))
+    assert f["layers"].shape == (120, 160, 3, 2) and f["layers"].dtype == np.float32
+    obj = f["instance"] > 0
+    np.testing.assert_array_equal(f["layers"][..., 0, 0][obj], f["depth_clean"][obj])
+    result = evaluate_sequence(seq, tmp_path / "report", frames=6, voxel_size=0.004, rule="inside", progress=False)
+    first, multi = result["per_object"]["Ours (GT thickness)"], result["per_object"]["L-layer GT thickness (L=3)"]
+    # Measured (bpy 5.0.1, this configuration): see BENCHMARKS.md "Multi-layer fusion" for the full-size run.
+    for name in ("bowl", "mug"):
+        assert multi[name]["iou"] >= first[name]["iou"] + 0.03, result["per_object"]
+        assert multi[name]["recall"] > first[name]["recall"], result["per_object"]
+    can = "master_chef_can"
+    assert abs(multi[can]["iou"] - first[can]["iou"]) < 0.02, "a convex object gains nothing from further layers"
+    assert (tmp_path / "report" / "curves_layers.png").exists()
