@@ -40,12 +40,17 @@ DEFAULTS: dict[str, Any] = {
     # reference (BENCHMARKS.md, render quality); device "auto" takes a GPU when Cycles sees one.
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None, "device": "auto",
                "max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
-               "denoise_prefilter": "none", "denoise_guides": "albedo_normal"},
+               "denoise_prefilter": "none", "denoise_guides": "albedo_normal", "layers": 1},
     "samples_per_shard": 64,
     "validation_fraction": 0.1,
     # Whole objects held out (split "test_objects"): names, or a fraction drawn from the seed; none by default.
     "holdout_objects": [],
     "min_visible_px": 64,
+    # Distractor objects around and in front of the target (off by default: BENCHMARKS.md, clutter throughput).
+    # ``occlusion`` is the range of the target's occluded fraction (1 - visible / amodal pixels) a sample must
+    # fall in; ``source`` "same" draws distractors from ``objects``, or is an object-source mapping of its own.
+    "clutter": {"enabled": False, "distractors": [1, 3], "occlusion": [0.0, 0.6], "source": "same",
+                "support_plane": False, "placement_attempts": 24, "render_attempts": 3},
 }
 
 
@@ -54,10 +59,11 @@ class ConfigError(ValueError):
 
 
 def merge(base: dict, override: dict) -> dict:
-    """``override`` merged into a deep copy of ``base``, mapping by mapping (``objects`` and ``background`` are replaced whole)."""
+    """``override`` merged into a deep copy of ``base``, mapping by mapping (``objects``, ``background`` and
+    ``clutter.source`` are replaced whole)."""
     out = copy.deepcopy(base)
     for k, v in override.items():
-        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("objects", "background") else copy.deepcopy(v)
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("objects", "background", "source") else copy.deepcopy(v)
     return out
 
 
@@ -96,6 +102,12 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
             if isinstance(data.get(section), dict) and key in data[section]:
                 p = Path(data[section][key]).expanduser()
                 data[section][key] = str(p if p.is_absolute() else base / p)
+        clutter_source = (data.get("clutter") or {}).get("source") if isinstance(data.get("clutter"), dict) else None
+        if isinstance(clutter_source, dict):
+            for key in ("root", "cache_dir"):
+                if key in clutter_source:
+                    p = Path(clutter_source[key]).expanduser()
+                    clutter_source[key] = str(p if p.is_absolute() else base / p)
     config = merge(DEFAULTS, data)
     if overrides:
         config = merge(config, overrides)
@@ -115,7 +127,8 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
 RANGES = (("camera", "distance_m"), ("camera", "elevation_deg"), ("camera", "roll_deg"),
           ("object_pose", "scale"), ("lights", "count"), ("lights", "intensity_w"), ("lights", "distance_m"),
           ("lights", "saturation"), ("lights", "world_strength"), ("material", "hue_shift"),
-          ("material", "value_scale"), ("material", "roughness"), ("material", "metallic"))
+          ("material", "value_scale"), ("material", "roughness"), ("material", "metallic"),
+          ("clutter", "distractors"), ("clutter", "occlusion"))
 
 
 def intrinsics(config: dict, source: str = "<config>") -> np.ndarray:

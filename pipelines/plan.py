@@ -14,7 +14,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import look_at
 
-STREAM_SAMPLE, STREAM_SPLIT, STREAM_HOLDOUT = 1, 2, 3
+STREAM_SAMPLE, STREAM_SPLIT, STREAM_HOLDOUT, STREAM_CLUTTER = 1, 2, 3, 4
 
 
 @dataclass
@@ -43,6 +43,8 @@ class SamplePlan:
         Index into the background source, -1 without backgrounds.
     render_seed : int
         Cycles sampling seed.
+    attempt : int
+        The view attempt of :func:`plan_sample` that drew it (0 = first view).
     """
 
     index: int
@@ -57,6 +59,7 @@ class SamplePlan:
     world_strength: float = 0.3
     background_id: int = -1
     render_seed: int = 0
+    attempt: int = 0  # the view attempt that drew this plan (plan_sample's ``attempt``)
 
     def params(self) -> dict:
         """JSON-ready record stored with the sample."""
@@ -185,4 +188,86 @@ def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int
     split = ("test_objects" if object_id in held_out else
              "val" if is_validation(config, object_id, view) else "train")
     return SamplePlan(index, object_id, view, seed, split, world_from_object, world_from_camera, lights, material,
-                      _uniform(rng, light_cfg["world_strength"]), background_id, int(rng.integers(0, 2**16)))
+                      _uniform(rng, light_cfg["world_strength"]), background_id, int(rng.integers(0, 2**16)), attempt)
+
+
+@dataclass
+class DistractorDraw:
+    """The random numbers of one distractor; :meth:`SyntheticDataset.clutter` turns them into a pose.
+
+    Attributes
+    ----------
+    object_u, rest_u : float in [0, 1)
+        Picks the distractor's object from its source (``floor(object_u * n)``) and, on a support plane, its
+        resting pose (by the poses' probabilities).
+    rotation : (3, 3) float64
+        Free rotation (no support plane).
+    yaw : float
+        Rotation about the plane normal on a support plane, radians.
+    scale : float
+        Uniform scale (``object_pose.scale``).
+    front : bool
+        In front of the target (between it and the camera, an occluder) or beside it (context).
+    lateral : (2,) float64
+        Offset across the view, in units of the summed bounding radii: ``[0, 1.2)`` times a unit direction for
+        an occluder (0 = centred on the target, >= 1 = the bounding spheres' images just apart), ``[1, 2.5)``
+        for context.
+    depth_u : float in [0, 1)
+        How far in front of (or, for context, behind or before) the target along the view.
+    material : dict
+        Appearance, drawn like the target's (``material`` ranges).
+    """
+
+    object_u: float
+    rest_u: float
+    rotation: np.ndarray
+    yaw: float
+    scale: float
+    front: bool
+    lateral: np.ndarray
+    depth_u: float
+    material: dict
+
+
+@dataclass
+class ClutterDraw:
+    """One candidate placement of the clutter of a sample: the target's resting pose draw and its distractors.
+
+    ``goal`` is the occluded fraction the placement search aims at, drawn uniformly in ``clutter.occlusion``;
+    ``plane_hue`` the support plane's hue shift.
+    """
+
+    goal: float
+    target_rest_u: float
+    target_yaw: float
+    plane_hue: float
+    distractors: list[DistractorDraw]
+
+
+def plan_clutter(config: dict, index: int, attempt: int, render_attempt: int, candidate: int) -> ClutterDraw:
+    """Candidate ``candidate`` of the clutter of sample ``index`` (view ``attempt``, render ``render_attempt``).
+
+    A pure function of the config and the four integers, like :func:`plan_sample`; it does not change the
+    draws of the sample's plan, so a config with clutter shows the same views and lights as one without.
+    The target's resting pose and ``goal`` depend only on the view and the render attempt, not on the
+    candidate, so every candidate of one search aims at the same figure.
+    """
+    cl = config["clutter"]
+    base = np.random.default_rng([config["seed"], STREAM_CLUTTER, index, attempt, render_attempt])
+    goal = _uniform(base, cl["occlusion"])
+    target_rest_u, target_yaw = float(base.uniform()), float(base.uniform(0, 2 * np.pi))
+    plane_hue = float(base.uniform(-0.5, 0.5))
+    mat_cfg = config["material"]
+    rng = np.random.default_rng([config["seed"], STREAM_CLUTTER, index, attempt, render_attempt, candidate + 1])
+    lo, hi = cl["distractors"]
+    distractors = []
+    for _ in range(int(rng.integers(lo, hi + 1))):
+        front = bool(rng.uniform() < 0.5)
+        angle = rng.uniform(0, 2 * np.pi)
+        radius = rng.uniform(0.0, 1.2) if front else rng.uniform(1.0, 2.5)
+        distractors.append(DistractorDraw(
+            object_u=float(rng.uniform()), rest_u=float(rng.uniform()), rotation=_random_rotation(rng),
+            yaw=float(rng.uniform(0, 2 * np.pi)), scale=_uniform(rng, config["object_pose"]["scale"]), front=front,
+            lateral=radius * np.array([np.cos(angle), np.sin(angle)]), depth_u=float(rng.uniform()),
+            material={k: _uniform(rng, mat_cfg[k]) for k in ("hue_shift", "value_scale", "roughness", "metallic")}))
+    return ClutterDraw(goal, target_rest_u, target_yaw, plane_hue, distractors)

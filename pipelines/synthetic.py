@@ -23,6 +23,7 @@ from xsection_toolkit.dataset_spec.camera import PinholeCamera, invert_rigid, pr
 from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
 from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, LightSpec, ObjectSpec, RenderSettings, Scene
 
+from . import clutter as clutter_geometry
 from . import compose, engine, plan
 
 MAX_VIEW_ATTEMPTS = 8
@@ -38,6 +39,11 @@ def _hashed_config(config: dict) -> dict:
     # No held-out objects writes exactly what datasets made before the key existed: keep their hash.
     if out.get("holdout_objects") in ([], 0, 0.0):
         out.pop("holdout_objects")
+    # Likewise for the keys of clutter and multi-layer thickness: off writes what came before them.
+    if not out.get("clutter", {}).get("enabled", False):
+        out.pop("clutter", None)
+    if out.get("render", {}).get("layers", 1) == 1:
+        out.get("render", {}).pop("layers", None)
     return out
 
 
@@ -74,9 +80,71 @@ class SyntheticDataset:
         self.config_hash = spec.config_hash(_hashed_config(config))
         self.crop_size = (config["crop"]["width"], config["crop"]["height"])
         self._meshes: dict[int, tuple] = {}
+        self.clutter_config = config.get("clutter", {"enabled": False})
+        self.distractor_objects: list = []
+        self._placement_info: dict[Path, clutter_geometry.MeshInfo] = {}
+        if self.clutter_config["enabled"]:
+            self._init_clutter(config, load_object_source, check_models, REPAIR_DEFAULT)
         self._fitted_backgrounds: dict[int, tuple] = {}
         if self.backgrounds is not None and len(self.backgrounds):
             self.background(0)  # a frame that does not fit the camera fails here, before any render
+
+    def _init_clutter(self, config, load_object_source, check_models, repair_default) -> None:
+        cl = self.clutter_config
+        if cl["support_plane"] and config["camera"]["elevation_deg"][0] <= 0:
+            raise ConfigError(f"field 'clutter.support_plane': the camera must look from above the plane, but "
+                              f"'camera.elevation_deg' starts at {config['camera']['elevation_deg'][0]} (make it > 0)")
+        if cl["source"] == "same":
+            self.distractor_objects = self.objects
+        else:
+            found = load_object_source(cl["source"])
+            if not found:
+                raise ConfigError("field 'clutter.source': the source holds no objects")
+            self.distractor_objects, warnings = check_models(found, cl["source"].get("repair", repair_default))
+            self.warnings = list(self.warnings) + [f"clutter.source: {w}" for w in warnings]
+        if cl["distractors"][1] > 0 and not self.distractor_objects:
+            raise ConfigError("field 'clutter.source': no usable distractor objects")
+        from .objects import default_cache_dir
+
+        self.plane_mesh = clutter_geometry.plane_mesh_path(default_cache_dir()) if cl["support_plane"] else None
+
+    def placement_info(self, kind: str, object_id: int) -> clutter_geometry.MeshInfo:
+        """Bounding sphere and resting poses of a target (``kind`` "target") or distractor ("distractor") object."""
+        model = (self.objects if kind == "target" else self.distractor_objects)[object_id]
+        if model.mesh_path not in self._placement_info:  # by mesh: "same" distractors share the targets' entries
+            from xsection_toolkit.dataset_spec.meshes import read_mesh
+
+            self._placement_info[model.mesh_path] = clutter_geometry.mesh_info(
+                read_mesh(model.mesh_path), rest_poses=self.clutter_config["support_plane"])
+        return self._placement_info[model.mesh_path]
+
+    def clutter(self, p: plan.SamplePlan, render_attempt: int = 0) -> clutter_geometry.Placement:
+        """The placement of sample ``p``'s distractors whose projected occlusion is nearest the drawn goal.
+
+        Candidates are drawn in order (``clutter.placement_attempts`` at most); the first whose projected
+        estimate lies within 0.05 of the goal and inside ``clutter.occlusion`` ends the search, otherwise the
+        nearest in-range (then nearest overall) candidate is kept. Deterministic: a function of the config, the
+        plan and ``render_attempt``.
+        """
+        cl = self.clutter_config
+        lo, hi = cl["occlusion"]
+        target = self.placement_info("target", p.object_id)
+        sources = [self.placement_info("distractor", i) for i in range(len(self.distractor_objects))]
+        best, best_score = None, None
+        for candidate in range(cl["placement_attempts"]):
+            draw = plan.plan_clutter(self.config, p.index, p.attempt, render_attempt, candidate)
+            placement = clutter_geometry.place(draw, p.world_from_object, target, sources, p.world_from_camera,
+                                               cl["support_plane"])
+            placement.estimate = clutter_geometry.projected_occlusion(placement, target, sources, self.K,
+                                                                      p.world_from_camera)
+            # Too few distractors (spheres that met) or an estimate outside the range rank behind any that fit.
+            score = (len(placement.distractors) < cl["distractors"][0], not lo <= placement.estimate <= hi,
+                     abs(placement.estimate - draw.goal))
+            if best_score is None or score < best_score:
+                best, best_score = placement, score
+            if score[:2] == (False, False) and score[2] <= 0.05:
+                break
+        return best
 
     def background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m, id) of a background fitted to the render size.
@@ -116,13 +184,20 @@ class SyntheticDataset:
             self._meshes[object_id] = (np.asarray(m.vertices), np.asarray(m.bounds).mean(axis=0))
         return self._meshes[object_id]
 
-    def scene(self, p: plan.SamplePlan) -> Scene:
-        """The render scene of a planned sample; the render region is the object's projected box."""
+    def scene(self, p: plan.SamplePlan, placement: clutter_geometry.Placement | None = None) -> Scene:
+        """The render scene of a planned sample; the render region is the target's projected box.
+
+        With a clutter ``placement`` the target takes its pose from it (a resting pose on a support plane) and
+        the distractors follow it, then the support plane, so the target keeps instance id 1.
+        """
         model = self.objects[p.object_id]
         verts, centre = self._mesh_info(p.object_id)
-        centring = np.eye(4)
-        centring[:3, 3] = -centre
-        world_from_object = p.world_from_object @ centring
+        if placement is not None:
+            world_from_object = placement.target_pose
+        else:
+            centring = np.eye(4)
+            centring[:3, 3] = -centre
+            world_from_object = p.world_from_object @ centring
         region = None
         if self.config["render"]["region"] == "crop":
             cam_pts = transform_points(invert_rigid(p.world_from_camera, "world_from_camera") @ world_from_object, verts)
@@ -134,8 +209,18 @@ class SyntheticDataset:
                                   **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
                             np.array(li["target"])) for li in p.lights]
-        obj = ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)
-        return Scene(self.camera, p.world_from_camera, [obj], lights, settings, source=f"sample {p.index}")
+        objects = [ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)]
+        if placement is not None:
+            for sid, pose, material in placement.distractors:
+                d = self.distractor_objects[sid]
+                objects.append(ObjectSpec(d.mesh_path, pose, d.name, d.texture_path, material))
+            if placement.plane_z is not None:
+                T = np.eye(4)
+                T[2, 3] = placement.plane_z
+                objects.append(ObjectSpec(self.plane_mesh, T, "support_plane", None,
+                                          {"color": clutter_geometry.PLANE_COLOR, "roughness": 0.8,
+                                           "hue_shift": placement.plane_hue}))
+        return Scene(self.camera, p.world_from_camera, objects, lights, settings, source=f"sample {p.index}")
 
     # -- the engine's job protocol (pipelines.engine.ShardJob) ---------------------------------------
 
@@ -184,29 +269,81 @@ class SyntheticDataset:
                 "held_out_objects": sorted(self.objects[i].name for i in self.held_out)}
 
 
+def _region_to_full(result, a: np.ndarray) -> np.ndarray:
+    """A region array (h, w, ...) of ``result`` pasted into a zero (H, W, ...) full frame."""
+    w, h = result.full_size
+    x0, y0, x1, y1 = result.crop
+    full = np.zeros((h, w, *a.shape[2:]), a.dtype)
+    full[y0:y1, x0:x1] = a
+    return full
+
+
+def _target_amodal(result, full: dict) -> np.ndarray:
+    """(H, W) bool full-frame amodal silhouette of the target (object 0) of a render."""
+    amodal = getattr(result, "amodal", None)
+    if amodal is None:
+        raise RuntimeError("clutter needs the renderer's amodal masks (RenderResult.amodal); this renderer has none")
+    a = np.asarray(amodal)[0]
+    return (_region_to_full(result, a) if a.shape != full["instance"].shape else a) > 0
+
+
+def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, timings: dict):
+    """Render the scene of plan ``p`` (with a clutter ``placement`` or None): (scene, result, full-frame arrays)."""
+    t = time.perf_counter()
+    scene = ds.scene(p, placement)
+    timings["plan"] += time.perf_counter() - t
+    result = renderer.render(scene)
+    ds.note(result.warnings)
+    timings["render_rgb"] += result.stats.get("rgb_s", 0.0)
+    timings["render_data"] += result.stats.get("data_s", 0.0)
+    timings["render_build"] += result.stats.get("build_s", 0.0)
+    return scene, result, result.full_frame()
+
+
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
-    """Render, composite and crop sample ``index``; returns a dict with every field of the shard spec."""
+    """Render, composite and crop sample ``index``; returns a dict with every field of the shard spec.
+
+    With clutter, each view gets up to ``clutter.render_attempts`` placements: the first whose measured
+    occluded fraction lies in ``clutter.occlusion`` is kept, else the one nearest the range (recorded with a
+    warning in the shard's ``warnings``).
+    """
     timings = timings if timings is not None else defaultdict(float)
+    cl = ds.clutter_config
+    lo, hi = cl["occlusion"] if cl["enabled"] else (0.0, 1.0)
+    best, best_miss = None, None
     for attempt in range(MAX_VIEW_ATTEMPTS):
-        t = time.perf_counter()
         p = ds.plan(index, attempt)
-        scene = ds.scene(p)
-        timings["plan"] += time.perf_counter() - t
-        result = renderer.render(scene)
-        ds.note(result.warnings)
-        timings["render_rgb"] += result.stats.get("rgb_s", 0.0)
-        timings["render_data"] += result.stats.get("data_s", 0.0)
-        timings["render_build"] += result.stats.get("build_s", 0.0)
-        full = result.full_frame()
-        silhouette = full["instance"] == 1
-        if silhouette.sum() >= ds.config["min_visible_px"]:
+        for render_attempt in range(cl["render_attempts"] if cl["enabled"] else 1):
+            placement = None
+            if cl["enabled"]:
+                t = time.perf_counter()
+                placement = ds.clutter(p, render_attempt)
+                timings["clutter_plan"] += time.perf_counter() - t
+            scene, result, full = _render_view(ds, renderer, p, placement, timings)
+            silhouette = full["instance"] == 1
+            if silhouette.sum() < ds.config["min_visible_px"]:
+                continue
+            amodal = _target_amodal(result, full) if cl["enabled"] else silhouette
+            occluded = clutter_geometry.occluded_fraction(silhouette, amodal) if cl["enabled"] else 0.0
+            miss = max(lo - occluded, occluded - hi, 0.0)
+            if best_miss is None or miss < best_miss:
+                best, best_miss = (attempt, p, placement, scene, result, full, silhouette, amodal, occluded), miss
+            if miss == 0.0:
+                break
+        if best is not None:  # a view that shows the target: its nearest placement is kept, no new view
             break
-    else:
-        raise RuntimeError(f"sample {index}: object {ds.objects[p.object_id].name} shows fewer than "
+    if best is None:
+        raise RuntimeError(f"sample {index}: object {ds.objects[ds.plan(index).object_id].name} shows fewer than "
                            f"{ds.config['min_visible_px']} px in {MAX_VIEW_ATTEMPTS} views; "
                            f"lower camera.distance_m or min_visible_px")
+    attempt, p, placement, scene, result, full, silhouette, amodal, occluded = best
+    if best_miss > 0.0:
+        ds.note([f"clutter: occluded fraction outside clutter.occlusion [{lo}, {hi}] after "
+                 f"{cl['render_attempts']} placements (nearest kept)"])
     t = time.perf_counter()
-    box = crop.crop_box_4x3(silhouette, ds.config["crop"]["margin"])
+    # The crop is the target's whole silhouette (amodal), so its occluded part stays inside the crop; without
+    # clutter that is the visible silhouette, as before.
+    box = crop.crop_box_4x3(amodal, ds.config["crop"]["margin"])
     if ds.backgrounds is not None:
         bg_rgb, bg_depth, bg_id = ds.background(p.background_id)
     else:
@@ -214,7 +351,10 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         bg_depth = np.zeros((ds.height, ds.width), np.float32)
         bg_id = None
     c = ds.config["compose"]
-    rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], silhouette, bg_rgb, bg_depth,
+    # Distractors and the support plane are rendered objects too: they keep their depth, and the background is
+    # moved behind all of them.
+    rendered = full["instance"] > 0
+    rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], rendered, bg_rgb, bg_depth,
                                           region=box, min_gap_m=c["min_gap_m"])
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:
         depth = compose.corrupt_depth(depth, silhouette, np.random.default_rng(p.seed), c["depth_noise_m"],
@@ -222,16 +362,27 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     timings["compose"] += time.perf_counter() - t
     t = time.perf_counter()
     size = ds.crop_size
+    params = {**p.params(), "attempt": attempt, "background_shift_m": shift, "background": bg_id,
+              "render_region": list(result.crop)}
+    extra = {}
+    if cl["enabled"]:
+        extra["amodal_mask"] = crop.crop_mask_of(amodal, box, size)
+        extra["occluded_fraction"] = np.float32(occluded)
+        params["occlusion_estimate"] = placement.estimate
+        params["distractors"] = [{"object": ds.distractor_objects[sid].name, "object_id": int(sid),
+                                  "world_from_object": np.asarray(pose).tolist(), "material": material,
+                                  "instance": k + 2}
+                                 for k, (sid, pose, material) in enumerate(placement.distractors)]
+        params["support_plane_z"] = placement.plane_z
     sample = {
         **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"]),
+        **extra,
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,
         "world_from_object": scene.objects[0].world_from_object, "background_id": p.background_id,
         "seed": p.seed, "sample_index": index, "split": SPLIT_CODE[p.split], "visible_px": int(silhouette.sum()),
         "sequence": -1, "frame": -1, "align_median_m": np.float32("nan"), "align_p90_m": np.float32("nan"),
-        "params": {**p.params(), "attempt": attempt, "background_shift_m": shift,
-                   "background": bg_id,
-                   "render_region": list(result.crop)},
+        "params": params,
     }
     timings["crop"] += time.perf_counter() - t
     return sample
