@@ -3,7 +3,8 @@
 The crop rule (every pipeline and the predictor's paste-back follow it): the mask is bilinear coverage >= 0.5;
 thickness is resampled over object pixels only and is exactly 0 where the mask is 0; depth is resampled per
 region (object pixels from object pixels, background from background, holes never blended in), so no crop
-pixel takes a depth between the object's and the background's that neither has; RGB is plain bilinear.
+pixel takes a depth between the object's and the background's that neither has; RGB is plain bilinear. The
+amodal mask follows the mask's rule; solid intervals (layers) follow the depth rule, layer by layer.
 
 Boxes are ``(x0, y0, x1, y1)`` floats in full-frame **pixel-corner** coordinates: the frame is
 ``[0, 0, W, H]`` and the pixel whose centre is at integer ``(u, v)`` (``xsection_toolkit.dataset_spec.camera`` convention) covers
@@ -180,19 +181,58 @@ def crop_depth(depth: np.ndarray, silhouette: np.ndarray, box, size: tuple[int, 
     return out
 
 
+def crop_layers(layers: np.ndarray, silhouette: np.ndarray, box, size: tuple[int, int],
+                crop_mask: np.ndarray | None = None) -> np.ndarray:
+    """(L, 2, ch, cw) float32 m crop of solid intervals, by the depth rule (no interval mixes with zeros).
+
+    layers : (H, W, L, 2) float32 m full frame, ``(z_entry, z_exit)`` of the first L intervals along each ray,
+    zeros after the last; silhouette : (H, W) bool of the object. Crop pixels inside the crop mask take each
+    layer resampled over the object's pixels that have that layer, the others over the other pixels that have
+    it; a layer whose taps in the region mostly lack it stays (0, 0), as a hole does in :func:`crop_depth`.
+    Since a pixel with layer k + 1 has layer k, this keeps zeros after the last interval. Where resampling would
+    make intervals cross (taps of different shapes), the crop pixel takes the full-frame stack nearest to it, so
+    every crop pixel is an ordered stack of intervals.
+    """
+    layers = np.asarray(layers, np.float32)
+    n_layers = layers.shape[2]
+    m = crop_mask_of(silhouette, box, size) if crop_mask is None else crop_mask
+    out = np.zeros((n_layers, 2, *m.shape), np.float32)
+    silhouette = np.asarray(silhouette, bool)
+    for region, sel in ((silhouette, m > 0), (~silhouette, m == 0)):
+        w_region = crop_and_resize(region.astype(np.float32), box, size, "linear")
+        for k in range(n_layers):
+            has = region & (layers[..., k, 1] > 0)
+            entry, w_has = resample_over(layers[..., k, 0], has, box, size)
+            exit_, _ = resample_over(layers[..., k, 1], has, box, size)
+            keep = sel & (w_has >= 0.5 * w_region) & (w_has > 0)
+            out[k, 0][keep], out[k, 1][keep] = entry[keep], exit_[keep]
+    ends = out.reshape(2 * n_layers, *m.shape)  # z_entry0, z_exit0, z_entry1, ... per pixel
+    present = ends > 0
+    crossed = (np.diff(ends, axis=0) < 0) & present[1:]
+    bad = crossed.any(axis=0)
+    if bad.any():
+        nearest = np.stack([crop_and_resize(np.ascontiguousarray(layers[..., k, j]), box, size, "nearest")
+                            for k in range(n_layers) for j in range(2)]).reshape(n_layers, 2, *m.shape)
+        out[:, :, bad] = nearest[:, :, bad]
+    return out
+
+
 def crop_mask_of(silhouette: np.ndarray, box, size: tuple[int, int]) -> np.ndarray:
     """(ch, cw) uint8 crop mask of an (H, W) bool silhouette: bilinear coverage >= 0.5."""
     return crop_and_resize(np.asarray(silhouette, bool), box, size, "mask")
 
 
 def crop_object(box, size: tuple[int, int], silhouette: np.ndarray, rgb: np.ndarray | None = None,
-                depth: np.ndarray | None = None, thickness: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                depth: np.ndarray | None = None, thickness: np.ndarray | None = None,
+                amodal: np.ndarray | None = None, layers: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The image fields of one object crop, by the one rule every pipeline (and prediction) uses.
 
     silhouette : (H, W) bool; rgb : (H, W, 3) uint8 (bilinear); depth : (H, W) float32 m (per region,
-    :func:`crop_depth`); thickness : (H, W) float32 m (object pixels only, :func:`crop_thickness`).
-    Returns ``mask`` (ch, cw) uint8 and those of ``rgb`` (ch, cw, 3) uint8, ``depth``, ``thickness`` (ch, cw)
-    float32 that were given.
+    :func:`crop_depth`); thickness : (H, W) float32 m (object pixels only, :func:`crop_thickness`);
+    amodal : (H, W) bool unoccluded silhouette (the rule of the mask); layers : (H, W, L, 2) float32 m
+    (:func:`crop_layers`). Returns ``mask`` (ch, cw) uint8 and those of ``rgb`` (ch, cw, 3) uint8, ``depth``,
+    ``thickness`` (ch, cw) float32, ``amodal_mask`` (ch, cw) uint8 (``mask`` <= it) and ``layers``
+    (L, 2, ch, cw) float32 that were given.
     """
     silhouette = np.asarray(silhouette, bool)
     out = {"mask": crop_mask_of(silhouette, box, size)}
@@ -202,6 +242,11 @@ def crop_object(box, size: tuple[int, int], silhouette: np.ndarray, rgb: np.ndar
         out["depth"] = crop_depth(depth, silhouette, box, size, out["mask"])
     if thickness is not None:
         out["thickness"] = crop_thickness(thickness, silhouette, box, size, out["mask"])
+    if amodal is not None:
+        # Coverage is monotone: a visible silhouette inside the amodal one gives mask <= amodal_mask here too.
+        out["amodal_mask"] = crop_mask_of(np.asarray(amodal, bool), box, size)
+    if layers is not None:
+        out["layers"] = crop_layers(layers, silhouette, box, size, out["mask"])
     return out
 
 

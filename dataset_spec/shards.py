@@ -7,7 +7,8 @@ A dataset is a folder::
       shards/shard-00000.h5  # N samples each, written to a temporary name and renamed when complete
       previews/ ...          # optional
 
-Every shard holds the datasets in :data:`FIELDS` with a leading sample axis ``N``, chunked one sample
+Every shard holds the datasets in :data:`FIELDS` with a leading sample axis ``N`` (and those of
+:data:`OPTIONAL_FIELDS` that its pipeline produces: all samples of a shard have them or none), chunked one sample
 per chunk and LZF-compressed (LZF decompresses about 3x faster than gzip, which keeps data loading off
 the critical path of training), plus the file attributes in :data:`FILE_ATTRS`. ``SPEC.md`` beside this
 file is the human-readable version of the same tables.
@@ -34,7 +35,8 @@ SPLITS = ("train", "val", "test_objects")
 
 @dataclass(frozen=True)
 class Field:
-    """One per-sample dataset: ``shape`` is the per-sample shape, with ``"H"``/``"W"`` for the crop size."""
+    """One per-sample dataset: ``shape`` is the per-sample shape, with ``"H"``/``"W"`` for the crop size and
+    ``"L"`` for the number of layers (the shard's own, read from the data)."""
 
     name: str
     dtype: str
@@ -68,7 +70,16 @@ FIELDS: tuple[Field, ...] = (
     Field("align_p90_m", "float32", (), "m", "90th percentile of the same, NaN for synthetic"),
     Field("params", "json", (), "", "per-sample parameters as JSON: lights, materials, background, ..."),
 )
-FIELD_BY_NAME = {f.name: f for f in FIELDS}
+
+#: Fields a shard holds when its pipeline produces them (the synthetic pipeline with clutter, with
+#: ``render.layers`` > 1); a shard without them is complete. Written for every sample of a shard or for none.
+OPTIONAL_FIELDS: tuple[Field, ...] = (
+    Field("amodal_mask", "uint8", ("H", "W"), "bool", "silhouette of the whole object as if no other object were there (1), cropped by the rule of 'mask'; mask <= amodal_mask everywhere", 0, 1, image=True),
+    Field("occluded_fraction", "float32", (), "1", "1 - visible / amodal pixels of the object in the full frame, before cropping", 0.0, 1.0),
+    Field("layers", "float32", ("L", 2, "H", "W"), "m", "the first L solid intervals (z_entry, z_exit) along each pixel ray across all objects, planar z, zeros after the last; resampled per region like 'depth' (object pixels from object pixels, each layer from pixels that have it), so no interval mixes with zeros; layer 0 is depth and depth + thickness on the mask", 0.0, 100.0, image=True),
+)
+ALL_FIELDS = FIELDS + OPTIONAL_FIELDS
+FIELD_BY_NAME = {f.name: f for f in ALL_FIELDS}
 
 FILE_ATTRS = {
     "spec_version": "int, SPEC_VERSION",
@@ -96,9 +107,18 @@ class SpecError(ValueError):
     """A shard, manifest or sample that does not follow the spec; the message names file and field."""
 
 
-def field_shape(field: Field, crop_width: int, crop_height: int) -> tuple[int, ...]:
-    """Concrete array shape of ``field`` for one sample, with ``H``/``W`` replaced by the crop size in pixels."""
-    return tuple(crop_height if s == "H" else crop_width if s == "W" else s for s in field.shape)
+def field_shape(field: Field, crop_width: int, crop_height: int, layers: int | None = None) -> tuple[int, ...]:
+    """Concrete array shape of ``field`` for one sample, with ``H``/``W`` replaced by the crop size in pixels and
+    ``L`` by ``layers`` (needed for a field that has it)."""
+    if "L" in field.shape and layers is None:
+        raise ValueError(f"field '{field.name}' has a layer axis: give its number of layers")
+    return tuple(crop_height if s == "H" else crop_width if s == "W" else layers if s == "L" else s for s in field.shape)
+
+
+def present_fields(names) -> tuple[Field, ...]:
+    """The fields a shard holds: all of :data:`FIELDS`, then the :data:`OPTIONAL_FIELDS` among ``names``."""
+    names = set(names)
+    return FIELDS + tuple(f for f in OPTIONAL_FIELDS if f.name in names)
 
 
 def shard_name(index: int) -> str:
@@ -121,14 +141,23 @@ def config_hash(config: Mapping[str, Any]) -> str:
 
 
 def check_sample(sample: Mapping[str, Any], crop_width: int, crop_height: int, where: str = "sample") -> None:
-    """Raise :class:`SpecError` if ``sample`` lacks a field or has a wrong shape, dtype kind or range."""
-    for f in FIELDS:
+    """Raise :class:`SpecError` if ``sample`` lacks a field or has a wrong shape, dtype kind or range.
+
+    Optional fields are checked where present; ``layers`` needs at least 2 layers (one layer is ``depth`` and
+    ``thickness``, which every shard has).
+    """
+    for f in present_fields(sample):
         if f.name not in sample:
             raise SpecError(f"{where}: missing field '{f.name}'")
         if f.dtype == "json":
             continue
         value = np.asarray(sample[f.name])
-        want = field_shape(f, crop_width, crop_height)
+        layers = None
+        if "L" in f.shape:
+            layers = value.shape[0] if value.ndim == len(f.shape) else -1
+            if layers < 2:
+                raise SpecError(f"{where}: field '{f.name}' has shape {value.shape}, spec says (L >= 2, 2, H, W)")
+        want = field_shape(f, crop_width, crop_height, layers)
         if value.shape != want:
             raise SpecError(f"{where}: field '{f.name}' has shape {value.shape}, spec says {want}")
         if value.dtype.kind == "f" and f.name not in ("align_median_m", "align_p90_m") and not np.all(np.isfinite(value)):
@@ -153,8 +182,9 @@ def field_digest(field: Field, data: np.ndarray) -> str:
 
 
 def content_digest(field_digests: Mapping[str, str]) -> str:
-    """The shard's ``content_sha256``: sha256 over the per-field digests in :data:`FIELDS` order."""
-    return hashlib.sha256("".join(field_digests[f.name] for f in FIELDS).encode()).hexdigest()
+    """The shard's ``content_sha256``: sha256 over the per-field digests in :data:`ALL_FIELDS` order (of the
+    fields the shard holds, so a shard without optional fields has the digest it had before they existed)."""
+    return hashlib.sha256("".join(field_digests[f.name] for f in present_fields(field_digests)).encode()).hexdigest()
 
 
 def content_mismatches(h5) -> list[str]:
@@ -167,9 +197,12 @@ def content_mismatches(h5) -> list[str]:
     if stored is None or per_field is None:
         return ["content_sha256"]
     per_field = json.loads(per_field)
-    if set(per_field) != set(FIELD_BY_NAME) or content_digest(per_field) != stored:
+    fields = present_fields(per_field)
+    if set(per_field) != {f.name for f in fields} or content_digest(per_field) != stored:
         return ["content_sha256"]
-    return [f.name for f in FIELDS if f.name not in h5 or field_digest(f, h5[f.name][()]) != per_field[f.name]]
+    # An optional dataset the digests do not list was added afterwards: a change like any other.
+    extra = [f.name for f in OPTIONAL_FIELDS if f.name in h5 and f.name not in per_field]
+    return [f.name for f in fields if f.name not in h5 or field_digest(f, h5[f.name][()]) != per_field[f.name]] + extra
 
 
 def describe_dataset(ds, field: Field) -> None:
@@ -191,6 +224,15 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     path = Path(path)
     for i, s in enumerate(samples):
         check_sample(s, crop_width, crop_height, where=f"{path.name}: sample {i}")
+    fields = present_fields(samples[0]) if samples else FIELDS
+    for i, s in enumerate(samples):
+        if present_fields(s) != fields:
+            theirs = {f.name for f in present_fields(s)} ^ {f.name for f in fields}
+            raise SpecError(f"{path.name}: sample {i}: optional field(s) {sorted(theirs)} present in some samples of "
+                            f"the shard only (all or none)")
+        if "layers" in s and np.shape(s["layers"])[0] != np.shape(samples[0]["layers"])[0]:
+            raise SpecError(f"{path.name}: sample {i}: field 'layers' has {np.shape(s['layers'])[0]} layers, "
+                            f"sample 0 has {np.shape(samples[0]['layers'])[0]}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     n = len(samples)
@@ -203,13 +245,13 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
             h5.attrs["crop_width"] = crop_width
             h5.attrs["crop_height"] = crop_height
             h5.attrs["num_samples"] = n
-            for f in FIELDS:
+            for f in fields:
                 if f.dtype == "json":
                     data = [json.dumps(s[f.name], sort_keys=True) for s in samples]
                     digests[f.name] = field_digest(f, data)
                     describe_dataset(h5.create_dataset(f.name, data=np.array(data, dtype=object), dtype=h5py.string_dtype()), f)
                     continue
-                shape = field_shape(f, crop_width, crop_height)
+                shape = field_shape(f, crop_width, crop_height, np.shape(samples[0][f.name])[0] if n and "L" in f.shape else 0)
                 data = np.stack([np.asarray(s[f.name], dtype=f.dtype) for s in samples]) if n else np.zeros((0, *shape), f.dtype)
                 kwargs = {"chunks": (1, *shape), "compression": "lzf"} if f.image and n else {}
                 digests[f.name] = field_digest(f, data)
@@ -331,15 +373,25 @@ def sample_locations(root: Path, split: str | None = None) -> list[tuple[Path, i
 
 
 def read_sample(h5, row: int, fields: Iterable[str] | None = None) -> dict:
-    """One sample as a dict of numpy arrays (``params`` decoded from JSON) from an open h5py file."""
+    """One sample as a dict of numpy arrays (``params`` decoded from JSON) from an open h5py file.
+
+    ``fields`` None reads every field the shard holds (the optional ones it has included).
+    """
     out = {}
-    for name in fields or FIELD_BY_NAME:
+    for name in fields or [f.name for f in ALL_FIELDS if f.name in h5]:
         value = h5[name][row]
         if FIELD_BY_NAME[name].dtype == "json":
             out[name] = json.loads(value.decode() if isinstance(value, bytes) else value)
         else:
             out[name] = np.asarray(value)
     return out
+
+
+def _markdown_row(f: Field) -> str:
+    shape = "(" + ", ".join(str(s) for s in f.shape) + ("," if len(f.shape) == 1 else "") + ")"
+    rng = "" if f.low is None and f.high is None else f"[{'' if f.low is None else f.low}, {'' if f.high is None else f.high}]"
+    dtype = "UTF-8 string (JSON)" if f.dtype == "json" else f.dtype
+    return f"| `{f.name}` | {dtype} | {shape} | {f.unit} | {rng} | {f.doc} |"
 
 
 def markdown() -> str:
@@ -360,11 +412,10 @@ def markdown() -> str:
              "## Datasets (leading axis N = samples in the shard)", "",
              "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]
-    for f in FIELDS:
-        shape = "(" + ", ".join(str(s) for s in f.shape) + ("," if len(f.shape) == 1 else "") + ")"
-        rng = "" if f.low is None and f.high is None else f"[{'' if f.low is None else f.low}, {'' if f.high is None else f.high}]"
-        dtype = "UTF-8 string (JSON)" if f.dtype == "json" else f.dtype
-        lines.append(f"| `{f.name}` | {dtype} | {shape} | {f.unit} | {rng} | {f.doc} |")
+    lines += [_markdown_row(f) for f in FIELDS]
+    lines += ["", "Optional datasets (a shard holds each for all of its samples or for none; `L` = layers, >= 2):", "",
+              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]
+    lines += [_markdown_row(f) for f in OPTIONAL_FIELDS]
     lines += ["", "## File attributes", "", "| name | meaning |", "|---|---|"]
     lines += [f"| `{k}` | {v} |" for k, v in FILE_ATTRS.items()]
     lines += [f"| `{k}` (optional) | {v} |" for k, v in OPTIONAL_FILE_ATTRS.items()]
@@ -378,6 +429,15 @@ def markdown() -> str:
               "  and background from background, over valid pixels only (a pixel whose taps in its region are mostly holes",
               "  stays 0), so no pixel takes a depth between the object's and the background's; `rgb` is plain bilinear.",
               "  `xsection validate` checks thickness against the mask per sample.",
+              "- `amodal_mask` follows the rule of `mask` (coverage >= 0.5 of the unoccluded silhouette); with clutter the crop",
+              "  box is the amodal silhouette's, so the occluded part of the object lies inside the crop. `layers` are resampled",
+              "  per region like `depth` (inside `mask` from the object's pixels, outside from the others), each layer over the",
+              "  pixels that have it; a pixel whose resampled intervals would cross takes its nearest full-frame stack.",
+              "  The validator checks `mask <= amodal_mask`, `occluded_fraction` against the crop's masks, and per interval",
+              "  `entry <= exit`, order, zeros after the last and layer 0 against `depth` and `thickness` on the mask.",
+              "- Synthetic samples with clutter list their distractors in `params[\"distractors\"]`: `object` (name), `object_id`",
+              "  (in the clutter source), `world_from_object` (4x4), `material`, `instance` (id in the render); also",
+              "  `support_plane_z` (m or null) and `occlusion_estimate` (projected, before the render).",
               "- Synthetic depth is composited: the background is shifted back so the object sits in front of it.",
               "- Real (YCB-Video) crops keep the sensor's holes (0) for test-time inpainting; `align_*` give the agreement",
               "  of the rendered model depth with the real depth for that object.", ""]

@@ -309,6 +309,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     """
     timings = timings if timings is not None else defaultdict(float)
     cl = ds.clutter_config
+    layers = ds.config["render"].get("layers", 1)
     lo, hi = cl["occlusion"] if cl["enabled"] else (0.0, 1.0)
     best, best_miss = None, None
     for attempt in range(MAX_VIEW_ATTEMPTS):
@@ -366,7 +367,6 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
               "render_region": list(result.crop)}
     extra = {}
     if cl["enabled"]:
-        extra["amodal_mask"] = crop.crop_mask_of(amodal, box, size)
         extra["occluded_fraction"] = np.float32(occluded)
         params["occlusion_estimate"] = placement.estimate
         params["distractors"] = [{"object": ds.distractor_objects[sid].name, "object_id": int(sid),
@@ -375,7 +375,8 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
                                  for k, (sid, pose, material) in enumerate(placement.distractors)]
         params["support_plane_z"] = placement.plane_z
     sample = {
-        **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"]),
+        **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"],
+                           amodal=amodal if cl["enabled"] else None, layers=full.get("layers") if layers > 1 else None),
         **extra,
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,

@@ -75,6 +75,50 @@ def test_crop_object_applies_the_rule_to_every_channel():
     assert set(c) == {"mask", "rgb", "depth", "thickness"}
 
 
+def _stack(*pixel_rows) -> np.ndarray:
+    """(2, 4, L, 2) layers from rows of per-pixel interval lists (both rows alike)."""
+    L = max(len(p) for p in pixel_rows[0])
+    row = np.zeros((4, L, 2), np.float32)
+    for u, intervals in enumerate(pixel_rows[0]):
+        for k, iv in enumerate(intervals):
+            row[u, k] = iv
+    return np.stack([row, row])
+
+
+def test_layers_are_resampled_per_layer_over_the_pixels_that_have_them():
+    # Object in columns 0-2 with two intervals in columns 0-1 and one in column 2; a distractor at 3.
+    sil = np.array([[1, 1, 1, 0], [1, 1, 1, 0]], bool)
+    layers = _stack([[(0.8, 0.9), (1.0, 1.1)], [(0.8, 0.9), (1.0, 1.1)], [(0.8, 0.92)], [(2.0, 2.5)]])
+    out = crop.crop_layers(layers, sil, BOX, SIZE)
+    assert out.shape == (2, 2, 1, 2) and out.dtype == np.float32
+    # Crop pixel 1 (columns 2-3, mask 1): layer 0 from column 2 only (bilinear would mix in the distractor's
+    # 2.0 m); layer 1 is missing on half of the object's taps there (column 2 of {2}) so it stays 0, not 0.55.
+    np.testing.assert_allclose(out[0, :, 0, 1], [0.8, 0.92], rtol=1e-6)
+    np.testing.assert_array_equal(out[1, :, 0, 1], [0.0, 0.0])
+    np.testing.assert_allclose(out[:, :, 0, 0], [[0.8, 0.9], [1.0, 1.1]], rtol=1e-6)
+
+
+def test_layers_never_cross_after_resampling():
+    # Two object pixels of different shape: one with intervals [1.0, 1.1], [1.2, 1.3], one with [1.25, 1.4].
+    # Per-layer means would give layer 0 = [1.125, 1.25] overlapping layer 1 = [1.2, 1.3]: the nearest stack wins.
+    sil = np.ones((2, 4), bool)
+    layers = _stack([[(1.0, 1.1), (1.2, 1.3)], [(1.25, 1.4)], [(1.0, 1.1), (1.2, 1.3)], [(1.0, 1.1), (1.2, 1.3)]])
+    layers[1, 1] = layers[0, 1]  # both rows: column 1 has the single long interval
+    out = crop.crop_layers(layers, sil, BOX, SIZE)
+    ends = out[:, :, 0, 0].reshape(-1)
+    assert np.all(np.diff(ends[ends > 0]) >= 0), out[:, :, 0, 0]
+    np.testing.assert_allclose(out[:, :, 0, 1], [[1.0, 1.1], [1.2, 1.3]], rtol=1e-6)
+
+
+def test_crop_object_gives_the_amodal_mask_by_the_mask_rule():
+    sil = np.array([[1, 1, 0, 0], [1, 1, 0, 0]], bool)
+    amodal = np.array([[1, 1, 1, 0], [1, 1, 1, 0]], bool)  # the object goes on behind an occluder at 2-3
+    c = crop.crop_object(BOX, SIZE, sil, amodal=amodal)
+    np.testing.assert_array_equal(c["mask"], [[1, 0]])
+    np.testing.assert_array_equal(c["amodal_mask"], [[1, 1]])
+    assert c["amodal_mask"].dtype == np.uint8 and set(c) == {"mask", "amodal_mask"}
+
+
 def test_paste_back_takes_object_values_from_object_pixels():
     # Crop pixel 0 is the object (0.05 m), crop pixel 1 background (a 9 m prediction). Frame column u maps to
     # crop a = (u + 0.5) / 2 - 0.5: -0.25, 0.25, 0.75, 1.25.

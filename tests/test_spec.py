@@ -32,6 +32,36 @@ def test_writer_rejects_wrong_shapes_and_nans_and_leaves_nothing(tmp_path):
     assert digest == spec.sha256_file(path) and [p.name for p in tmp_path.iterdir()] == ["s.h5"]
 
 
+def _optional(n_layers: int = 2) -> dict:
+    return {"amodal_mask": np.ones((6, 8), np.uint8), "occluded_fraction": np.float32(0.25),
+            "layers": np.zeros((n_layers, 2, 6, 8), np.float32)}
+
+
+def test_optional_fields_are_written_for_all_samples_or_none_and_read_back(tmp_path):
+    import h5py
+
+    path = tmp_path / "s.h5"
+    spec.write_shard(path, [_sample(**_optional(3)), _sample(**_optional(3))], {}, 8, 6)
+    with h5py.File(path, "r") as h5:
+        assert h5["layers"].shape == (2, 3, 2, 6, 8) and h5["amodal_mask"].dtype == np.uint8
+        assert spec.content_mismatches(h5) == []
+        s = spec.read_sample(h5, 1)
+    assert s["occluded_fraction"] == np.float32(0.25) and s["layers"].shape == (3, 2, 6, 8)
+    # A shard without them is complete and reads as before (no key, same digest as before they existed).
+    plain = tmp_path / "p.h5"
+    spec.write_shard(plain, [_sample()], {}, 8, 6)
+    with h5py.File(plain, "r") as h5:
+        assert "amodal_mask" not in h5 and spec.content_mismatches(h5) == []
+        assert set(spec.read_sample(h5, 0)) == {f.name for f in spec.FIELDS}
+    with pytest.raises(spec.SpecError, match=r"x.h5: sample 1: optional field\(s\) \['amodal_mask', 'layers', 'occluded_fraction'\]"):
+        spec.write_shard(tmp_path / "x.h5", [_sample(**_optional()), _sample()], {}, 8, 6)
+    with pytest.raises(spec.SpecError, match=r"sample 1: field 'layers' has 3 layers, sample 0 has 2"):
+        spec.write_shard(tmp_path / "x.h5", [_sample(**_optional(2)), _sample(**_optional(3))], {}, 8, 6)
+    with pytest.raises(spec.SpecError, match=r"field 'layers' has shape \(1, 2, 6, 8\), spec says \(L >= 2"):
+        spec.write_shard(tmp_path / "x.h5", [_sample(**_optional(1))], {}, 8, 6)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.h5", "s.h5"]
+
+
 def test_crop_box_is_4x3_and_crop_paste_round_trips():
     mask = np.zeros((60, 80), bool)
     mask[10:30, 20:70] = True  # 50 x 20 px
