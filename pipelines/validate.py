@@ -1,5 +1,6 @@
 """Check a dataset folder against the shard spec: manifest, file and content checksums, shapes, dtypes, value ranges,
-NaNs."""
+NaNs, and the invariants between fields (thickness and depth against the mask; where present, mask <= amodal_mask,
+the occluded fraction against the masks and the order of the solid intervals in layers)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,12 @@ MAX_THICKNESS_GAP = 0.10
 #: A synthetic sample needs depth > 0 on at least this fraction of its mask (edge holes are simulated, a
 #: missing object is not).
 MIN_DEPTH_ON_OBJECT = 0.5
+#: ``occluded_fraction`` is measured on the full frame, the masks are crops: their ratios agree to within this
+#: (resampling moves edge pixels; an occluded fraction misread or misrecorded is off by much more).
+OCCLUSION_TOLERANCE = 0.1
+#: Median disagreement allowed between layer 0 and depth (entry) / depth + thickness (exit) on the mask, metres
+#: (they are the same render resampled by the same rule; depth noise, when configured, stays well below it).
+LAYER_TOLERANCE_M = 0.005
 
 
 @dataclass
@@ -76,10 +83,12 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                     report.problems.append(f"{where}: missing file attribute '{name}'")
             report.samples += max(n, 0)
             before = len(report.problems)
-            for f in spec.FIELDS:
+            optional = [f for f in spec.OPTIONAL_FIELDS if f.name in h5]
+            for f in spec.FIELDS + tuple(optional):
                 _check_field(h5, f, n, cw, ch, n_objects, where, report)
             if len(report.problems) == before and n > 0:  # per-sample checks need well-formed fields
                 _check_samples(h5, manifest.get("source"), where, report)
+                _check_optional(h5, where, report)
             if "split" in h5:
                 splits = h5["split"][()]
                 counts = spec.split_counts(splits)
@@ -128,7 +137,10 @@ def _check_field(h5, f: spec.Field, n: int, cw: int, ch: int, n_objects: int, wh
         if ds.shape != (n,):
             report.problems.append(f"{where}: '{f.name}' has shape {ds.shape}, expected ({n},)")
         return
-    want = (n, *spec.field_shape(f, cw, ch))
+    layers = None
+    if "L" in f.shape:  # the shard's own number of layers, at least 2
+        layers = ds.shape[1] if len(ds.shape) == 1 + len(f.shape) and ds.shape[1] >= 2 else "L >= 2"
+    want = (n, *spec.field_shape(f, cw, ch, layers))
     if ds.shape != want:
         report.problems.append(f"{where}: '{f.name}' has shape {ds.shape}, spec says {want}")
         return
@@ -181,6 +193,73 @@ def _check_samples(h5, source: str | None, where: str, report: Report) -> None:
         if bad.any():
             report.problems.append(f"{where}: 'depth' 0 on more than {1 - MIN_DEPTH_ON_OBJECT:.0%} of the mask in "
                                    f"samples {_rows(bad)} (worst {1 - covered[~empty].min():.0%})")
+
+
+def _check_optional(h5, where: str, report: Report) -> None:
+    """Amodal masks contain the masks, occluded fractions match them, layers are ordered intervals whose first
+    one is the depth and thickness of the mask."""
+    mask = h5["mask"][()] > 0
+    if "amodal_mask" in h5:
+        amodal = h5["amodal_mask"][()] > 0
+        outside = (mask & ~amodal).sum(axis=(1, 2))
+        if outside.any():
+            report.problems.append(f"{where}: 'mask' 1 where 'amodal_mask' is 0 in samples {_rows(outside > 0)} "
+                                   f"({int(outside.sum())} px)")
+        if "occluded_fraction" in h5:
+            stored = h5["occluded_fraction"][()].astype(np.float64)
+            area = amodal.sum(axis=(1, 2))
+            crop_fraction = 1.0 - (mask & amodal).sum(axis=(1, 2)) / np.maximum(area, 1)
+            bad = (area > 0) & (np.abs(stored - crop_fraction) > OCCLUSION_TOLERANCE)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                report.problems.append(f"{where}: 'occluded_fraction' differs from 1 - mask / amodal_mask by more "
+                                       f"than {OCCLUSION_TOLERANCE} in samples {_rows(bad)} (sample {i}: stored "
+                                       f"{stored[i]:.2f}, masks {crop_fraction[i]:.2f})")
+    elif "occluded_fraction" in h5:
+        report.problems.append(f"{where}: 'occluded_fraction' without 'amodal_mask' (written together)")
+    if "layers" in h5:
+        _check_layers(h5["layers"][()], mask, h5["depth"][()], h5["thickness"][()], where, report)
+
+
+def _check_layers(layers: np.ndarray, mask: np.ndarray, depth: np.ndarray, thickness: np.ndarray, where: str,
+                  report: Report) -> None:
+    """Check layers (N, L, 2, H, W) float32 m; mask (N, H, W) bool; depth, thickness (N, H, W) float32 m."""
+    entry, exit_ = layers[:, :, 0], layers[:, :, 1]  # (N, L, H, W)
+    present = (entry > 0) | (exit_ > 0)
+    reversed_ = present & ((entry > exit_) | (entry <= 0))
+    if reversed_.any():
+        per = reversed_.sum(axis=(1, 2, 3))
+        report.problems.append(f"{where}: 'layers' entry > exit in samples {_rows(per > 0)} "
+                               f"({int(per.sum())} intervals)")
+    later = present[:, 1:]
+    crossed = later & present[:, :-1] & (entry[:, 1:] < exit_[:, :-1])
+    if crossed.any():
+        per = crossed.any(axis=1).sum(axis=(1, 2))
+        report.problems.append(f"{where}: 'layers' intervals out of order or overlapping in samples "
+                               f"{_rows(per > 0)} ({int(per.sum())} px)")
+    gap = later & ~np.logical_and.accumulate(present, axis=1)[:, :-1]
+    if gap.any():
+        per = gap.any(axis=1).sum(axis=(1, 2))
+        report.problems.append(f"{where}: 'layers' interval after an empty one (zeros must follow the last) in "
+                               f"samples {_rows(per > 0)} ({int(per.sum())} px)")
+    area = mask.sum(axis=(1, 2))
+    has0 = present[:, 0] & mask
+    missing = 1.0 - has0.sum(axis=(1, 2)) / np.maximum(area, 1)
+    bad = (area > 0) & (missing > MAX_THICKNESS_GAP)
+    if bad.any():
+        report.problems.append(f"{where}: 'layers' no interval on more than {MAX_THICKNESS_GAP:.0%} of the mask in "
+                               f"samples {_rows(bad)} (worst {missing[bad].max():.0%})")
+    off = np.zeros(len(mask))
+    for i in np.flatnonzero(~bad & (area > 0)):
+        on = has0[i] & (depth[i] > 0) & (thickness[i] > 0)
+        if on.any():
+            off[i] = max(np.median(np.abs(entry[i, 0][on] - depth[i][on])),
+                         np.median(np.abs(exit_[i, 0][on] - (depth[i][on] + thickness[i][on]))))
+    wrong = off > LAYER_TOLERANCE_M
+    if wrong.any():
+        report.problems.append(f"{where}: 'layers' layer 0 differs from 'depth' / 'depth' + 'thickness' on the "
+                               f"mask by more than {LAYER_TOLERANCE_M * 1000:g} mm (median) in samples "
+                               f"{_rows(wrong)} (worst {off.max() * 1000:.1f} mm)")
 
 
 def cli_add_arguments(p) -> None:

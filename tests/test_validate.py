@@ -67,8 +67,8 @@ def reseal(root: Path) -> None:
         with h5py.File(path, "a") as h5:
             if "field_sha256" in h5.attrs and "content_sha256" in h5.attrs:  # a test may delete them on purpose
                 digests = json.loads(h5.attrs["field_sha256"])
-                for f in spec.FIELDS:
-                    if f.name in h5:
+                for f in spec.ALL_FIELDS:
+                    if f.name in h5 and f.name in digests:
                         digests[f.name] = spec.field_digest(f, h5[f.name][()])
                 h5.attrs["field_sha256"] = json.dumps(digests, sort_keys=True)
                 h5.attrs["content_sha256"] = spec.content_digest(digests)
@@ -342,3 +342,147 @@ def test_validate_command_prints_the_lines_and_fails(ds, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out == [f"problem: {shard(ds)}: 'mask' above 1 in samples [{ROW}] (max 2)",
                    f"{ds}: INVALID (1 problems): 2 shards, {2 * N} samples checked"]
+
+
+# -- the optional fields of cluttered, multi-layer shards (amodal_mask, occluded_fraction, layers) --------------
+
+CW, CH = 48, 36  # big enough that the occluder hides a measurable part of the target
+
+
+def _sealed(root: Path) -> Path:
+    for path in spec.shard_paths(root):
+        with h5py.File(path, "a") as h5:
+            h5.attrs["num_items"] = int(h5.attrs["num_samples"])
+    m = spec.read_manifest(root)
+    for e in m["shards"]:
+        e["sha256"] = spec.sha256_file(root / spec.SHARD_DIR / e["file"])
+    spec.write_json_atomic(root / spec.MANIFEST, m)
+    return root
+
+
+@pytest.fixture(scope="module")
+def cluttered_pristine(tmp_path_factory) -> Path:
+    return _sealed(write_toy_dataset(tmp_path_factory.mktemp("cluttered") / "ds", num_shards=1, per_shard=6,
+                                     val_every=0, width=CW, height=CH, occluder=True, layers=3))
+
+
+@pytest.fixture
+def cds(cluttered_pristine, tmp_path) -> Path:
+    root = tmp_path / "cds"
+    shutil.copytree(cluttered_pristine, root)
+    return root
+
+
+def _most_occluded(root: Path) -> int:
+    return int(np.argmax(read(shard(root, 0), "occluded_fraction")))
+
+
+def test_cluttered_pristine_dataset_is_clean_and_really_occluded(cluttered_pristine):
+    report = validate_dataset(cluttered_pristine)
+    assert report.ok and not report.warnings, (report.problems, report.warnings)
+    occ = read(shard(cluttered_pristine, 0), "occluded_fraction")
+    assert occ.max() > 0.1 and read(shard(cluttered_pristine, 0), "layers").shape == (6, 3, 2, CH, CW)
+
+
+def test_mask_outside_the_amodal_mask(cds):
+    row = _most_occluded(cds)
+    amodal = read(shard(cds, 0), "amodal_mask")
+    v, u = np.argwhere(read(shard(cds, 0), "mask")[row] > 0)[0]
+    amodal[row, v, u] = 0
+    replace_dataset(shard(cds, 0), "amodal_mask", amodal)
+    reseal(cds)
+    assert problems_after(cds) == [f"{shard(cds, 0)}: 'mask' 1 where 'amodal_mask' is 0 in samples [{row}] (1 px)"]
+
+
+def test_occluded_fraction_inconsistent_with_the_masks(cds):
+    row = _most_occluded(cds)
+    occ = read(shard(cds, 0), "occluded_fraction")
+    stored = float(occ[row])
+    occ[row] = 0.0  # in range, but the crop's masks say otherwise
+    replace_dataset(shard(cds, 0), "occluded_fraction", occ)
+    reseal(cds)
+    got = problems_after(cds)
+    assert len(got) == 1 and got[0].startswith(
+        f"{shard(cds, 0)}: 'occluded_fraction' differs from 1 - mask / amodal_mask by more than "
+        f"{validator.OCCLUSION_TOLERANCE} in samples [{row}]"), got
+    assert f"{stored:.2f}" in got[0]
+
+
+def test_occluded_fraction_without_amodal_mask(cds):
+    with h5py.File(shard(cds, 0), "a") as h5:
+        del h5["amodal_mask"]
+        digests = json.loads(h5.attrs["field_sha256"])
+        del digests["amodal_mask"]
+        h5.attrs["field_sha256"] = json.dumps(digests, sort_keys=True)
+        h5.attrs["content_sha256"] = spec.content_digest(digests)
+    reseal(cds)
+    assert problems_after(cds) == [f"{shard(cds, 0)}: 'occluded_fraction' without 'amodal_mask' (written together)"]
+
+
+def _two_layer_pixel(root: Path) -> tuple[int, int, int]:
+    layers = read(shard(root, 0), "layers")
+    row, v, u = np.argwhere(layers[:, 1, 1] > 0)[0]
+    return int(row), int(v), int(u)
+
+
+def test_layers_entry_after_exit(cds):
+    layers = read(shard(cds, 0), "layers")
+    row, v, u = _two_layer_pixel(cds)
+    layers[row, 1, :, v, u] = layers[row, 1, ::-1, v, u]
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    assert problems_after(cds) == [f"{shard(cds, 0)}: 'layers' entry > exit in samples [{row}] (1 intervals)"]
+
+
+def test_layers_overlapping(cds):
+    layers = read(shard(cds, 0), "layers")
+    row, v, u = _two_layer_pixel(cds)
+    layers[row, 0, 1, v, u] = layers[row, 1, 0, v, u] + 0.001  # layer 0 exits inside layer 1
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    assert problems_after(cds) == [f"{shard(cds, 0)}: 'layers' intervals out of order or overlapping in samples "
+                                   f"[{row}] (1 px)"]
+
+
+def test_layers_interval_after_an_empty_one(cds):
+    layers = read(shard(cds, 0), "layers")
+    row = 0
+    v, u = np.argwhere(layers[row, 0, 1] == 0)[0]
+    layers[row, 2, :, v, u] = (3.0, 3.1)  # a third interval where there is no first one
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    assert problems_after(cds) == [f"{shard(cds, 0)}: 'layers' interval after an empty one (zeros must follow the "
+                                   f"last) in samples [{row}] (1 px)"]
+
+
+def test_layer_zero_disagrees_with_depth_and_thickness(cds):
+    layers = read(shard(cds, 0), "layers")
+    mask = read(shard(cds, 0), "mask") > 0
+    row = 2
+    layers[row, 0][:, mask[row]] += 0.02  # the first interval 2 cm behind the depth
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    got = problems_after(cds)
+    assert len(got) == 1 and got[0].startswith(
+        f"{shard(cds, 0)}: 'layers' layer 0 differs from 'depth' / 'depth' + 'thickness' on the mask by more than "
+        f"{validator.LAYER_TOLERANCE_M * 1000:g} mm (median) in samples [{row}]"), got
+
+
+def test_layer_zero_missing_on_the_mask(cds):
+    layers = read(shard(cds, 0), "layers")
+    mask = read(shard(cds, 0), "mask") > 0
+    row = 1
+    layers[row][:, :, mask[row]] = 0.0
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    got = problems_after(cds)
+    assert got == [f"{shard(cds, 0)}: 'layers' no interval on more than {validator.MAX_THICKNESS_GAP:.0%} of the "
+                   f"mask in samples [{row}] (worst 100%)"]
+
+
+def test_optional_field_ranges(cds):
+    occ = read(shard(cds, 0), "occluded_fraction")
+    occ[1] = 1.5
+    replace_dataset(shard(cds, 0), "occluded_fraction", occ)
+    reseal(cds)
+    assert f"{shard(cds, 0)}: 'occluded_fraction' above 1.0 in samples [1] (max 1.5)" in problems_after(cds)

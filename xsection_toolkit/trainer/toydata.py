@@ -4,6 +4,10 @@ Each sample is one randomly posed ellipsoid in front of a tilted background plan
 crop resolution. Per pixel ray ``s * d`` (``d_z = 1``, so ``s`` is planar depth) the two roots of the ellipsoid
 quadric give entry and exit: depth = entry (where hit, else the plane), thickness = exit - entry, mask = hit.
 This is exactly the paper's thickness (first surface to first exit, projected on the optical axis).
+
+With ``occluder`` a second, smaller ellipsoid floats between the camera and the first, off to one side, so the
+target is partly hidden: ``mask`` is its visible part, ``amodal_mask`` all of it, and ``layers`` the solid
+intervals of both along each ray.
 """
 
 from __future__ import annotations
@@ -23,15 +27,26 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def _ellipsoid_hits(d: np.ndarray, centre: np.ndarray, axes: np.ndarray, R: np.ndarray):
+    """(hit (H, W) bool, entry, exit (H, W) float64 planar z) of rays ``s * d`` against an ellipsoid."""
+    a = (d @ R) / axes                      # ray direction in the unit-sphere frame
+    b = (-centre @ R) / axes                # camera origin in the same frame
+    qa, qb, qc = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum() - 1.0
+    disc = qb * qb - qa * qc
+    root = np.sqrt(np.maximum(disc, 0))
+    return disc > 0, (-qb - root) / qa, (-qb + root) / qa
+
+
 def ellipsoid_crop(rng: np.random.Generator, width: int = 128, height: int = 96, focal: float = 300.0,
-                   hole_fraction: float = 0.0) -> dict:
+                   hole_fraction: float = 0.0, occluder: bool = False, layers: int = 1) -> dict:
     """One analytic crop.
 
     Returns
     -------
     dict with ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m, ``mask`` (H, W) uint8,
     ``thickness`` (H, W) float32 m, ``K`` (3, 3) float64 crop intrinsics, ``R`` (3, 3), ``centre`` (3,) m,
-    ``axes`` (3,) m.
+    ``axes`` (3,) m; with ``occluder`` also ``amodal_mask`` (H, W) uint8, ``occluded_fraction`` float32 and
+    ``occluder`` (its centre and axes); with ``layers`` > 1 ``layers`` (layers, 2, H, W) float32 m.
     """
     K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
@@ -40,18 +55,42 @@ def ellipsoid_crop(rng: np.random.Generator, width: int = 128, height: int = 96,
     centre = np.array([rng.uniform(-0.05, 0.05) * z, rng.uniform(-0.04, 0.04) * z, z])
     axes = rng.uniform(0.03, 0.11, size=3)
     R = _random_rotation(rng)
-    a = (d @ R) / axes                      # ray direction in the unit-sphere frame
-    b = (-centre @ R) / axes                # camera origin in the same frame
-    qa, qb, qc = (a * a).sum(-1), (a * b).sum(-1), (b * b).sum() - 1.0
-    disc = qb * qb - qa * qc
-    hit = disc > 0
-    root = np.sqrt(np.maximum(disc, 0))
-    entry, exit_ = (-qb - root) / qa, (-qb + root) / qa
+    amodal, entry, exit_ = _ellipsoid_hits(d, centre, axes, R)
+    hit = amodal
+    extra: dict = {}
+    intervals = [(amodal, entry, exit_)]
+    if occluder:
+        # A sphere-bounded occluder: in front of the target's bounding sphere, so the solids never overlap.
+        o_axes = rng.uniform(0.02, 0.06, size=3)
+        side = rng.uniform(0.3, 1.0) * (axes.max() + o_axes.max()) * rng.choice([-1, 1], size=2)
+        o_z = z - axes.max() - o_axes.max() - rng.uniform(0.01, 0.1)
+        o_centre = np.array([centre[0] * o_z / z + side[0] * 0.5, centre[1] * o_z / z + side[1] * 0.5, o_z])
+        o_hit, o_entry, o_exit = _ellipsoid_hits(d, o_centre, o_axes, _random_rotation(rng))
+        hit = amodal & ~o_hit
+        intervals.insert(0, (o_hit, o_entry, o_exit))
+        extra = {"amodal_mask": amodal.astype(np.uint8),
+                 "occluded_fraction": np.float32(1 - hit.sum() / max(amodal.sum(), 1)),
+                 "occluder": {"centre": o_centre.tolist(), "axes": o_axes.tolist()}}
+    first = np.zeros(amodal.shape, bool)
+    near = np.zeros(amodal.shape)
+    for h, e, _ in intervals:  # nearest surface of any solid
+        take = h & (~first | (e < near))
+        near = np.where(take, e, near)
+        first |= h
+    if layers > 1:
+        stack = np.zeros((layers, 2, *amodal.shape), np.float32)
+        count = np.zeros(amodal.shape, int)
+        for h, e, x in sorted(intervals, key=lambda t: float(np.median(t[1][t[0]])) if t[0].any() else np.inf):
+            for k in range(layers):
+                put = h & (count == k)
+                stack[k, 0][put], stack[k, 1][put] = e[put], x[put]
+            count += h
+        extra["layers"] = stack
 
     plane_z = rng.uniform(1.3, 2.2)
     slope = rng.uniform(-0.3, 0.3, size=2)
     background = plane_z + slope[0] * d[..., 0] * plane_z + slope[1] * d[..., 1] * plane_z
-    depth = np.where(hit, entry, background).astype(np.float32)
+    depth = np.where(first, near, background).astype(np.float32)
     thickness = np.where(hit, exit_ - entry, 0.0).astype(np.float32)
     if hole_fraction > 0:
         depth[rng.random(depth.shape) < hole_fraction] = 0.0
@@ -62,8 +101,9 @@ def ellipsoid_crop(rng: np.random.Generator, width: int = 128, height: int = 96,
     colour = rng.uniform(40, 255, size=3)
     bg = rng.uniform(30, 200, size=3) + rng.normal(0, 10, size=(height, width, 3))
     rgb = np.where(hit[..., None], colour * shade, bg)
+    rgb = np.where((first & ~hit)[..., None], 128.0, rgb)  # the occluder is grey
     return {"rgb": np.clip(rgb, 0, 255).astype(np.uint8), "depth": depth, "mask": hit.astype(np.uint8),
-            "thickness": thickness, "K": K, "R": R, "centre": centre, "axes": axes}
+            "thickness": thickness, "K": K, "R": R, "centre": centre, "axes": axes, **extra}
 
 
 def _sample_record(crop: dict, index: int, seed: int, split: int, width: int, height: int) -> dict:
@@ -76,18 +116,21 @@ def _sample_record(crop: dict, index: int, seed: int, split: int, width: int, he
         "world_from_object": world_from_object, "background_id": -1, "seed": seed, "sample_index": index,
         "split": split, "visible_px": int(crop["mask"].sum()), "sequence": -1, "frame": -1,
         "align_median_m": np.float32(np.nan), "align_p90_m": np.float32(np.nan),
-        "params": {"toy": "ellipsoid", "axes": crop["axes"].tolist()},
+        "params": {"toy": "ellipsoid", "axes": crop["axes"].tolist(),
+                   **({"distractors": [crop["occluder"]]} if "occluder" in crop else {})},
+        **{k: crop[k] for k in ("amodal_mask", "occluded_fraction", "layers") if k in crop},
     }
 
 
 def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20, val_every: int = 10,
                       seed: int = 0, width: int = 128, height: int = 96, hole_fraction: float = 0.0,
-                      split: str | None = None) -> Path:
+                      split: str | None = None, occluder: bool = False, layers: int = 1) -> Path:
     """Write ``num_shards`` shards of ``per_shard`` ellipsoid crops plus the manifest; every ``val_every``-th
     sample is in the val split (0: none), or all of them in ``split`` (a name of ``SPLITS``) if given. Returns ``root``.
 
     The crops depend only on ``seed`` and the sample index, so two folders written with the same seed and
-    different ``split`` hold the same crops (e.g. to measure overfitting on the training crops themselves)."""
+    different ``split`` hold the same crops (e.g. to measure overfitting on the training crops themselves).
+    ``occluder`` and ``layers`` add the optional fields (see :func:`ellipsoid_crop`)."""
     root = Path(root)
     entries = []
     for s in range(num_shards):
@@ -95,7 +138,8 @@ def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20
         for r in range(per_shard):
             index = s * per_shard + r
             sample_seed = seed * 1_000_003 + index
-            crop = ellipsoid_crop(np.random.default_rng(sample_seed), width, height, hole_fraction=hole_fraction)
+            crop = ellipsoid_crop(np.random.default_rng(sample_seed), width, height, hole_fraction=hole_fraction,
+                                  occluder=occluder, layers=layers)
             in_val = bool(val_every) and index % val_every == val_every - 1
             code = spec.SPLITS.index(split) if split else int(in_val)
             records.append(_sample_record(crop, index, sample_seed, code, width, height))
