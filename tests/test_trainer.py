@@ -414,3 +414,77 @@ def test_epoch_metrics_print_without_progress_bars(toy, tmp_path, capsys):
     train(_cfg(toy, tmp_path / "quiet", max_steps=4))  # progress=False; 4 steps = one epoch
     out = capsys.readouterr().out
     assert "epoch 1 step 4: train " in out and " rmse " in out, out
+
+
+# -- amodal silhouette input (--mask-input amodal) ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cluttered(tmp_path_factory):
+    """Crops of an ellipsoid partly hidden by a second one in front: mask (visible) and amodal_mask differ."""
+    root = tmp_path_factory.mktemp("cluttered")
+    return {"train": write_toy_dataset(root / "train", 1, 8, split="train", occluder=True, seed=5),
+            "val": write_toy_dataset(root / "val", 1, 4, split="val", occluder=True, seed=6)}
+
+
+def test_amodal_mask_input_feeds_the_amodal_silhouette_and_keeps_the_visible_loss_mask(cluttered):
+    vis = ShardDataset(cluttered["train"], "train")
+    amo = ShardDataset(cluttered["train"], "train", mask_input="amodal")
+    raw = amo.read_raw(range(len(amo)))
+    assert (raw["amodal_mask"] != raw["mask"]).any()  # the toy is really occluded
+    x, t, m = amo[list(range(len(amo)))]
+    xv, tv, mv = vis[list(range(len(vis)))]
+    np.testing.assert_array_equal(x[:, 1].numpy(), raw["amodal_mask"])
+    np.testing.assert_array_equal(xv[:, 1].numpy(), raw["mask"])
+    torch.testing.assert_close(m, mv)  # the loss keeps the visible silhouette, where thickness is defined
+    torch.testing.assert_close(t, tv)
+    # The depth channel is centred on the silhouette the network sees.
+    want = centre_depth(raw["depth"], raw["amodal_mask"]) * DEPTH_SCALE
+    np.testing.assert_allclose(x[:, 0].numpy(), want, atol=1e-5)
+
+
+def test_amodal_mask_input_augments_the_amodal_silhouette(cluttered):
+    from xsection_toolkit.trainer.augment import AugmentConfig
+
+    cfg = AugmentConfig(box=0.0, flip=1.0, silhouette=0.0, colour=0.0, depth_noise_at_1m=0.0, holes=0.0)
+    amo = ShardDataset(cluttered["train"], "train", mask_input="amodal", augment=cfg)
+    raw = amo.read_raw([2])
+    x, _, m = amo[2]
+    np.testing.assert_array_equal(x[1].numpy(), raw["amodal_mask"][0][:, ::-1])  # flipped with the crop
+    np.testing.assert_array_equal(m[0].numpy(), raw["mask"][0][:, ::-1])
+
+
+def test_amodal_mask_input_needs_amodal_shards_and_a_silhouette_channel(toy, cluttered):
+    shard = sorted((toy["train"] / "shards").glob("*.h5"))[0]
+    with pytest.raises(Exception, match=rf"{shard}: no field 'amodal_mask'"):
+        ShardDataset(toy["train"], "train", mask_input="amodal")
+    with pytest.raises(ValueError, match="needs inputs 'ds'"):
+        ShardDataset(cluttered["train"], "train", "rgbd", mask_input="amodal")
+    with pytest.raises(ValueError, match="mask_input must be one of"):
+        ShardDataset(cluttered["train"], "train", mask_input="both")
+
+
+def test_training_with_amodal_mask_input_is_recorded_and_evaluated_alike(toy, cluttered, tmp_path):
+    import argparse
+
+    from xsection_toolkit.trainer.cli import train_add_arguments, train_config_from_args
+    from xsection_toolkit.trainer.evaluate import evaluate_checkpoint
+
+    p = argparse.ArgumentParser()
+    train_add_arguments(p)
+    args = p.parse_args(["--data", str(cluttered["train"]), "--val-data", str(cluttered["val"]), "--out",
+                         str(tmp_path / "amodal"), "--mask-input", "amodal", "--backbone", "resnet18",
+                         "--pretrained", "none", "--max-steps", "2", "--batch-size", "4", "--workers", "0",
+                         "--no-progress"])
+    config = train_config_from_args(args)
+    config.pretrained = None
+    assert config.mask_input == "amodal"
+    train(config)
+    ck = ckpt_io.load(tmp_path / "amodal" / "best.pt")
+    assert ck["config"]["mask_input"] == "amodal"
+    res = evaluate_checkpoint(tmp_path / "amodal" / "best.pt", [cluttered["val"]], num_workers=0, progress=False)
+    assert res["pixels"] > 0
+    # The checkpoint's silhouette goes with it: evaluating on shards without amodal masks is an error.
+    with pytest.raises(Exception, match="no field 'amodal_mask'"):
+        evaluate_checkpoint(tmp_path / "amodal" / "best.pt", [toy["val"]], num_workers=0, progress=False)
+    with pytest.raises(ValueError, match="mask_input='amodal'"):
+        train(_cfg(toy, tmp_path / "ft", backbone=None, inputs=None, mask_input="visible",
+                   init_from=str(tmp_path / "amodal" / "best.pt"), max_steps=1))

@@ -30,7 +30,7 @@ import numpy as np
 from xsection_toolkit.dataset_spec.crop import crop_and_resize
 
 # Resampling mode of each crop field in the crop contract (dataset_spec/crop.py, SPEC.md).
-_MODES = {"rgb": "linear", "depth": "depth", "mask": "mask", "thickness": "linear"}
+_MODES = {"rgb": "linear", "depth": "depth", "mask": "mask", "amodal_mask": "mask", "thickness": "linear"}
 
 
 @dataclass
@@ -159,34 +159,35 @@ def jitter_colour(rgb: np.ndarray, rng: np.random.Generator, cfg: AugmentConfig)
     return np.clip(np.round(x), 0, 255).astype(np.uint8)
 
 
-def augment_sample(sample: dict, rng: np.random.Generator, cfg: AugmentConfig) -> dict:
+def augment_sample(sample: dict, rng: np.random.Generator, cfg: AugmentConfig, mask_in: str = "mask") -> dict:
     """One crop's augmented fields. In: ``depth`` (H, W) float32 m, ``mask`` (H, W) uint8, ``thickness`` (H, W)
-    float32 m, optional ``rgb`` (H, W, 3) uint8, ``crop_box`` (4,) and ``image_size`` (2,). Out: the same keys
-    plus ``mask_in`` (H, W) uint8, the silhouette the network sees (``mask`` stays the ground truth for the loss).
+    float32 m, optional ``rgb`` (H, W, 3) uint8, ``amodal_mask`` (H, W) uint8, ``crop_box`` (4,) and
+    ``image_size`` (2,). Out: the same keys plus ``mask_in`` (H, W) uint8, the silhouette the network sees, made
+    from the field ``mask_in`` names (``"mask"`` or ``"amodal_mask"``; ``mask`` stays the ground truth for the loss).
     """
     s = dict(sample)
-    s["mask_in"] = s["mask"]
+    s["mask_in"] = s[mask_in]
     h, w = s["depth"].shape
     if rng.random() < cfg.box:
         s = rebox(s, random_sub_box(rng, w, h, cfg))
-        s["mask_in"] = s["mask"]
+        s["mask_in"] = s[mask_in]
     if rng.random() < cfg.flip:
         s = flip(s)
     s["depth"] = corrupt_depth(s["depth"], s["mask"], rng, cfg)
     if rng.random() < cfg.silhouette:
-        s["mask_in"] = morph_silhouette(s["mask"], rng, cfg)
+        s["mask_in"] = morph_silhouette(s[mask_in], rng, cfg)
     if "rgb" in s and rng.random() < cfg.colour:
         s["rgb"] = jitter_colour(s["rgb"], rng, cfg)
     return s
 
 
-def augment_batch(raw: dict, rng: np.random.Generator, cfg: AugmentConfig) -> dict:
+def augment_batch(raw: dict, rng: np.random.Generator, cfg: AugmentConfig, mask_in: str = "mask") -> dict:
     """Augment stacked crops in place (``raw[name]`` (N, ...) arrays as ``ShardDataset.read_raw`` returns them)
-    and add ``mask_in`` (N, H, W) uint8; returns ``raw``."""
+    and add ``mask_in`` (N, H, W) uint8 made from field ``mask_in``; returns ``raw``."""
     n = len(raw["depth"])
     raw["mask_in"] = np.empty_like(raw["mask"])
     for i in range(n):
-        s = augment_sample({k: v[i] for k, v in raw.items() if k != "mask_in"}, rng, cfg)
+        s = augment_sample({k: v[i] for k, v in raw.items() if k != "mask_in"}, rng, cfg, mask_in)
         for k, v in s.items():
             raw[k][i] = v
     return raw

@@ -33,6 +33,9 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ResNet encoder (default resnet50, or the --init-from checkpoint's)")
     p.add_argument("--inputs", choices=("ds", "rgbd"), help="ds = depth + silhouette, rgbd = RGB + depth "
                    "(default ds, or the --init-from checkpoint's)")
+    p.add_argument("--mask-input", choices=("visible", "amodal"), help="silhouette the network sees: the visible "
+                   "mask (default) or the amodal mask (the whole object, occluded part included; needs shards with "
+                   "amodal_mask, i.e. a clutter dataset, and --inputs ds); eval uses the checkpoint's")
     p.add_argument("--decoder-channels", nargs=5, type=int, metavar="C", help="five decoder widths (default width/4 halving)")
     _train_learning_arguments(p)
     p.add_argument("--pretrained", metavar="imagenet|none|PATH",

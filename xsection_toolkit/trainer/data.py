@@ -22,6 +22,9 @@ from xsection_toolkit.dataset_spec import shards as spec
 
 from .preprocess import num_channels, preprocess
 
+#: The silhouettes the network can be given (ShardDataset ``mask_input``).
+MASK_INPUTS = ("visible", "amodal")
+
 PathLike = str | os.PathLike
 
 
@@ -64,14 +67,24 @@ class ShardDataset(Dataset):
     augment : an :class:`~xsection_toolkit.trainer.augment.AugmentConfig` to augment every read (training only;
         None = the stored crops as they are). Draws come from ``(augment_seed, epoch, indices)``: set ``epoch``
         before each epoch's loader is made, and a resumed run sees the same augmented batches.
+    mask_input : ``"visible"`` (the ``mask`` field) or ``"amodal"`` (``amodal_mask``, the object's whole
+        silhouette, as if no occluder were there): the silhouette the network sees, in its mask channel and as the
+        object region of depth centring. The loss always uses the visible ``mask`` (thickness is defined there).
+        ``"amodal"`` needs shards with ``amodal_mask`` (clutter datasets) and the ``ds`` inputs.
 
     Item ``i``: ``(x, thickness, mask)`` = (C, H, W) float32, (1, H, W) float32 metres, (1, H, W) uint8 0/1
     (uint8 keeps the worker-to-trainer transfer small; the loss casts it).
     """
 
     def __init__(self, root: PathLike | Sequence[PathLike], split: str | None = "train", inputs: str = "ds",
-                 inpaint: bool = False, imagenet_norm: bool = False, augment=None, augment_seed: int = 0):
+                 inpaint: bool = False, imagenet_norm: bool = False, augment=None, augment_seed: int = 0,
+                 mask_input: str = "visible"):
         num_channels(inputs)
+        if mask_input not in MASK_INPUTS:
+            raise ValueError(f"mask_input must be one of {MASK_INPUTS}, got {mask_input!r}")
+        if mask_input == "amodal" and inputs != "ds":
+            raise ValueError(f"mask_input 'amodal' needs inputs 'ds' (inputs {inputs!r} has no silhouette channel)")
+        self.mask_input = mask_input
         self.augment, self.augment_seed, self.epoch = augment, augment_seed, 0
         self.roots = _as_roots(root)
         self.split, self.inputs, self.inpaint, self.imagenet_norm = split, inputs, inpaint, imagenet_norm
@@ -95,6 +108,14 @@ class ShardDataset(Dataset):
         if len(set(margins)) > 1:
             warnings.warn(f"{[str(r) for r in self.roots]}: crop margins differ {margins}; prediction will use "
                           f"{self.crop_margin}", stacklevel=2)
+        if mask_input == "amodal":
+            import h5py
+
+            for path in self.paths:
+                with h5py.File(path, "r") as h5:
+                    if "amodal_mask" not in h5:
+                        raise spec.SpecError(f"{path}: no field 'amodal_mask' (mask_input 'amodal' needs a dataset "
+                                             f"rendered with clutter)")
         self.shard_of = np.asarray(shard_of, dtype=np.int32)
         self.rows = np.asarray(rows, dtype=np.int64)
         self._handles: dict[int, object] = {}
@@ -128,7 +149,9 @@ class ShardDataset(Dataset):
         return len(self.rows)
 
     def _fields(self) -> tuple[str, ...]:
-        return ("rgb", "depth", "mask", "thickness") if self.inputs == "rgbd" else ("depth", "mask", "thickness")
+        if self.inputs == "rgbd":
+            return ("rgb", "depth", "mask", "thickness")
+        return ("depth", "mask", "thickness") + (("amodal_mask",) if self.mask_input == "amodal" else ())
 
     def read_raw(self, indices: Sequence[int], fields: Sequence[str] | None = None, alloc=None
                  ) -> dict[str, np.ndarray]:
@@ -178,12 +201,13 @@ class ShardDataset(Dataset):
             return tensors[name].numpy()
 
         raw = self.read_raw(indices, alloc=alloc)
-        mask_in = raw["mask"]
+        key = "amodal_mask" if self.mask_input == "amodal" else "mask"
+        mask_in = raw[key]
         if self.augment is not None:
             from .augment import augment_batch
 
             rng = np.random.default_rng([self.augment_seed, self.epoch, *(int(i) for i in indices)])
-            mask_in = augment_batch(raw, rng, self.augment)["mask_in"]
+            mask_in = augment_batch(raw, rng, self.augment, key)["mask_in"]
         x = preprocess(raw["depth"], mask_in, raw.get("rgb"), inputs=self.inputs, inpaint=self.inpaint,
                        imagenet_norm=self.imagenet_norm,
                        out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size), np.float32))

@@ -51,7 +51,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data: Sequence[str | os.P
     model, ckpt = ckpt_io.load_model(checkpoint, dev)
     cfg = model.config()
     ds = ShardDataset(list(data), split, cfg["inputs"], inpaint=inpaint,
-                      imagenet_norm=bool(ckpt["config"].get("imagenet_norm", False)))
+                      imagenet_norm=bool(ckpt["config"].get("imagenet_norm", False)),
+                      mask_input=ckpt["config"].get("mask_input") or "visible")
     if len(ds) == 0:
         raise ValueError(f"{list(map(str, data))}: no samples in the {split!r} split")
     if baseline is None:

@@ -74,6 +74,7 @@ class TrainConfig:
     val_data: list[str] | None = None                     # folders for validation ("val" split); default: data
     backbone: str | None = None                           # resnet18/34/50/101; None: resnet50 or init_from's
     inputs: str | None = None                             # "ds" or "rgbd"; None: "ds" or init_from's
+    mask_input: str | None = None                         # silhouette input: "visible" mask or "amodal"; None: visible or init_from's
     decoder_channels: list[int] | None = None             # five decoder widths; None: model default
     decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
     uncertainty: str | None = None                        # None, "laplace" or "gaussian": log-scale head + NLL loss
@@ -286,6 +287,12 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         setattr(config, key, want or have)
     if config.decoder_channels is None and init:
         config.decoder_channels = arch["decoder_channels"]
+    # The silhouette the network was trained on is part of what it expects at test time, like its inputs.
+    have = (init["config"].get("mask_input") or "visible") if init else "visible"
+    if init and config.mask_input is not None and config.mask_input != have:
+        raise ValueError(f"init_from {config.init_from}: checkpoint has mask_input={have!r}, config asks "
+                         f"{config.mask_input!r}")
+    config.mask_input = config.mask_input or have
     augment = AugmentConfig.from_value(config.augment)  # checks the field before any work
 
     model = XSectionNet(config.backbone, config.inputs, pretrained=None if (init or resume) else config.pretrained,
@@ -307,8 +314,9 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
     train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm,
-                            augment=augment, augment_seed=config.seed)
-    val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm)
+                            augment=augment, augment_seed=config.seed, mask_input=config.mask_input)
+    val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm,
+                          mask_input=config.mask_input)
     if len(train_ds) == 0:
         raise ValueError(f"{config.data}: no samples in the 'train' split")
     if len(val_ds) == 0:
