@@ -39,6 +39,17 @@ def mask_image(mask: np.ndarray) -> np.ndarray:
     return np.repeat((mask > 0).astype(np.uint8)[..., None] * 255, 3, axis=2)
 
 
+#: Colour of the occluded part of an object (amodal but not visible) in :func:`amodal_image`, RGB.
+OCCLUDED_RGB = (255, 140, 0)
+
+
+def amodal_image(mask: np.ndarray, amodal: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 of (H, W) masks: the visible silhouette white, the occluded rest of the amodal one orange."""
+    out = mask_image(mask)
+    out[(amodal > 0) & ~(mask > 0)] = OCCLUDED_RGB
+    return out
+
+
 def hstack(images: list[np.ndarray], pad: int = 2) -> np.ndarray:
     """Images (H_i, W_i, 3) uint8 side by side, resized to the tallest height, ``pad`` white pixels apart."""
     h = max(i.shape[0] for i in images)

@@ -13,8 +13,9 @@ from xsection_toolkit.dataset_spec import shards as spec
 
 
 def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | None = None) -> list[Path]:
-    """``previews/contact_sheet.png`` (RGB | depth | silhouette | thickness per row), ``stats.json`` and a
-    thickness histogram PNG; returns the written paths."""
+    """``previews/contact_sheet.png`` (RGB | depth | silhouette | thickness per row, then where the shard has them
+    the amodal silhouette with its occluded part in orange and the second solid interval's length), ``stats.json``
+    and a thickness histogram PNG; returns the written paths."""
     import cv2
     import h5py
 
@@ -33,17 +34,31 @@ def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | No
         for i in pick:
             path, row = locations[i]
             h5 = handles.setdefault(path, h5py.File(path, "r"))
-            s = spec.read_sample(h5, row, ["rgb", "depth", "mask", "thickness", "object_id", "split"])
+            optional = [k for k in ("amodal_mask", "occluded_fraction", "layers") if k in h5]
+            s = spec.read_sample(h5, row, ["rgb", "depth", "mask", "thickness", "object_id", "split", *optional])
             valid = s["depth"][s["depth"] > 0]
             lo, hi = (np.percentile(valid, 2), np.percentile(valid, 98)) if valid.size else (0, 1)
             t_max = max(float(s["thickness"].max()), 1e-3)
             tiles = [s["rgb"], preview.colorize(s["depth"], lo, hi), preview.mask_image(s["mask"]),
                      preview.colorize(s["thickness"], 0.0, t_max)]
+            if "amodal_mask" in s:
+                tiles.append(preview.amodal_image(s["mask"], s["amodal_mask"]))
+            if "layers" in s:  # what lies behind the first wall: the second interval along each ray
+                second = np.where(s["layers"][1, 1] > 0, s["layers"][1, 1] - s["layers"][1, 0], 0.0)
+                tiles.append(preview.colorize(second.astype(np.float32), 0.0, max(float(second.max()), 1e-3)))
             tiles = [cv2.resize(t, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for t in tiles]
             tiles[0] = preview.label(tiles[0], f"{names[int(s['object_id'])]} ({spec.SPLITS[int(s['split'])]})")
             # Each row has its own ranges, so each colour-mapped tile carries its bar (mm).
             tiles[1] = preview.with_colorbar(preview.label(tiles[1], f"depth {1000 * lo:.0f}-{1000 * hi:.0f} mm"), lo, hi)
             tiles[3] = preview.with_colorbar(preview.label(tiles[3], f"thickness 0-{1000 * t_max:.0f} mm"), 0.0, t_max)
+            k = 4
+            if "amodal_mask" in s:
+                occluded = f" {100 * float(s['occluded_fraction']):.0f}% hidden" if "occluded_fraction" in s else ""
+                tiles[k] = preview.label(tiles[k], f"amodal{occluded}")
+                k += 1
+            if "layers" in s:
+                l_max = max(float((s["layers"][1, 1] - s["layers"][1, 0]).max()), 1e-3)
+                tiles[k] = preview.with_colorbar(preview.label(tiles[k], f"layer 1 0-{1000 * l_max:.0f} mm"), 0.0, l_max)
             rows.append(preview.hstack(tiles))
         stats = _stats(root, names)
     finally:

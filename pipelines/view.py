@@ -2,7 +2,9 @@
 
 ``xsection view SHARD_OR_DIR [--index I ...] [--keys rgb depth ...] [--save DIR]`` writes
 ``DIR/<shard>_<row>.png`` per sample: RGB, depth and thickness (colour-mapped, with a colour bar in mm),
-the silhouette, and any other per-pixel dataset the shard holds (colour bar in its ``units`` attribute).
+the silhouette, where present the amodal silhouette (the occluded part in orange) and the solid intervals of
+``layers`` (one tile per layer: the interval's length, mm), and any other per-pixel dataset the shard holds
+(colour bar in its ``units`` attribute).
 Samples are numbered in dataset order: a shard's rows, or for a dataset folder the manifest's shards in turn.
 """
 
@@ -40,7 +42,7 @@ def sample_list(source: Path) -> list[tuple[Path, int]]:
 def image_keys(h5) -> list[str]:
     """The per-pixel datasets of an open shard: the spec's image fields first, then any other (N, H, W[, C])."""
     h, w = int(h5.attrs["crop_height"]), int(h5.attrs["crop_width"])
-    spec_keys = [f.name for f in spec.FIELDS if f.image and f.name in h5]
+    spec_keys = [f.name for f in spec.ALL_FIELDS if f.image and f.name in h5]
     extra = sorted(k for k in h5 if k not in spec_keys and isinstance(h5[k].shape, tuple)
                    and len(h5[k].shape) in (3, 4) and h5[k].shape[1:3] == (h, w))
     return spec_keys + extra
@@ -60,7 +62,14 @@ def _tile(h5, key: str, row: int) -> np.ndarray:
     value = np.asarray(h5[key][row])
     unit = _unit_of(h5, key)
     title, bar = key, None
-    if value.ndim == 3 and value.shape[2] == 3 and value.dtype == np.uint8:
+    if key == "layers":
+        return _layer_tiles(value)
+    if key == "amodal_mask" and "mask" in h5:
+        mask = np.asarray(h5["mask"][row])
+        img = preview.amodal_image(mask, value)
+        occluded = (f", occluded {100 * float(h5['occluded_fraction'][row]):.0f}%" if "occluded_fraction" in h5 else "")
+        title = f"{key} ({int((value > 0).sum())} px{occluded})"
+    elif value.ndim == 3 and value.shape[2] == 3 and value.dtype == np.uint8:
         img = value
     elif key == "mask" or (value.dtype == np.uint8 and value.max() <= 1):
         img = preview.mask_image(value)
@@ -78,6 +87,20 @@ def _tile(h5, key: str, row: int) -> np.ndarray:
     if bar is not None:
         img = preview.with_colorbar(img, *bar)
     return img
+
+
+def _layer_tiles(layers: np.ndarray) -> np.ndarray:
+    """Tiles of one sample's ``layers`` (L, 2, H, W) float32 m: the length of each interval (z_exit - z_entry) on
+    one colour scale, titled with the layer and its pixel count."""
+    import cv2
+
+    lengths = np.where(layers[:, 1] > 0, layers[:, 1] - layers[:, 0], 0.0).astype(np.float32)
+    hi = max(float(lengths.max()), 1e-3)
+    tiles = []
+    for k, length in enumerate(lengths):
+        img = cv2.resize(preview.colorize(length, 0.0, hi), None, fx=ZOOM, fy=ZOOM, interpolation=cv2.INTER_NEAREST)
+        tiles.append(preview.label(img, f"layer {k} [mm] 0-{1000 * hi:.0f} ({int((layers[k, 1] > 0).sum())} px)"))
+    return preview.with_colorbar(preview.hstack(tiles), 0.0, hi)
 
 
 def sample_image(h5, row: int, keys: list[str] | None = None) -> np.ndarray:

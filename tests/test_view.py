@@ -113,6 +113,43 @@ def test_contact_sheet_has_colour_bars_and_ranges(dataset, tmp_path):
     assert np.abs(depth_bar[1, 5].astype(int) - top).max() <= 8
 
 
+@pytest.fixture(scope="module")
+def occluded(tmp_path_factory) -> Path:
+    """A real shard folder of analytic crops with an occluder: amodal masks, occluded fractions, 3 layers."""
+    from xsection_toolkit.trainer.toydata import write_toy_dataset
+
+    return write_toy_dataset(tmp_path_factory.mktemp("occluded") / "ds", num_shards=1, per_shard=3, val_every=0,
+                             occluder=True, layers=3)
+
+
+def test_view_shows_the_amodal_mask_and_every_layer(occluded, tmp_path):
+    with h5py.File(spec.shard_paths(occluded)[0]) as h5:
+        assert view.image_keys(h5) == ["rgb", "depth", "mask", "thickness", "amodal_mask", "layers"]
+        row = int(np.argmax(h5["occluded_fraction"][()]))
+        mask, amodal, layers = h5["mask"][row], h5["amodal_mask"][row], h5["layers"][row]
+    (path,) = view.write_views(occluded, [row], save=tmp_path)
+    img = read_png(path)
+    # rgb | depth + bar | mask | thickness + bar | amodal | layer 0 | layer 1 | layer 2 + one bar
+    assert img.shape == (18 + TILE_H, 8 * TILE_W + 3 * BAR + 7 * 2, 3), img.shape
+    body = img[18:]
+    a0 = 4 * TILE_W + 2 * BAR + 4 * 2
+    tile = body[20:, a0:a0 + TILE_W]
+    hidden = cv2.resize(((amodal > 0) & (mask == 0)).astype(np.uint8), None, fx=view.ZOOM, fy=view.ZOOM,
+                        interpolation=cv2.INTER_NEAREST)[20:] > 0
+    assert hidden.any() and (tile[hidden] == preview.OCCLUDED_RGB).all() and not (tile[~hidden] == preview.OCCLUDED_RGB).all(axis=-1).any()
+    # Layer 1 (behind the occluder: the target) is drawn where it exists and black elsewhere.
+    l1 = body[20:, a0 + 2 * (TILE_W + 2):a0 + 2 * (TILE_W + 2) + TILE_W]
+    has = cv2.resize((layers[1, 1] > 0).astype(np.uint8), None, fx=view.ZOOM, fy=view.ZOOM,
+                     interpolation=cv2.INTER_NEAREST)[20:] > 0
+    assert has.any() and (l1[~has] == 0).all() and (l1[has].max(axis=-1) > 0).all()
+
+
+def test_contact_sheet_shows_the_amodal_mask_and_the_second_layer(occluded, tmp_path):
+    sheet = read_png(write_preview(occluded, count=3, out_dir=tmp_path)[0])
+    assert sheet.shape[1] == 6 * 256 + 3 * BAR + 5 * 2
+    assert (sheet == preview.OCCLUDED_RGB).all(axis=-1).any()
+
+
 def test_make_validate_and_preview_targets(dataset, tmp_path):
     data = tmp_path / "d"
     shutil.copytree(dataset, data)
