@@ -9,7 +9,7 @@ DATASET ?= $(OUT)/dataset
 # (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench bench-learning demo validate preview addon clean
+.PHONY: help setup dataset dataset-clutter dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-clutter-training demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -23,6 +23,8 @@ help:
 	@echo "make bench         benchmarks; figures go to BENCHMARKS.md"
 	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
 	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
+	@echo "make dataset-clutter  the embedded default with distractors (configs/clutter.yaml) into $(OUT)/dataset-clutter"
+	@echo "make bench-clutter-training  train with visible vs amodal silhouettes, evaluate on held-out cluttered crops (long)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -37,6 +39,10 @@ setup: $(STAMP)
 dataset: $(STAMP)
 	$(BIN)/xsection dataset --config configs/default.yaml --out $(OUT)/dataset --workers $(WORKERS) --preview
 	$(BIN)/xsection validate $(OUT)/dataset
+
+dataset-clutter: $(STAMP)
+	$(BIN)/xsection dataset --config configs/clutter.yaml --out $(OUT)/dataset-clutter --workers $(WORKERS) --preview
+	$(BIN)/xsection validate $(OUT)/dataset-clutter
 
 YCBV_ROOT ?=
 dataset-ycbv: $(STAMP)
@@ -75,6 +81,10 @@ addon: $(STAMP)
 # Not part of `make bench`: it renders a dataset and trains several networks (about an hour or more on 2 cores).
 bench-learning: $(STAMP)
 	$(BIN)/python benchmarks/bench_learning.py --data $(OUT)/learn-data --tabletop $(OUT)/learn-tabletop --out $(OUT)/bench-learning
+
+# Not part of `make bench`: renders a cluttered set and trains two networks (about an hour or more on 2 cores).
+bench-clutter-training: $(STAMP)
+	$(BIN)/python benchmarks/bench_clutter_training.py --out $(OUT)/bench-clutter-training
 
 clean:
 	rm -rf $(OUT)

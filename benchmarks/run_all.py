@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SCRIPTS = ["bench_render.py", "bench_render_profile.py", "bench_render_quality.py", "bench_render_throughput.py",
+SCRIPTS = ["bench_render.py", "bench_render_profile.py", "bench_render_quality.py", "bench_render_throughput.py", "bench_clutter.py",
            "bench_render_memory.py", "bench_workers.py", "bench_dataset.py", "bench_ycbv.py", "bench_trainer.py",
            "bench_fusion.py"]
 
