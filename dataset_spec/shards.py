@@ -437,7 +437,8 @@ def markdown() -> str:
               "  `entry <= exit`, order, zeros after the last and layer 0 against `depth` and `thickness` on the mask.",
               "- Synthetic samples with clutter list their distractors in `params[\"distractors\"]`: `object` (name), `object_id`",
               "  (in the clutter source), `world_from_object` (4x4), `material`, `instance` (id in the render); also",
-              "  `support_plane_z` (m or null) and `occlusion_estimate` (projected, before the render).",
+              "  `support_plane_z` (m or null), `occlusion_estimate` (projected, before the render) and `clutter_attempt`",
+              "  (the placement search that was kept; `SyntheticDataset.clutter(plan, clutter_attempt)` re-makes it).",
               "- Synthetic depth is composited: the background is shifted back so the object sits in front of it.",
               "- Real (YCB-Video) crops keep the sensor's holes (0) for test-time inpainting; `align_*` give the agreement",
               "  of the rendered model depth with the real depth for that object.", ""]

@@ -11,7 +11,7 @@ bounding sphere about its bounding-box centre (radius ``r``), and no two spheres
 objects never interpenetrate (on a support plane the test is on the footprints instead: circles about the
 vertical axis through the centre, which lets short occluders stand close to tall targets). An occluder sits between the target and the camera, its sphere in front of the
 target's; a context object sits beside the target. With a support plane (z up) the target and the distractors
-rest on the plane ``z = plane_z`` in one of their stable poses (trimesh's quasi-static estimate) turned by a
+rest on the plane ``z = plane_z`` (``REST_GAP_M`` above it) in one of their stable poses (trimesh's quasi-static estimate) turned by a
 random yaw, and the camera must look from above it.
 """
 
@@ -32,6 +32,9 @@ MIN_CAMERA_CLEARANCE_M = 0.05
 #: Support plane: a thin box, metres (side, thickness); large enough to fill the crop's background below the horizon.
 PLANE_SIZE_M, PLANE_THICKNESS_M = 2.0, 0.02
 PLANE_COLOR = (0.55, 0.45, 0.35)
+#: Height of resting objects above the plane, metres: coplanar faces would leave the order of the plane's top and
+#: an object's bottom along a grazing ray to chance.
+REST_GAP_M = 1e-4
 #: Longest side of the low-resolution image the projected estimate is drawn in, pixels.
 ESTIMATE_PX = 64
 
@@ -121,7 +124,7 @@ def place(draw: ClutterDraw, target_pose: np.ndarray, target: MeshInfo, sources:
     if support_plane:
         R_t = _rest_rotation(target, draw.target_rest_u, draw.target_yaw)
         pose_t = _pose(R_t, scale_t, target, np.zeros(3))
-        plane_z = float(transform_points(pose_t, target.vertices)[:, 2].min())
+        plane_z = float(transform_points(pose_t, target.vertices)[:, 2].min()) - REST_GAP_M
     else:
         pose_t = _pose(target_pose[:3, :3] / scale_t, scale_t, target, np.zeros(3))
         plane_z = None
@@ -153,7 +156,7 @@ def place(draw: ClutterDraw, target_pose: np.ndarray, target: MeshInfo, sources:
                 xy = g * (reach + d.depth_u * (far - reach)) + g_perp * d.lateral[0] * reach
             else:
                 xy = reach * np.array([d.lateral[0], d.lateral[1], 0.0])
-            centre = np.array([xy[0], xy[1], plane_z + lift])
+            centre = np.array([xy[0], xy[1], plane_z + REST_GAP_M + lift])
         else:
             R = d.rotation
             far = dist - r_k - MIN_CAMERA_CLEARANCE_M

@@ -21,7 +21,14 @@ from xsection_toolkit.dataset_spec import crop
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.camera import PinholeCamera, invert_rigid, projected_box, transform_points
 from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config
-from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, LightSpec, ObjectSpec, RenderSettings, Scene
+from xsection_toolkit.dataset_spec.scene import (
+    PASSES,
+    SAMPLING_FIELDS,
+    LightSpec,
+    ObjectSpec,
+    RenderSettings,
+    Scene,
+)
 
 from . import clutter as clutter_geometry
 from . import compose, engine, plan
@@ -204,9 +211,12 @@ class SyntheticDataset:
             # The silhouette lies inside the projected vertices' box; +1 px covers pixel-centre rounding.
             region = projected_box(self.K, cam_pts, self.width, self.height, pad=1) or (0, 0, 1, 1)
         r = self.config["render"]
+        # Amodal masks (clutter) and the solid intervals (layers > 1) come from the renderer's all-hits data
+        # render; without them the data render is the first-exit one, as before.
+        passes = PASSES + (("amodal",) if placement is not None else ()) + (("layers",) if r["layers"] > 1 else ())
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=region,
-                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength,
-                                  **{k: r[k] for k in SAMPLING_FIELDS})
+                                  world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength, passes=passes,
+                                  layers=r["layers"], **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
                             np.array(li["target"])) for li in p.lights]
         objects = [ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)]
@@ -269,24 +279,6 @@ class SyntheticDataset:
                 "held_out_objects": sorted(self.objects[i].name for i in self.held_out)}
 
 
-def _region_to_full(result, a: np.ndarray) -> np.ndarray:
-    """A region array (h, w, ...) of ``result`` pasted into a zero (H, W, ...) full frame."""
-    w, h = result.full_size
-    x0, y0, x1, y1 = result.crop
-    full = np.zeros((h, w, *a.shape[2:]), a.dtype)
-    full[y0:y1, x0:x1] = a
-    return full
-
-
-def _target_amodal(result, full: dict) -> np.ndarray:
-    """(H, W) bool full-frame amodal silhouette of the target (object 0) of a render."""
-    amodal = getattr(result, "amodal", None)
-    if amodal is None:
-        raise RuntimeError("clutter needs the renderer's amodal masks (RenderResult.amodal); this renderer has none")
-    a = np.asarray(amodal)[0]
-    return (_region_to_full(result, a) if a.shape != full["instance"].shape else a) > 0
-
-
 def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, timings: dict):
     """Render the scene of plan ``p`` (with a clutter ``placement`` or None): (scene, result, full-frame arrays)."""
     t = time.perf_counter()
@@ -324,11 +316,12 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
             silhouette = full["instance"] == 1
             if silhouette.sum() < ds.config["min_visible_px"]:
                 continue
-            amodal = _target_amodal(result, full) if cl["enabled"] else silhouette
+            amodal = full["amodal"][0] > 0 if cl["enabled"] else silhouette
             occluded = clutter_geometry.occluded_fraction(silhouette, amodal) if cl["enabled"] else 0.0
             miss = max(lo - occluded, occluded - hi, 0.0)
             if best_miss is None or miss < best_miss:
-                best, best_miss = (attempt, p, placement, scene, result, full, silhouette, amodal, occluded), miss
+                best = (attempt, render_attempt, p, placement, scene, result, full, silhouette, amodal, occluded)
+                best_miss = miss
             if miss == 0.0:
                 break
         if best is not None:  # a view that shows the target: its nearest placement is kept, no new view
@@ -337,7 +330,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         raise RuntimeError(f"sample {index}: object {ds.objects[ds.plan(index).object_id].name} shows fewer than "
                            f"{ds.config['min_visible_px']} px in {MAX_VIEW_ATTEMPTS} views; "
                            f"lower camera.distance_m or min_visible_px")
-    attempt, p, placement, scene, result, full, silhouette, amodal, occluded = best
+    attempt, render_attempt, p, placement, scene, result, full, silhouette, amodal, occluded = best
     if best_miss > 0.0:
         ds.note([f"clutter: occluded fraction outside clutter.occlusion [{lo}, {hi}] after "
                  f"{cl['render_attempts']} placements (nearest kept)"])
@@ -369,6 +362,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     if cl["enabled"]:
         extra["occluded_fraction"] = np.float32(occluded)
         params["occlusion_estimate"] = placement.estimate
+        params["clutter_attempt"] = render_attempt  # SyntheticDataset.clutter(plan, this) re-makes the placement
         params["distractors"] = [{"object": ds.distractor_objects[sid].name, "object_id": int(sid),
                                   "world_from_object": np.asarray(pose).tolist(), "material": material,
                                   "instance": k + 2}

@@ -104,7 +104,7 @@ def test_placements_do_not_interpenetrate_rest_on_the_plane_and_stay_in_front_of
             assert transform_points(cam, pts)[:, 2].min() > 0.04  # every object in front of the camera
         if support_plane:
             for pts in world:  # every object rests on the plane: lowest point on it, none below
-                assert pts[:, 2].min() == pytest.approx(pl.plane_z, abs=1e-9)
+                assert pts[:, 2].min() == pytest.approx(pl.plane_z + clutter.REST_GAP_M, abs=1e-9)
         # Convex hulls apart: no vertex of one lies inside another's hull (they do not interpenetrate).
         import trimesh
 
@@ -134,3 +134,85 @@ def test_projected_estimate_of_a_centred_occluder(tmp_path):
     aside[:3, 3] = (0.05 * 0.5 + 0.05 + 0.01, -0.5, 0.0)
     assert clutter.projected_occlusion(clutter.Placement(np.eye(4), [(0, aside, {})]), info, [info], K, cam) < 0.02
     assert clutter.occluded_fraction(np.eye(3, dtype=bool), np.ones((3, 3), bool)) == pytest.approx(2 / 3)
+
+
+# -- cluttered renders (real Blender) --------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cluttered(tmp_path_factory, renderer):
+    root = tmp_path_factory.mktemp("cluttered")
+    cfg = config(root, clutter={**CLUTTER, "support_plane": True}, render={"samples": 1, "denoise": False, "layers": 3})
+    report = synthetic.run(cfg, root / "data", progress=False, renderer=renderer)
+    return root / "data", cfg, report
+
+
+@pytest.mark.blender
+def test_cluttered_dataset_records_occlusion_amodal_masks_distractors_and_layers(cluttered):
+    import h5py
+
+    from xsection_toolkit.pipelines.validate import validate_dataset
+
+    root, cfg, report = cluttered
+    assert report["complete"] and report["num_samples"] == 6
+    result = validate_dataset(root)
+    assert result.ok, result.problems
+    lo, hi = cfg["clutter"]["occlusion"]
+    warnings = spec.read_manifest(root)["warnings"]
+    for path in spec.shard_paths(root):
+        with h5py.File(path, "r") as h5:
+            assert h5["layers"].shape == (2, 3, 2, 48, 64) and h5["amodal_mask"].dtype == np.uint8
+            mask, amodal, occ = h5["mask"][()], h5["amodal_mask"][()], h5["occluded_fraction"][()]
+            params = [json.loads(p) for p in h5["params"][()]]
+            poses = h5["world_from_object"][()]
+        assert (mask <= amodal).all()
+        for k, p in enumerate(params):
+            assert lo <= occ[k] <= hi or any("outside clutter.occlusion" in w for w in warnings), (occ[k], warnings)
+            assert 1 <= len(p["distractors"]) <= 3 and p["support_plane_z"] is not None
+            for d in p["distractors"]:
+                assert d["object"] in SMALL["objects"]["names"] and np.asarray(d["world_from_object"]).shape == (4, 4)
+            assert abs(p["occlusion_estimate"] - occ[k]) < 0.25  # the projected estimate is a fair guess
+            assert poses[k][2, 3] > p["support_plane_z"]  # the target stands on the plane
+    assert max(float(np.max(h5py.File(p, "r")["occluded_fraction"][()])) for p in spec.shard_paths(root)) > lo
+
+
+@pytest.mark.blender
+def test_cluttered_sample_is_deterministic_and_its_distractors_really_occlude(cluttered, renderer):
+    root, cfg, _ = cluttered
+    ds = synthetic.SyntheticDataset(cfg)
+    a = synthetic.render_sample(ds, renderer, 3)
+    b = synthetic.render_sample(ds, renderer, 3)
+    np.testing.assert_array_equal(a["amodal_mask"], b["amodal_mask"])
+    np.testing.assert_array_equal(a["layers"], b["layers"])
+    assert a["params"]["distractors"] == b["params"]["distractors"]
+    # Rendered again without its distractors, the target's visible silhouette is its amodal one.
+    p = ds.plan(3, a["params"]["attempt"])
+    placement = ds.clutter(p, a["params"]["clutter_attempt"])
+    placement.distractors = []
+    alone = renderer.render(ds.scene(p, placement)).full_frame()
+    from xsection_toolkit.dataset_spec.crop import crop_mask_of
+
+    np.testing.assert_array_equal(crop_mask_of(alone["instance"] == 1, a["crop_box"], (64, 48)), a["amodal_mask"])
+
+
+@pytest.mark.blender
+def test_validator_catches_corrupted_rendered_cluttered_shards(cluttered, tmp_path):
+    import shutil
+
+    import h5py
+
+    from xsection_toolkit.pipelines.validate import validate_dataset
+
+    root = tmp_path / "data"
+    shutil.copytree(cluttered[0], root)
+    path = spec.shard_paths(root)[0]
+    with h5py.File(path, "a") as h5:
+        amodal = h5["amodal_mask"][()]
+        amodal[0][h5["mask"][0] > 0] = 0  # the visible silhouette outside the amodal one
+        h5["amodal_mask"][...] = amodal
+        layers = h5["layers"][()]
+        on = layers[1, 0, 1] > 0
+        layers[1, 0, 1][on] = layers[1, 0, 0][on] - 0.001  # exits before it enters
+        h5["layers"][...] = layers
+    problems = validate_dataset(root).problems
+    assert any("'mask' 1 where 'amodal_mask' is 0 in samples [0]" in p for p in problems), problems
+    assert any("'layers' entry > exit in samples [1]" in p for p in problems), problems
+    assert any("'amodal_mask': data differ from the content checksum" in p for p in problems), problems
