@@ -30,7 +30,9 @@ import numpy as np
 from xsection_toolkit.dataset_spec.crop import crop_and_resize
 
 # Resampling mode of each crop field in the crop contract (dataset_spec/crop.py, SPEC.md).
-_MODES = {"rgb": "linear", "depth": "depth", "mask": "mask", "amodal_mask": "mask", "thickness": "linear"}
+_MODES = {"rgb": "linear", "depth": "depth", "mask": "mask", "thickness": "linear"}
+#: Silhouettes that follow the crop's geometry like ``mask`` (by coverage) when present.
+_SILHOUETTES = ("mask_in", "amodal_mask")
 
 
 @dataclass
@@ -77,7 +79,7 @@ def flip(sample: dict) -> dict:
     for name in _MODES:
         if name in out:
             out[name] = np.ascontiguousarray(out[name][:, ::-1])
-    for name in ("mask_in",):
+    for name in _SILHOUETTES:
         if name in out:
             out[name] = np.ascontiguousarray(out[name][:, ::-1])
     if "crop_box" in out:
@@ -100,8 +102,9 @@ def rebox(sample: dict, sub_box) -> dict:
     for name, mode in _MODES.items():
         if name in out:
             out[name] = crop_and_resize(out[name], sub_box, (w, h), mode)
-    if "mask_in" in out:
-        out["mask_in"] = crop_and_resize(out["mask_in"], sub_box, (w, h), "mask")
+    for name in _SILHOUETTES:
+        if name in out:
+            out[name] = crop_and_resize(out[name], sub_box, (w, h), "mask")
     if "crop_box" in out:
         x0, y0, x1, y1 = np.asarray(out["crop_box"], np.float64)
         sx, sy = (x1 - x0) / w, (y1 - y0) / h
