@@ -1,13 +1,14 @@
 """Crops per second of the default config with and without clutter, side by side in one Blender session.
 
-Renders samples of ``--config`` (default configs/default.yaml) and of ``--clutter-config`` (default
-configs/clutter.yaml: the same keys plus the clutter section) through ``pipelines.synthetic.render_sample``
+Renders samples of ``--config`` (default configs/default.yaml) with its clutter section off and on (or, with
+``--clutter-config``, that config as the cluttered variant) through ``pipelines.synthetic.render_sample``
 (plan, clutter placement, render, composite, crop: what ``make dataset`` does per crop), alternating the two
 sample by sample (ABAB, then BABA) so the load of other processes falls on both alike. Reports crops/s of each,
 the throughput cost of clutter (the 30 % rule for turning it on in configs/default.yaml, issue 15), the time per
 stage and the measured occluded fractions against the configured range.
 
-``python benchmarks/bench_clutter.py --samples 12`` (results/clutter.md).
+``python benchmarks/bench_clutter.py --samples 32`` (results/clutter.md);
+``python benchmarks/bench_clutter.py --samples 16 --clutter-config configs/clutter.yaml --name clutter_plane``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def _differences(a: dict, b: dict, prefix: str = "") -> list[str]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "configs/default.yaml"))
-    p.add_argument("--clutter-config", default=str(ROOT / "configs/clutter.yaml"))
+    p.add_argument("--clutter-config", default=None, help="config of the cluttered variant (default: --config with "
+                   "clutter.enabled true)")
     p.add_argument("--samples", type=int, default=12, help="samples of each variant (default 12)")
     p.add_argument("--threads", type=int, default=None, help="Cycles threads (default: all cores)")
     p.add_argument("--device", default="cpu", help="Cycles device (default cpu)")
@@ -51,7 +53,9 @@ def main(argv=None) -> int:
     from xsection_toolkit.dataset_spec.config import load_config
     from xsection_toolkit.pipelines.synthetic import SyntheticDataset, render_sample
 
-    configs = {"without": load_config(args.config), "with": load_config(args.clutter_config)}
+    configs = {"without": load_config(args.config, {"clutter": {"enabled": False}}),
+               "with": load_config(args.clutter_config or args.config,
+                                   None if args.clutter_config else {"clutter": {"enabled": True}})}
     datasets = {k: SyntheticDataset(c) for k, c in configs.items()}
     n = min(args.samples, *(d.num_samples for d in datasets.values()))
     stats = {k: defaultdict(float) for k in datasets}
@@ -74,8 +78,12 @@ def main(argv=None) -> int:
     cost = 1.0 - rate["with"] / rate["without"]
     lo, hi = configs["with"]["clutter"]["occlusion"]
     occ = np.array(occluded)
-    lines = [f"- configs: `{Path(args.config).relative_to(ROOT)}` (without) and "
-             f"`{Path(args.clutter_config).relative_to(ROOT)}` (with); they differ in "
+    def shown(path: str) -> str:
+        p = Path(path).resolve()
+        return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else p.name
+
+    lines = [f"- configs: `{shown(args.config)}` with clutter off (without) and `{shown(args.clutter_config or args.config)}` "
+             f"with clutter on (with); they differ in "
              + "; ".join(_differences(configs["without"], configs["with"])),
              f"- {n} samples of each, alternated ABAB/BABA in one warm Blender session; device {device}", "",
              "| variant | crops/s | s/crop (median) | visible px (median) |", "|---|---|---|---|"]

@@ -4,8 +4,9 @@
     .venv/bin/python benchmarks/bench_clutter_training.py --views 4 --max-steps 60   # a quick setting
 
 1. Renders (or reuses: complete shards of the same config are kept) a cluttered synthetic set from
-   ``--config`` (default configs/clutter.yaml) with ``--views`` views per object, ``--holdout`` objects held out
-   whole (split ``test_objects``) and 20 % of the views of the others (``val``): the held-out cluttered set.
+   ``--config`` (default configs/default.yaml, clutter on) with ``--views`` views per object, ``--holdout``
+   objects held out whole (split ``test_objects``) and 20 % of the views of the others (``val``): the held-out
+   cluttered set.
 2. Trains two DS networks from random initialisation on the CPU with the ``small-data`` preset (ResNet-18
    U-Net, augmentation, cosine decay), identical but for ``mask_input``: ``visible`` (the paper's silhouette)
    and ``amodal`` (the whole object, occluded part included).
@@ -88,7 +89,7 @@ def evaluate(ckpt: Path, data: Path, split: str, above: float) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--config", default=str(ROOT / "configs/clutter.yaml"))
+    p.add_argument("--config", default=str(ROOT / "configs/default.yaml"))
     p.add_argument("--out", default=str(ROOT / "out/bench-clutter-training"))
     p.add_argument("--views", type=int, default=24, help="views per object (default 24)")
     p.add_argument("--holdout", nargs="+", default=["tomato_soup_can", "mustard_bottle"])

@@ -3,13 +3,14 @@
 # context, as in YCB-Video's tabletop frames. Every sample stores amodal_mask and occluded_fraction beside the
 # visible mask, and the distractors' names and poses in params["distractors"]. The crop is the target's whole
 # (amodal) silhouette. The camera looks from above the plane (elevation > 0). Throughput against the default:
-# BENCHMARKS.md, "Clutter throughput" (benchmarks/bench_clutter.py).
+# BENCHMARKS.md, "Clutter throughput" (benchmarks/bench_clutter.py): about 45 % lower, so the
+# default config (configs/default.yaml) has clutter without the plane.
 name: embedded-clutter
 seed: 0
 objects: {type: embedded}
 views_per_object: 10
 image: {width: 640, height: 480, intrinsics: nyu}
-camera: {elevation_deg: [5.0, 60.0]}
+camera: {elevation_deg: [10.0, 60.0]}
 background: {type: procedural, count: 32, holes: true}
 crop: {width: 128, height: 96}
 render: {samples: 16, denoise: true, region: crop}
