@@ -191,11 +191,14 @@ class SyntheticDataset:
             self._meshes[object_id] = (np.asarray(m.vertices), np.asarray(m.bounds).mean(axis=0))
         return self._meshes[object_id]
 
-    def scene(self, p: plan.SamplePlan, placement: clutter_geometry.Placement | None = None) -> Scene:
+    def scene(self, p: plan.SamplePlan, placement: clutter_geometry.Placement | None = None,
+              region: tuple | None = None) -> Scene:
         """The render scene of a planned sample; the render region is the target's projected box.
 
         With a clutter ``placement`` the target takes its pose from it (a resting pose on a support plane) and
-        the distractors follow it, then the support plane, so the target keeps instance id 1.
+        the distractors follow it, then the support plane, so the target keeps instance id 1; the region is then
+        the 4:3 crop box of the target's projected box, since the crop shows what lies around the target too.
+        ``region`` (x0, y0, x1, y1) px overrides the region (crop mode only).
         """
         model = self.objects[p.object_id]
         verts, centre = self._mesh_info(p.object_id)
@@ -205,11 +208,15 @@ class SyntheticDataset:
             centring = np.eye(4)
             centring[:3, 3] = -centre
             world_from_object = p.world_from_object @ centring
-        region = None
-        if self.config["render"]["region"] == "crop":
+        if self.config["render"]["region"] != "crop":
+            region = None
+        elif region is None:
             cam_pts = transform_points(invert_rigid(p.world_from_camera, "world_from_camera") @ world_from_object, verts)
             # The silhouette lies inside the projected vertices' box; +1 px covers pixel-centre rounding.
             region = projected_box(self.K, cam_pts, self.width, self.height, pad=1) or (0, 0, 1, 1)
+            if placement is not None:
+                box = crop.crop_box_4x3(tuple(float(v) for v in region), self.config["crop"]["margin"])
+                region = crop.render_region(box, self.width, self.height) or region
         r = self.config["render"]
         # Amodal masks (clutter) and the solid intervals (layers > 1) come from the renderer's all-hits data
         # render; without them the data render is the first-exit one, as before.
@@ -279,10 +286,12 @@ class SyntheticDataset:
                 "held_out_objects": sorted(self.objects[i].name for i in self.held_out)}
 
 
-def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, timings: dict):
-    """Render the scene of plan ``p`` (with a clutter ``placement`` or None): (scene, result, full-frame arrays)."""
+def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, timings: dict,
+                 region: tuple | None = None):
+    """Render the scene of plan ``p`` (with a clutter ``placement`` or None, over ``region`` or the default one):
+    (scene, result, full-frame arrays)."""
     t = time.perf_counter()
-    scene = ds.scene(p, placement)
+    scene = ds.scene(p, placement, region)
     timings["plan"] += time.perf_counter() - t
     result = renderer.render(scene)
     ds.note(result.warnings)
@@ -305,13 +314,17 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     lo, hi = cl["occlusion"] if cl["enabled"] else (0.0, 1.0)
     best, best_miss = None, None
     for attempt in range(MAX_VIEW_ATTEMPTS):
+        t = time.perf_counter()
         p = ds.plan(index, attempt)
+        timings["plan"] += time.perf_counter() - t
         for render_attempt in range(cl["render_attempts"] if cl["enabled"] else 1):
             placement = None
             if cl["enabled"]:
                 t = time.perf_counter()
                 placement = ds.clutter(p, render_attempt)
                 timings["clutter_plan"] += time.perf_counter() - t
+                if not placement.camera_above:  # jitter or roll took the camera under the support plane
+                    break
             scene, result, full = _render_view(ds, renderer, p, placement, timings)
             silhouette = full["instance"] == 1
             if silhouette.sum() < ds.config["min_visible_px"]:
@@ -329,15 +342,25 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     if best is None:
         raise RuntimeError(f"sample {index}: object {ds.objects[ds.plan(index).object_id].name} shows fewer than "
                            f"{ds.config['min_visible_px']} px in {MAX_VIEW_ATTEMPTS} views; "
-                           f"lower camera.distance_m or min_visible_px")
+                           f"lower camera.distance_m or min_visible_px"
+                           + (" (or raise camera.elevation_deg above the support plane)" if cl["enabled"] else ""))
     attempt, render_attempt, p, placement, scene, result, full, silhouette, amodal, occluded = best
     if best_miss > 0.0:
         ds.note([f"clutter: occluded fraction outside clutter.occlusion [{lo}, {hi}] after "
                  f"{cl['render_attempts']} placements (nearest kept)"])
-    t = time.perf_counter()
     # The crop is the target's whole silhouette (amodal), so its occluded part stays inside the crop; without
     # clutter that is the visible silhouette, as before.
     box = crop.crop_box_4x3(amodal, ds.config["crop"]["margin"])
+    if cl["enabled"] and ds.config["render"]["region"] == "crop":
+        need = crop.render_region(box, ds.width, ds.height)
+        x0, y0, x1, y1 = result.crop
+        if need is not None and not (need[0] >= x0 and need[1] >= y0 and need[2] <= x1 and need[3] <= y1):
+            # The crop of the amodal silhouette reaches past the region drawn from the projected box (a thin
+            # silhouette near its edge): render the same scene again over both, so the crop's context is whole.
+            region = (min(need[0], x0), min(need[1], y0), max(need[2], x1), max(need[3], y1))
+            scene, result, full = _render_view(ds, renderer, p, placement, timings, region)
+            silhouette, amodal = full["instance"] == 1, full["amodal"][0] > 0
+    t = time.perf_counter()
     if ds.backgrounds is not None:
         bg_rgb, bg_depth, bg_id = ds.background(p.background_id)
     else:
@@ -346,8 +369,13 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         bg_id = None
     c = ds.config["compose"]
     # Distractors and the support plane are rendered objects too: they keep their depth, and the background is
-    # moved behind all of them.
-    rendered = full["instance"] > 0
+    # moved behind all of them within the crop (what lies outside it, e.g. the plane's far edge, does not count,
+    # so a crop-region render and a full-frame one give the same crop).
+    rendered = silhouette
+    if cl["enabled"]:
+        rendered = np.zeros_like(silhouette)
+        x0, y0, x1, y1 = crop.render_region(box, ds.width, ds.height) or (0, 0, 0, 0)
+        rendered[y0:y1, x0:x1] = full["instance"][y0:y1, x0:x1] > 0
     rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], rendered, bg_rgb, bg_depth,
                                           region=box, min_gap_m=c["min_gap_m"])
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:

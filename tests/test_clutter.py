@@ -216,3 +216,21 @@ def test_validator_catches_corrupted_rendered_cluttered_shards(cluttered, tmp_pa
     assert any("'mask' 1 where 'amodal_mask' is 0 in samples [0]" in p for p in problems), problems
     assert any("'layers' entry > exit in samples [1]" in p for p in problems), problems
     assert any("'amodal_mask': data differ from the content checksum" in p for p in problems), problems
+
+
+@pytest.mark.blender
+def test_cluttered_crops_match_full_frame_renders(cluttered, renderer):
+    """The render region covers the whole crop, so distractors and the plane beside the target are not cut off."""
+    _, cfg, _ = cluttered
+    full_cfg = json.loads(json.dumps(cfg))
+    full_cfg["render"]["region"] = "full"
+    ds_crop, ds_full = synthetic.SyntheticDataset(cfg), synthetic.SyntheticDataset(full_cfg)
+    for index in range(ds_crop.num_samples):
+        a = synthetic.render_sample(ds_crop, renderer, index)
+        b = synthetic.render_sample(ds_full, renderer, index)
+        np.testing.assert_array_equal(a["crop_box"], b["crop_box"])
+        for key in ("mask", "amodal_mask"):
+            np.testing.assert_array_equal(a[key], b[key])
+        np.testing.assert_allclose(a["depth"], b["depth"], atol=1e-5)
+        np.testing.assert_allclose(a["layers"], b["layers"], atol=1e-5)
+        assert np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).mean() < 3.0, index
