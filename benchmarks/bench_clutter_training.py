@@ -4,7 +4,8 @@
     .venv/bin/python benchmarks/bench_clutter_training.py --views 4 --max-steps 60   # a quick setting
 
 1. Renders (or reuses: complete shards of the same config are kept) a cluttered synthetic set from
-   ``--config`` (default configs/default.yaml, clutter on) with ``--views`` views per object, ``--holdout``
+   ``--config`` (default configs/default.yaml) with its clutter section on (1-3 distractors, 0-60 % occlusion,
+   no support plane unless the config asks for one), ``--views`` views per object, ``--holdout``
    objects held out whole (split ``test_objects``) and 20 % of the views of the others (``val``): the held-out
    cluttered set.
 2. Trains two DS networks from random initialisation on the CPU with the ``small-data`` preset (ResNet-18
@@ -38,7 +39,8 @@ def render(config_path: Path, out: Path, views: int, holdout: list[str], size: t
     from xsection_toolkit.dataset_spec.config import load_config
     from xsection_toolkit.pipelines import synthetic
 
-    config = load_config(config_path, {"views_per_object": views, "validation_fraction": 0.2,
+    config = load_config(config_path, {"clutter": {"enabled": True}, "views_per_object": views,
+                                       "validation_fraction": 0.2,
                                        "holdout_objects": holdout, "samples_per_shard": 12,
                                        "image": {"width": size[0], "height": size[1]}})
     synthetic.run(config, out, progress=True)

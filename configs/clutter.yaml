@@ -2,9 +2,9 @@
 # around and in front of each target, on a support plane, so that the target is 0-60 % occluded and seen with
 # context, as in YCB-Video's tabletop frames. Every sample stores amodal_mask and occluded_fraction beside the
 # visible mask, and the distractors' names and poses in params["distractors"]. The crop is the target's whole
-# (amodal) silhouette. The camera looks from above the plane (elevation > 0). Throughput against the default:
-# BENCHMARKS.md, "Clutter throughput" (benchmarks/bench_clutter.py): about 45 % lower, so the
-# default config (configs/default.yaml) has clutter without the plane.
+# (amodal) silhouette. The camera looks from above the plane (elevation > 0). Clutter costs more than the 30 %
+# of throughput that would put it in configs/default.yaml (BENCHMARKS.md, "Clutter throughput": 34 % without
+# the plane, 59 % with it), so this documented config turns it on; `make dataset-clutter` renders it.
 name: embedded-clutter
 seed: 0
 objects: {type: embedded}
