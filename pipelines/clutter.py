@@ -103,6 +103,8 @@ class Placement:
     distractors : list of (source object id, (4, 4) world_from_object, material dict).
     plane_z : float or None, height of the support plane's top (m).
     estimate : float, projected occluded fraction of the target in [0, 1].
+    camera_above : bool, False when the view's camera is not above the support plane (``MIN_CAMERA_CLEARANCE_M``):
+        such a view cannot show the target on the plane and is drawn again.
     """
 
     target_pose: np.ndarray
@@ -110,6 +112,7 @@ class Placement:
     plane_z: float | None = None
     estimate: float = 0.0
     plane_hue: float = 0.0
+    camera_above: bool = True
 
 
 def place(draw: ClutterDraw, target_pose: np.ndarray, target: MeshInfo, sources: list[MeshInfo],
@@ -135,7 +138,8 @@ def place(draw: ClutterDraw, target_pose: np.ndarray, target: MeshInfo, sources:
     to_cam = eye / dist
     x_c, y_c = world_from_camera[:3, 0], world_from_camera[:3, 1]
     spheres = [(np.zeros(2 if support_plane else 3), r_t)]
-    out = Placement(pose_t, [], plane_z, 0.0, draw.plane_hue)
+    out = Placement(pose_t, [], plane_z, 0.0, draw.plane_hue,
+                    plane_z is None or bool(eye[2] > plane_z + MIN_CAMERA_CLEARANCE_M))
     for d in draw.distractors:
         sid = min(int(d.object_u * len(sources)), len(sources) - 1)
         info = sources[sid]

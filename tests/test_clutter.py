@@ -234,3 +234,17 @@ def test_cluttered_crops_match_full_frame_renders(cluttered, renderer):
         np.testing.assert_allclose(a["depth"], b["depth"], atol=1e-5)
         np.testing.assert_allclose(a["layers"], b["layers"], atol=1e-5)
         assert np.abs(a["rgb"].astype(int) - b["rgb"].astype(int)).mean() < 3.0, index
+
+
+def test_a_camera_under_the_support_plane_is_a_view_to_draw_again(tmp_path):
+    from xsection_toolkit.dataset_spec.camera import look_at
+
+    cfg = config(tmp_path, clutter={**CLUTTER, "support_plane": True})
+    ds = synthetic.SyntheticDataset(cfg)
+    p = ds.plan(0)
+    draw = plan.plan_clutter(cfg, 0, 0, 0, 0)
+    target = ds.placement_info("target", p.object_id)
+    sources = [ds.placement_info("distractor", i) for i in range(len(ds.distractor_objects))]
+    above = clutter.place(draw, p.world_from_object, target, sources, look_at(np.array([0.5, 0, 0.3]), np.zeros(3)), True)
+    below = clutter.place(draw, p.world_from_object, target, sources, look_at(np.array([0.5, 0, -0.3]), np.zeros(3)), True)
+    assert above.camera_above and not below.camera_above
