@@ -9,7 +9,7 @@ DATASET ?= $(OUT)/dataset
 # (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-fusion-layers demo validate preview addon clean
+.PHONY: help setup dataset dataset-clutter dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-fusion-layers bench-clutter-training demo validate preview addon clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -24,6 +24,8 @@ help:
 	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
 	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
 	@echo "make bench-fusion-layers  cluttered tabletop with a mug and a bowl: DF, first-layer and L-layer fusion"
+	@echo "make dataset-clutter  the embedded default with distractors (configs/clutter.yaml) into $(OUT)/dataset-clutter"
+	@echo "make bench-clutter-training  train with visible vs amodal silhouettes, evaluate on held-out cluttered crops (long)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -38,6 +40,10 @@ setup: $(STAMP)
 dataset: $(STAMP)
 	$(BIN)/xsection dataset --config configs/default.yaml --out $(OUT)/dataset --workers $(WORKERS) --preview
 	$(BIN)/xsection validate $(OUT)/dataset
+
+dataset-clutter: $(STAMP)
+	$(BIN)/xsection dataset --config configs/clutter.yaml --out $(OUT)/dataset-clutter --workers $(WORKERS) --preview
+	$(BIN)/xsection validate $(OUT)/dataset-clutter
 
 YCBV_ROOT ?=
 dataset-ycbv: $(STAMP)
@@ -80,6 +86,10 @@ bench-learning: $(STAMP)
 # A few minutes on 2 cores: renders a 24-frame 320x240 orbit with layers: 4 and fuses it 5 ways under 2 rules.
 bench-fusion-layers: $(STAMP)
 	$(BIN)/python benchmarks/bench_fusion_layers.py --out $(OUT)/bench-fusion-layers
+
+# Not part of `make bench`: renders a cluttered set and trains two networks (about an hour or more on 2 cores).
+bench-clutter-training: $(STAMP)
+	$(BIN)/python benchmarks/bench_clutter_training.py --out $(OUT)/bench-clutter-training
 
 clean:
 	rm -rf $(OUT)
