@@ -488,3 +488,36 @@ def test_training_with_amodal_mask_input_is_recorded_and_evaluated_alike(toy, cl
     with pytest.raises(ValueError, match="mask_input='amodal'"):
         train(_cfg(toy, tmp_path / "ft", backbone=None, inputs=None, mask_input="visible",
                    init_from=str(tmp_path / "amodal" / "best.pt"), max_steps=1))
+
+
+def test_predict_feeds_an_amodal_model_its_amodal_silhouette_and_pastes_on_the_visible_one(tmp_path):
+    """A model trained with --mask-input amodal, given visible masks only, would see another input: an error."""
+    seen = []
+
+    class Recorder(_StubModel):
+        mask_input = "amodal"
+
+        def forward(self, x):
+            seen.append(x[:, 1].detach().numpy().copy())
+            return super().forward(x)
+
+    H, W = 120, 160
+    depth = np.full((H, W), 1.0, np.float32)
+    whole = np.zeros((H, W), bool)
+    whole[40:80, 20:140] = True
+    visible = whole.copy()
+    visible[:, 80:] = False  # its right half hidden by an occluder
+    with pytest.raises(ValueError, match="trained on amodal silhouettes"):
+        predict_frame(Recorder(), None, depth, {1: visible}, min_pixels=1)
+    out = predict_frame(Recorder(), None, depth, {1: visible}, min_pixels=1, amodal_masks={1: whole})
+    x0, y0, x1, y1 = out.boxes[1]
+    assert x1 - x0 == pytest.approx(120)  # the crop box is the whole silhouette's (the visible one's: 60), as in training
+    mask_channel = seen[-1][0]
+    assert mask_channel[:, mask_channel.shape[1] * 3 // 4].max() > 0  # the hidden half is in the input
+    assert (out.thickness[visible] > 0).all() and (out.thickness[~visible] == 0).all()  # pasted on the visible mask
+    from xsection_toolkit.trainer.predict import amodal_masks_from_frame
+
+    frame = {"amodal": np.stack([whole, visible]).astype(np.uint8)}
+    masks = amodal_masks_from_frame(frame)
+    assert sorted(masks) == [1, 2] and np.array_equal(masks[1], whole)
+    assert amodal_masks_from_frame({}) is None

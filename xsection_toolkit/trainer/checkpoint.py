@@ -72,4 +72,6 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> t
         raise ValueError(f"{path}: field 'depth_scale' is {ckpt['depth_scale']}, this preprocessing uses {DEPTH_SCALE}")
     model = XSectionNet(pretrained=None, **ckpt["model_config"])
     model.load_state_dict(ckpt["model"])
+    # The silhouette the network was trained on ("visible" mask or "amodal"); predict_frame must feed the same.
+    model.mask_input = ckpt["config"].get("mask_input") or "visible"
     return model.to(device).eval(), ckpt

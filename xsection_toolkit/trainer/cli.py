@@ -218,7 +218,7 @@ def predict_run(args: argparse.Namespace) -> int:
     from xsection_toolkit.dataset_spec.preview import write_png
 
     from .checkpoint import load_model
-    from .predict import load_frame, masks_from_instance, predict_frame, save_prediction
+    from .predict import amodal_masks_from_frame, load_frame, masks_from_instance, predict_frame, save_prediction
     from .train import pick_device
 
     device = pick_device(args.device)
@@ -232,7 +232,7 @@ def predict_run(args: argparse.Namespace) -> int:
         frame = load_frame(f)
         pred = predict_frame(model, frame.get("rgb"), frame["depth"], masks_from_instance(frame["instance"], args.ids),
                              inpaint=args.inpaint, min_pixels=args.min_pixels, device=device, imagenet_norm=norm,
-                             margin=margin)
+                             margin=margin, amodal_masks=amodal_masks_from_frame(frame, args.ids))
         save_prediction(out / f"{f.stem}.npz", pred, frame.get("K"))
         write_png(out / f"{f.stem}.png", prediction_image(frame.get("rgb"), pred.thickness))
     print(f"wrote {len(files)} thickness map(s) and PNG(s) to {out}")

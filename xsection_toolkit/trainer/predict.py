@@ -74,8 +74,8 @@ class FramePrediction:
 
 def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mapping[int, np.ndarray] | None = None,
                   boxes: Mapping[int, tuple] | None = None, inpaint: bool = True, crop_size: tuple[int, int] = CROP_SIZE,
-                  min_pixels: int = 20, device=None, imagenet_norm: bool = False, margin: float = 1.0
-                  ) -> FramePrediction:
+                  min_pixels: int = 20, device=None, imagenet_norm: bool = False, margin: float = 1.0,
+                  amodal_masks: Mapping[int, np.ndarray] | None = None) -> FramePrediction:
     """Thickness for every object of one RGB-D frame.
 
     Parameters
@@ -91,6 +91,9 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     min_pixels : objects with fewer mask pixels are skipped
     margin : crop box growth factor of ``xsection_toolkit.dataset_spec.crop.crop_box_4x3``; use the training data's
         (``checkpoint["crop_margin"]``)
+    amodal_masks : id -> (H, W) bool whole (unoccluded) silhouettes, required by a model trained with
+        ``--mask-input amodal`` (``model.mask_input``): they are its silhouette input and crop box, while the
+        visible ``masks`` still decide where the prediction is pasted
 
     Returns
     -------
@@ -107,20 +110,32 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
             m = np.zeros((H, W), bool)
             m[max(int(round(y0)), 0):int(round(y1)), max(int(round(x0)), 0):int(round(x1))] = True
             masks[i] = m
+    mask_input = getattr(model, "mask_input", "visible")
+    if mask_input == "amodal" and amodal_masks is None:
+        raise ValueError("predict_frame: the model was trained on amodal silhouettes (--mask-input amodal); give "
+                         "amodal_masks (the render's 'amodal' pass); visible masks would be a different input")
     filled = inpaint_depth(depth) if inpaint else depth
-    ids, crops_d, crops_m, crops_c, crop_boxes, keys = [], [], [], [], {}, []
+    ids, crops_d, crops_m, crops_in, crops_c, crop_boxes, keys = [], [], [], [], [], {}, []
     for i, m in masks.items():
         m = np.asarray(m, bool)
         if m.shape != (H, W):
             raise ValueError(f"predict_frame: mask {i} has shape {m.shape}, depth has {(H, W)}")
         if m.sum() < min_pixels:
             continue
-        box = crop_box_4x3(m if boxes is None or i not in boxes else tuple(float(v) for v in boxes[i]), margin)
+        silhouette = m
+        if mask_input == "amodal":
+            if i not in amodal_masks:
+                raise ValueError(f"predict_frame: no amodal mask for object {i} (have {sorted(amodal_masks)})")
+            silhouette = np.asarray(amodal_masks[i], bool) | m
+        box = crop_box_4x3(silhouette if boxes is None or i not in boxes else tuple(float(v) for v in boxes[i]), margin)
         crop_boxes[i] = tuple(float(v) for v in box)
         ids.append(i)
-        c = crop_object(box, crop_size, m, rgb=None if rgb is None else np.asarray(rgb, np.uint8), depth=filled)
+        c = crop_object(box, crop_size, m, rgb=None if rgb is None else np.asarray(rgb, np.uint8), depth=filled,
+                        amodal=silhouette if silhouette is not m else None)
         crops_d.append(c["depth"])
         crops_m.append(c["mask"])
+        if "amodal_mask" in c:
+            crops_in.append(c["amodal_mask"])
         if rgb is not None:
             crops_c.append(c["rgb"])
         valid = m & (filled > 0)
@@ -131,7 +146,7 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         return FramePrediction(thickness, owner, sigma=sigma)
     if model.inputs == "rgbd" and rgb is None:
         raise ValueError("predict_frame: an rgbd model needs rgb")
-    pred, pred_sigma = predict_crops(model, np.stack(crops_d), np.stack(crops_m),
+    pred, pred_sigma = predict_crops(model, np.stack(crops_d), np.stack(crops_in or crops_m),
                                      np.stack(crops_c) if crops_c else None, inpaint=False, device=device,
                                      imagenet_norm=imagenet_norm, with_sigma=True)
     # Far to near, so nearer objects overwrite farther ones where masks overlap.
@@ -163,6 +178,15 @@ def load_frame(path: str | os.PathLike) -> dict:
     if "rgb" in data and data["rgb"].shape != (*data["depth"].shape, 3):
         raise ValueError(f"{path}: field 'rgb' has shape {data['rgb'].shape}, expected {(*data['depth'].shape, 3)}")
     return data
+
+
+def amodal_masks_from_frame(frame: Mapping, ids=None) -> dict[int, np.ndarray] | None:
+    """Id -> (H, W) bool whole silhouettes from a frame's ``amodal`` (N_objects, H, W) array (render-scene's
+    ``amodal`` pass: object ``i`` has instance id ``i + 1``), or None if the frame has none."""
+    if "amodal" not in frame:
+        return None
+    amodal = np.asarray(frame["amodal"])
+    return {i + 1: amodal[i] > 0 for i in range(len(amodal)) if ids is None or i + 1 in ids}
 
 
 def masks_from_instance(instance: np.ndarray, ids=None) -> dict[int, np.ndarray]:
