@@ -40,6 +40,7 @@ accounting_answers() { sacct --noheader -X --starttime now >/dev/null 2>&1; }
 up_as_asked() {
   case "$(node_state)" in idle|mixed|allocated) ;; *) return 1 ;; esac
   [ "$(running_storage)" = "$storage" ] || return 1
+  [ "$(scontrol show config 2>/dev/null | awk '$1 == "KillWait" {print $3}')" = 5 ] || return 1  # older slurm.conf
   [ "$accounting" = 0 ] || accounting_answers
 }
 wait_for() {  # wait_for SECONDS COMMAND...: poll once a second until the command succeeds
@@ -100,6 +101,9 @@ SelectType=select/cons_tres
 SelectTypeParameters=CR_Core
 ReturnToService=2
 MpiDefault=none
+# A cancelled step gets SIGTERM, then SIGKILL this many seconds later (default 30): short, so that a task
+# killed hard (the cluster tests) dies at once on any machine instead of finishing its work in the grace time.
+KillWait=5
 ${acct_conf}
 NodeName=${host} CPUs=${cpus} RealMemory=${mem} State=UNKNOWN
 PartitionName=main Nodes=${host} Default=YES MaxTime=INFINITE State=UP OverSubscribe=YES

@@ -103,7 +103,8 @@ def test_slurm_array_job_renders_the_same_shards_as_a_local_run(cluster, tmp_pat
 
 def test_a_task_killed_hard_ends_the_wait_with_a_message_and_a_rerun_finishes(cluster, tmp_path):
     # 3 shards of 4 samples at 128 spp: task 0 renders shards 0 and 2, task 1 shard 1. SLURM's kill sends SIGTERM
-    # first (which submitit's tasks ignore) and SIGKILL KillWait (30 s) later, so task 0 has more work than that.
+    # first (which submitit's tasks ignore) and SIGKILL KillWait later: scripts/slurm-up.sh sets it to 5 s (the
+    # default 30 s let an idle machine finish task 0's 8 samples before the SIGKILL), far below task 0's work.
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump({"objects": {"type": "embedded", "names": ["sugar_box", "tuna_fish_can"]},
                                    "views_per_object": 6, "samples_per_shard": 4, "image": {"width": 640, "height": 480},

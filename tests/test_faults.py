@@ -473,20 +473,31 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging_and_the_rerun_finishes
     import signal
     import time
 
-    cfg = write_config(tmp_path, views_per_object=4, render={"samples": 16, "denoise": False})
+    # Enough work that the run cannot end between the first rendered sample and the kill, on an idle machine too.
+    cfg = write_config(tmp_path, views_per_object=12, render={"samples": 128, "denoise": False})
     out = tmp_path / "out"
     parent = subprocess.Popen([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(cfg),
                                "--out", str(out), "--workers", "2", "--quiet"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
+    deadline = time.time() + 180
     workers: list[int] = []
+
+    def rendered() -> int:
+        done = 0
+        for f in (out / "progress").glob("worker-*.json"):
+            try:
+                done += int(json.loads(f.read_text()).get("done", 0))
+            except (OSError, ValueError):
+                pass  # a file being replaced
+        return done
+
     while time.time() < deadline and parent.poll() is None:
         workers = [c for c in _children(parent.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
-        if len(workers) >= 2:
+        if len(workers) >= 2 and rendered() >= 1:  # both up and rendering: the kill lands mid-run
             break
-        time.sleep(0.2)
+        time.sleep(0.1)
     assert parent.poll() is None and len(workers) >= 2, "the workers never started"
-    time.sleep(3)
+    assert rendered() < 12, "the run ended before a worker could be killed"
     os.kill(workers[0], signal.SIGKILL)
     try:
         _, err = parent.communicate(timeout=120)
@@ -498,4 +509,4 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging_and_the_rerun_finishes
     r = xsection("dataset", "--config", str(cfg), "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
     result = validate_dataset(out)
-    assert result.ok and result.samples == 4, result.problems
+    assert result.ok and result.samples == 12, result.problems
