@@ -43,6 +43,10 @@ from .nodegraph import build_material, graph_aovs, load_graph
 
 DATA_FILTER_WIDTH_PX = 0.01
 MAX_CACHED_MESHES = 64
+
+
+class RenderError(RuntimeError):
+    """A render call that did not produce its image (cancelled, or the file not written)."""
 # Transparent bounces of the all-hits render: the ray must reach every object behind any number of walls.
 HITS_MAX_TRANSPARENT_BOUNCES = 1024
 # Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
@@ -564,8 +568,15 @@ class BlenderRenderer:
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)
+        # The file of the previous view must never be read as this one's: a cancelled render or a failed write
+        # leaves it in place, with the same size, and would pass every later check.
+        path.unlink(missing_ok=True)
         with _quiet_stdout():
-            bpy.ops.render.render(write_still=True)
+            status = _render_still()
+        if status != {"FINISHED"} or not path.is_file():
+            raise RenderError(f"{scene.source}: the {kind} render of view {self.views_rendered} ended "
+                              f"{sorted(status)} and {'wrote' if path.is_file() else 'did not write'} {path}; "
+                              f"nothing of it is used")
         if multilayer:
             pixels = _read_exr_layers(path)
             got = next(iter(pixels.values())).shape
@@ -613,6 +624,11 @@ class BlenderRenderer:
 
 
 # -- helpers -----------------------------------------------------------------------------------------
+
+def _render_still() -> set:
+    """Render the scene to ``render.filepath``; Blender's operator status (``{"FINISHED"}`` when it wrote it)."""
+    return bpy.ops.render.render(write_still=True)
+
 
 @contextlib.contextmanager
 def _quiet_stdout():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import gc
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -338,6 +339,40 @@ def test_a_mesh_file_rewritten_in_place_is_reloaded(renderer, tmp_path):
         depth = renderer.render(_depth_only(K, (64, 48), [(path, np.eye(4))], "rewrite")).depth
         want = raycast([box], K, 64, 48, np.eye(4), thickness=False).depth
         assert np.abs(depth - want).max() < 1e-4, f"box of {size} m rendered as the file's previous content"
+
+
+@pytest.mark.parametrize("failure", ["cancelled", "no file"])
+def test_a_render_that_writes_no_image_raises_instead_of_returning_the_previous_view(renderer, tmp_path,
+                                                                                      monkeypatch, failure):
+    """Each pass is read back from the same file name: a cancelled render or a failed write would leave the
+    previous view's file there, same size, and it would be returned as this view's image."""
+    from xsection_toolkit.blender_addon import renderer as render_core
+
+    K = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    path = tmp_path / "box.ply"
+    box = trimesh.creation.box((0.05,) * 3)
+    box.apply_translation((0, 0, 0.5))
+    box.export(path)
+    first = renderer.render(_depth_only(K, (64, 48), [(path, np.eye(4))], "first")).depth
+    assert (first > 0).sum() > 50
+    moved = np.eye(4)
+    moved[0, 3] = 0.1
+    real = render_core._render_still
+    monkeypatch.setattr(render_core, "_render_still",
+                        (lambda: {"CANCELLED"}) if failure == "cancelled" else (lambda: (real(), _unlink_output())[0]))
+    with pytest.raises(render_core.RenderError, match="'moved'|moved: the data render"):
+        renderer.render(_depth_only(K, (64, 48), [(path, moved)], "moved"))
+    monkeypatch.undo()
+    again = renderer.render(_depth_only(K, (64, 48), [(path, moved)], "moved")).depth
+    want = raycast([box.copy().apply_transform(moved)], K, 64, 48, np.eye(4), thickness=False).depth
+    assert np.abs(again - want).max() < 1e-4
+
+
+def _unlink_output():
+    """What a failed image write looks like from outside: the render finished, its file is not there."""
+    import bpy
+
+    Path(bpy.context.scene.render.filepath).unlink(missing_ok=True)
 
 
 def test_mesh_cache_eviction_and_reuse_match_the_oracle(renderer, tmp_path, monkeypatch):
