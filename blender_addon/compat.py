@@ -84,6 +84,25 @@ def set_denoiser(cycles, quality: str, prefilter: str, guides: str) -> None:
     cycles.denoising_input_passes = DENOISE_GUIDES[guides]
 
 
+#: Cycles' sampling_pattern identifier of each lower-case name.
+SAMPLING_PATTERNS = {"auto": "AUTOMATIC", "tabulated_sobol": "TABULATED_SOBOL", "blue_noise": "BLUE_NOISE"}
+
+
+def set_sampling_pattern(cycles, pattern: str, where: str = "render.sampling_pattern") -> None:
+    """Cycles' sample sequence by lower-case name (auto | tabulated_sobol | blue_noise).
+
+    4.2 and 5.0 list these three outside the debug UI (the enum is built per call; ``bl_rna`` shows no items), and
+    the factory startup scene is versioned to TABULATED_SOBOL. Before 4.2 there is no blue noise: a pattern that
+    this Blender lacks raises ``ValueError`` naming ``where``.
+    """
+    if pattern not in SAMPLING_PATTERNS:
+        raise ValueError(f"{where}: unknown sampling pattern {pattern!r}; one of {', '.join(SAMPLING_PATTERNS)}")
+    try:
+        cycles.sampling_pattern = SAMPLING_PATTERNS[pattern]
+    except TypeError as exc:
+        raise ValueError(f"{where}: {pattern!r} is not available in Blender {bpy.app.version_string}") from exc
+
+
 DEVICES = ("auto", "cpu", "cuda", "optix")
 
 

@@ -549,6 +549,7 @@ class BlenderRenderer:
             if rs.adaptive_threshold > 0:
                 cyc.adaptive_threshold = rs.adaptive_threshold
             cyc.use_light_tree = rs.light_tree
+            compat.set_sampling_pattern(cyc, rs.sampling_pattern, f"{scene.source}: field 'render.sampling_pattern'")
             if rs.denoise:
                 compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:
@@ -561,6 +562,8 @@ class BlenderRenderer:
             # No light is sampled at 0 bounces, but with the light tree on Cycles rebuilds it over every
             # emissive triangle of the thickness shader each view: about 5x the whole data render's time here.
             cyc.use_light_tree = False
+            # One sample per pixel: the pattern only moves that sample inside the pixel; keep the classic one.
+            compat.set_sampling_pattern(cyc, "tabulated_sobol")
         cyc.seed = scene.render.seed
         path = self.workdir / f"{kind}.exr"
         sc.render.filepath = str(path)

@@ -40,7 +40,8 @@ DEFAULTS: dict[str, Any] = {
     # reference (BENCHMARKS.md, render quality); device "auto" takes a GPU when Cycles sees one.
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None, "device": "auto",
                "max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
-               "denoise_prefilter": "none", "denoise_guides": "albedo_normal", "layers": 1},
+               "denoise_prefilter": "none", "denoise_guides": "albedo_normal", "sampling_pattern": "tabulated_sobol",
+               "layers": 1},
     "samples_per_shard": 64,
     "validation_fraction": 0.1,
     # Whole objects held out (split "test_objects"): names, or a fraction drawn from the seed; none by default.

@@ -51,6 +51,8 @@ def _hashed_config(config: dict) -> dict:
         out.pop("clutter", None)
     if out.get("render", {}).get("layers", 1) == 1:
         out.get("render", {}).pop("layers", None)
+    if out.get("render", {}).get("sampling_pattern", "tabulated_sobol") == "tabulated_sobol":
+        out.get("render", {}).pop("sampling_pattern", None)
     return out
 
 
