@@ -62,6 +62,14 @@ VARIANTS: dict[str, dict] = {
     "none+bounces-2": {**LEGACY, "denoise_prefilter": "none", "max_bounces": 2},
     "none+guides-albedo": {**LEGACY, "denoise_prefilter": "none", "denoise_guides": "albedo"},
     "none+adaptive-0.02": {**LEGACY, "denoise_prefilter": "none", "adaptive_threshold": 0.02},
+    # On top of the config defaults: Cycles' sampling pattern, and fewer samples with it.
+    "auto-pattern": {"sampling_pattern": "auto"},
+    "blue-noise": {"sampling_pattern": "blue_noise"},
+    "blue-noise-spp-12": {"sampling_pattern": "blue_noise", "samples": 12},
+    "blue-noise-spp-10": {"sampling_pattern": "blue_noise", "samples": 10},
+    "blue-noise-spp-8": {"sampling_pattern": "blue_noise", "samples": 8},
+    "spp-12": {"samples": 12},
+    "spp-10": {"samples": 10},
 }
 #: The reference: many samples, no denoiser, the settings of commit a60285b.
 REFERENCE = {**LEGACY, "samples": REF_SAMPLES, "denoise": False}
@@ -96,8 +104,14 @@ def quality(images: list[np.ndarray], refs: list[tuple[np.ndarray, np.ndarray]])
 
 def reference_path(index: int, scene) -> Path:
     """Cache file of a crop's reference, keyed by what it shows (camera, objects, lights, seed, region)."""
-    d = scene.to_dict()
-    d["render"] = {k: d["render"][k] for k in ("seed", "crop", "world_color", "world_strength")}
+    r = scene.render
+    d = {"camera": [scene.camera.K.tolist(), scene.camera.width, scene.camera.height,
+                    np.asarray(scene.world_from_camera).tolist(), scene.clip_start, scene.clip_end],
+         "objects": [[str(o.mesh), np.asarray(o.world_from_object).tolist(), o.name,
+                      str(o.texture) if o.texture else None, o.material] for o in scene.objects],
+         "lights": [[li.type, np.asarray(li.position).tolist(), list(li.color), li.intensity, li.radius,
+                     None if li.target is None else np.asarray(li.target).tolist()] for li in scene.lights],
+         "render": [r.seed, list(r.crop) if r.crop else None, list(r.world_color), r.world_strength]}
     key = hashlib.sha256(json.dumps([d, REF_SAMPLES], sort_keys=True).encode()).hexdigest()
     return REF_DIR / f"{index:04d}_{key[:12]}.npz"
 
