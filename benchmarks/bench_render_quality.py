@@ -65,9 +65,11 @@ VARIANTS: dict[str, dict] = {
     # On top of the config defaults: Cycles' sampling pattern, and fewer samples with it.
     "auto-pattern": {"sampling_pattern": "auto"},
     "blue-noise": {"sampling_pattern": "blue_noise"},
+    "blue-noise-spp-14": {"sampling_pattern": "blue_noise", "samples": 14},
     "blue-noise-spp-12": {"sampling_pattern": "blue_noise", "samples": 12},
     "blue-noise-spp-10": {"sampling_pattern": "blue_noise", "samples": 10},
     "blue-noise-spp-8": {"sampling_pattern": "blue_noise", "samples": 8},
+    "spp-14": {"samples": 14},
     "spp-12": {"samples": 12},
     "spp-10": {"samples": 10},
 }
