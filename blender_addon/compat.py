@@ -91,9 +91,9 @@ SAMPLING_PATTERNS = {"auto": "AUTOMATIC", "tabulated_sobol": "TABULATED_SOBOL", 
 def set_sampling_pattern(cycles, pattern: str, where: str = "render.sampling_pattern") -> None:
     """Cycles' sample sequence by lower-case name (auto | tabulated_sobol | blue_noise).
 
-    4.2 and 5.0 list these three outside the debug UI (the enum is built per call; ``bl_rna`` shows no items), and
-    the factory startup scene is versioned to TABULATED_SOBOL. Before 4.2 there is no blue noise: a pattern that
-    this Blender lacks raises ``ValueError`` naming ``where``.
+    5.0.1 lists these three outside the debug UI (the enum is built per call; ``bl_rna`` shows no items), and its
+    factory startup scene is versioned to TABULATED_SOBOL. Blue noise came with 4.2: a pattern that this Blender
+    lacks raises ``ValueError`` naming ``where``.
     """
     if pattern not in SAMPLING_PATTERNS:
         raise ValueError(f"{where}: unknown sampling pattern {pattern!r}; one of {', '.join(SAMPLING_PATTERNS)}")
