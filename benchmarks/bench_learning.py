@@ -42,6 +42,9 @@ RUNS = {
     "rgbd-plain": {"inputs": "rgbd", "decoder": "plain"},
     "rgbd-unet": {"inputs": "rgbd", "decoder": "unet"},
     "ds-unet-laplace": {"inputs": "ds", "decoder": "unet", "uncertainty": "laplace"},
+    # Scale-free: relief and thickness in crop pixels, converted back to metres with each crop's pixel size.
+    "ds-scale-unet": {"inputs": "ds+scale", "decoder": "unet"},
+    "ds-scale-unet-laplace": {"inputs": "ds+scale", "decoder": "unet", "uncertainty": "laplace"},
 }
 DEFAULT_RUNS = ["ds-plain", "ds-unet", "rgbd-unet", "ds-unet-laplace"]
 METRIC_ROWS = (("rmse", "RMSE (m)"), ("rmse_log", "RMSE (log)"), ("abs_rel", "abs rel"), ("sq_rel", "sqr rel"))
@@ -102,7 +105,7 @@ def predict_sequence(ckpt: Path, sequence_dir: Path, out: Path, frames: int) -> 
     for i, f in enumerate(load_frames(sequence_dir, frames)):
         pred = predict_frame(model, f.get("rgb"), f["depth"], masks_from_instance(f["instance"], ids),
                              margin=float(ckpt_d.get("crop_margin", 1.0)),
-                             imagenet_norm=bool(ckpt_d["config"].get("imagenet_norm", False)))
+                             imagenet_norm=bool(ckpt_d["config"].get("imagenet_norm", False)), K=f["K"])
         save_prediction(out / f"{i:06d}.npz", pred, f["K"])
     return out
 
@@ -209,7 +212,7 @@ def main() -> int:
     from xsection_toolkit.experiments.fusion_eval import evaluate_sequence
 
     for n in args.fusion_runs:
-        if n not in args.runs or (RUNS[n]["inputs"] == "rgbd" and not args.tabletop_rgb):
+        if n not in args.runs or (RUNS[n]["inputs"].startswith("rgbd") and not args.tabletop_rgb):
             continue
         pred_dir = predict_sequence(out / "runs" / n / "best.pt", Path(args.tabletop), out / "tabletop-pred" / n,
                                     args.tabletop_frames)

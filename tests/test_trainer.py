@@ -22,7 +22,14 @@ from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, conca
 from xsection_toolkit.trainer.metrics import ThicknessMetrics, format_table, masked_l2, thickness_metrics  # noqa: E402
 from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
 from xsection_toolkit.trainer.predict import predict_frame  # noqa: E402
-from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, centre_depth, inpaint_depth, preprocess  # noqa: E402
+from xsection_toolkit.trainer.preprocess import (  # noqa: E402
+    DEPTH_SCALE,
+    SCALE_UNIT_PX,
+    centre_depth,
+    inpaint_depth,
+    pixel_size_m,
+    preprocess,
+)
 from xsection_toolkit.trainer.toydata import write_toy_dataset  # noqa: E402
 from xsection_toolkit.trainer.train import TrainConfig, seed_everything, train, validate  # noqa: E402
 
@@ -521,3 +528,91 @@ def test_predict_feeds_an_amodal_model_its_amodal_silhouette_and_pastes_on_the_v
     masks = amodal_masks_from_frame(frame)
     assert sorted(masks) == [1, 2] and np.array_equal(masks[1], whole)
     assert amodal_masks_from_frame({}) is None
+
+
+# -- scale-free inputs ("ds+scale") ------------------------------------------------------------------------
+def test_pixel_size_by_hand():
+    depth = np.zeros((2, 96, 128), np.float32)
+    depth[:, :10] = 3.0                      # background
+    depth[0, 40:50, 60:70] = 1.2             # object at 1.2 m
+    depth[1, 40:50, 60:70] = 0.0             # an object without depth: the crop's valid pixels decide
+    mask = np.zeros((2, 96, 128), np.uint8)
+    mask[:, 40:50, 60:70] = 1
+    K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
+    boxes = np.array([[100.0, 50, 356, 242], [0, 0, 128, 96]])   # 256 px wide -> crop focal 250; 128 -> 500
+    px = pixel_size_m(depth, mask, boxes, K, (128, 96))
+    np.testing.assert_allclose(px, [1.2 / 250, 3.0 / 500], rtol=1e-6)
+    with pytest.raises(ValueError, match="crop 0 has no valid depth"):
+        pixel_size_m(np.zeros((1, 96, 128), np.float32), mask[:1], boxes[:1], K, (128, 96))
+    with pytest.raises(ValueError, match="needs pixel_size"):
+        preprocess(depth[0], mask[0], inputs="ds+scale")
+
+
+def test_scale_free_input_is_the_same_for_a_twice_as_large_twice_as_far_object_and_the_output_doubles():
+    from xsection_toolkit.trainer.toydata import ellipsoid_crop
+
+    c = ellipsoid_crop(np.random.default_rng(4))
+    d1, m = c["depth"][None], c["mask"][None]
+    d2 = 2 * d1                                   # the whole scene scaled by 2 about the camera: the same image
+    box = np.array([[0.0, 0, 128, 96]])
+    p1, p2 = (pixel_size_m(d, m, box, c["K"], (128, 96)) for d in (d1, d2))
+    np.testing.assert_allclose(p2, 2 * p1, rtol=1e-6)
+    x1, x2 = (preprocess(d, m, inputs="ds+scale", pixel_size=p) for d, p in ((d1, p1), (d2, p2)))
+    np.testing.assert_allclose(x2[:, :2], x1[:, :2], atol=1e-5)           # relief in crop pixels, silhouette
+    np.testing.assert_allclose(x2[:, 2], 2 * x1[:, 2], rtol=1e-6)          # the pixel size channel (mm)
+    np.testing.assert_allclose(x1[:, 2], p1[0] * 1000, rtol=1e-6)
+    np.testing.assert_allclose(x1[0, 0], centre_depth(d1, m)[0] / (p1[0] * SCALE_UNIT_PX), rtol=1e-5, atol=1e-6)
+    metric1, metric2 = preprocess(d1, m), preprocess(d2, m)
+    assert np.abs(metric2[:, 0] - metric1[:, 0]).max() > 0.1            # the metric layout sees a different input
+    torch.manual_seed(0)
+    net = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder="unet", uncertainty="laplace").eval()
+    with torch.no_grad():
+        (t1, s1), (t2, s2) = (net.predict(torch.from_numpy(x)) for x in (x1, x2))
+    assert t1.abs().max() > 0
+    torch.testing.assert_close(t2, 2 * t1, rtol=1e-4, atol=1e-7)
+    torch.testing.assert_close(s2, 2 * s1, rtol=1e-4, atol=1e-7)
+    assert net.blend.in_channels == 2                                     # the size channel bypasses the network
+
+
+def test_scale_free_dataset_uses_each_crops_box_after_augmentation(toy):
+    from xsection_toolkit.trainer.augment import AugmentConfig
+
+    plain = ShardDataset(toy["train"], "train", "ds+scale")
+    raw = plain.read_raw([0, 1, 2])
+    x, t, m = plain.get_batch([0, 1, 2])
+    assert x.shape[1] == 3
+    for k in range(3):
+        sel = (raw["mask"][k] > 0) & (raw["depth"][k] > 0)
+        want = raw["depth"][k][sel].mean() / raw["K"][k][0, 0]             # toy crops: box = the frame
+        np.testing.assert_allclose(x[k, 2].numpy(), want * 1000, rtol=1e-5)
+    zoom_out = AugmentConfig(flip=0.0, box=1.0, box_shift=0.0, box_scale=(1.25, 1.25), depth_noise_at_1m=0.0,
+                             holes=0.0, silhouette=0.0, colour=0.0)
+    aug = ShardDataset(toy["train"], "train", "ds+scale", augment=zoom_out)
+    xa, _, _ = aug.get_batch([0, 1, 2])
+    # A 1.25x box drawn into the same 128x96 crop: each crop pixel covers 1.25x as much (up to the mean depth
+    # of the resampled silhouette, whose edge pixels are deeper: measured 1.274-1.279); without the box, 1.0.
+    np.testing.assert_allclose(xa[:, 2, 0, 0].numpy() / x[:, 2, 0, 0].numpy(), 1.25, rtol=0.04)
+
+
+def test_training_and_prediction_with_scale_free_inputs(toy, tmp_path):
+    from xsection_toolkit.trainer.toydata import ellipsoid_crop
+
+    seed_everything(0)
+    fresh = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder="unet")
+    v0 = validate(fresh, make_loader(ShardDataset(toy["val"], "val", "ds+scale"), batch_size=16, num_workers=0),
+                  torch.device("cpu"))["loss"]
+    s = train(_cfg(toy, tmp_path / "run", inputs="ds+scale", decoder="unet", max_steps=40))
+    assert s["best_val_loss"] < v0 / 3, (v0, s["best_val_loss"])
+    model, ck = ckpt_io.load_model(tmp_path / "run" / "best.pt")
+    assert model.inputs == "ds+scale" and ck["scale_unit_px"] == SCALE_UNIT_PX
+    c = ellipsoid_crop(np.random.default_rng(9))
+    frame_depth = np.zeros((240, 320), np.float32)
+    frame_depth[72:168, 96:224] = c["depth"]
+    mask = np.zeros((240, 320), bool)
+    mask[72:168, 96:224] = c["mask"] > 0
+    with pytest.raises(ValueError, match="intrinsics K"):
+        predict_frame(model, None, frame_depth, {1: mask})
+    K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+    pred = predict_frame(model, None, frame_depth, {1: mask}, K=K)
+    assert np.isfinite(pred.thickness).all() and (pred.thickness[mask] > 0).mean() > 0.9
+    assert not pred.thickness[~mask].any()

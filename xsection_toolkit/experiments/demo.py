@@ -90,7 +90,7 @@ def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
     for i, f in enumerate(tqdm(frames, desc="predict", unit="frame", disable=not cfg.progress)):
         path = pred_dir / f"{i:06d}.npz"
         if not path.exists():
-            pred = predict_frame(model, f.get("rgb"), f["depth"], masks_from_instance(f["instance"], object_ids))
+            pred = predict_frame(model, f.get("rgb"), f["depth"], masks_from_instance(f["instance"], object_ids), K=f["K"])
             save_prediction(path, pred, f["K"])
 
     # 5. fusion

@@ -323,7 +323,7 @@ def evaluate_ycbv_video(root: Path, video: int, out_dir: Path, checkpoint: Path 
             thickness = np.where(mask, r.thickness, 0.0).astype(np.float32)
             with_gt.add_frame(f.depth_m, f.K, f.world_from_camera, thickness, mask=mask, frame_id=fid)
             if with_pred is not None:
-                pred = predict_frame(model, f.rgb, f.depth_m, masks_from_instance(f.label)).thickness
+                pred = predict_frame(model, f.rgb, f.depth_m, masks_from_instance(f.label), K=f.K).thickness
                 with_pred.add_frame(f.depth_m, f.K, f.world_from_camera, np.where(mask, pred, 0.0).astype(np.float32),
                                     mask=mask, frame_id=fid)
     methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}

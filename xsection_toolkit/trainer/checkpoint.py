@@ -65,11 +65,14 @@ def load(path: str | os.PathLike, map_location="cpu") -> dict:
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[XSectionNet, dict]:
     """Rebuild the network of a checkpoint with its weights, in eval mode; returns (model, checkpoint dict)."""
-    from .preprocess import DEPTH_SCALE
+    from .preprocess import DEPTH_SCALE, SCALE_UNIT_PX
 
     ckpt = load(path)
     if ckpt.get("depth_scale", DEPTH_SCALE) != DEPTH_SCALE:
         raise ValueError(f"{path}: field 'depth_scale' is {ckpt['depth_scale']}, this preprocessing uses {DEPTH_SCALE}")
+    if ckpt.get("scale_unit_px", SCALE_UNIT_PX) != SCALE_UNIT_PX:
+        raise ValueError(f"{path}: field 'scale_unit_px' is {ckpt['scale_unit_px']}, this preprocessing uses "
+                         f"{SCALE_UNIT_PX}")
     model = XSectionNet(pretrained=None, **ckpt["model_config"])
     model.load_state_dict(ckpt["model"])
     # The silhouette the network was trained on ("visible" mask or "amodal"); predict_frame must feed the same.

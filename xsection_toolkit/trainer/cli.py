@@ -31,8 +31,10 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", help=f"run folder (default {d.out})")
     p.add_argument("--backbone", choices=("resnet18", "resnet34", "resnet50", "resnet101"),
                    help="ResNet encoder (default resnet50, or the --init-from checkpoint's)")
-    p.add_argument("--inputs", choices=("ds", "rgbd"), help="ds = depth + silhouette, rgbd = RGB + depth "
-                   "(default ds, or the --init-from checkpoint's)")
+    p.add_argument("--inputs", choices=("ds", "rgbd", "ds+scale", "rgbd+scale"),
+                   help="ds = depth + silhouette, rgbd = RGB + depth; '+scale': the same in crop pixels, the network "
+                        "predicts scale-free thickness converted to metres with each crop's pixel size (from its box "
+                        "and K) (default ds, or the --init-from checkpoint's)")
     p.add_argument("--mask-input", choices=("visible", "amodal"), help="silhouette the network sees: the visible "
                    "mask (default) or the amodal mask (the whole object, occluded part included; needs shards with "
                    "amodal_mask, i.e. a clutter dataset, and --inputs ds); eval uses the checkpoint's")
@@ -232,7 +234,7 @@ def predict_run(args: argparse.Namespace) -> int:
         frame = load_frame(f)
         pred = predict_frame(model, frame.get("rgb"), frame["depth"], masks_from_instance(frame["instance"], args.ids),
                              inpaint=args.inpaint, min_pixels=args.min_pixels, device=device, imagenet_norm=norm,
-                             margin=margin, amodal_masks=amodal_masks_from_frame(frame, args.ids))
+                             margin=margin, amodal_masks=amodal_masks_from_frame(frame, args.ids), K=frame.get("K"))
         save_prediction(out / f"{f.stem}.npz", pred, frame.get("K"))
         write_png(out / f"{f.stem}.png", prediction_image(frame.get("rgb"), pred.thickness))
     print(f"wrote {len(files)} thickness map(s) and PNG(s) to {out}")

@@ -20,7 +20,7 @@ from torch.utils.data import Dataset, Sampler
 
 from xsection_toolkit.dataset_spec import shards as spec
 
-from .preprocess import num_channels, preprocess
+from .preprocess import base_inputs, is_scaled, num_channels, pixel_size_m, preprocess
 
 #: The silhouettes the network can be given (ShardDataset ``mask_input``).
 MASK_INPUTS = ("visible", "amodal")
@@ -61,7 +61,7 @@ class ShardDataset(Dataset):
     ----------
     root : dataset folder (with ``manifest.json``), or a list of them (concatenated in order)
     split : ``"train"``, ``"val"`` or None (all samples)
-    inputs : ``"ds"`` or ``"rgbd"`` (see :mod:`xsection_toolkit.trainer.preprocess`)
+    inputs : ``"ds"``, ``"rgbd"`` or their ``"+scale"`` layouts (see :mod:`xsection_toolkit.trainer.preprocess`)
     inpaint : fill depth holes with Telea inpainting (test-time setting; False for training)
     imagenet_norm : ImageNet-normalise RGB (``rgbd`` only)
     augment : an :class:`~xsection_toolkit.trainer.augment.AugmentConfig` to augment every read (training only;
@@ -82,7 +82,7 @@ class ShardDataset(Dataset):
         num_channels(inputs)
         if mask_input not in MASK_INPUTS:
             raise ValueError(f"mask_input must be one of {MASK_INPUTS}, got {mask_input!r}")
-        if mask_input == "amodal" and inputs != "ds":
+        if mask_input == "amodal" and base_inputs(inputs) != "ds":
             raise ValueError(f"mask_input 'amodal' needs inputs 'ds' (inputs {inputs!r} has no silhouette channel)")
         self.mask_input = mask_input
         self.augment, self.augment_seed, self.epoch = augment, augment_seed, 0
@@ -149,9 +149,11 @@ class ShardDataset(Dataset):
         return len(self.rows)
 
     def _fields(self) -> tuple[str, ...]:
-        if self.inputs == "rgbd":
-            return ("rgb", "depth", "mask", "thickness")
-        return ("depth", "mask", "thickness") + (("amodal_mask",) if self.mask_input == "amodal" else ())
+        # The "+scale" layouts need each crop's box and intrinsics for its pixel size (image_size: to flip the box).
+        scale = ("crop_box", "K", "image_size") if is_scaled(self.inputs) else ()
+        if base_inputs(self.inputs) == "rgbd":
+            return ("rgb", "depth", "mask", "thickness") + scale
+        return ("depth", "mask", "thickness") + (("amodal_mask",) if self.mask_input == "amodal" else ()) + scale
 
     def read_raw(self, indices: Sequence[int], fields: Sequence[str] | None = None, alloc=None
                  ) -> dict[str, np.ndarray]:
@@ -208,8 +210,11 @@ class ShardDataset(Dataset):
 
             rng = np.random.default_rng([self.augment_seed, self.epoch, *(int(i) for i in indices)])
             mask_in = augment_batch(raw, rng, self.augment, key)["mask_in"]
+        # After augmentation: a jittered box changes the pixel size with the crop.
+        px = (pixel_size_m(raw["depth"], mask_in, raw["crop_box"], raw["K"], self.crop_size[::-1])
+              if is_scaled(self.inputs) else None)
         x = preprocess(raw["depth"], mask_in, raw.get("rgb"), inputs=self.inputs, inpaint=self.inpaint,
-                       imagenet_norm=self.imagenet_norm,
+                       imagenet_norm=self.imagenet_norm, pixel_size=px,
                        out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size), np.float32))
         t, m = (tensors[k] if k in tensors else torch.from_numpy(raw[k]) for k in ("thickness", "mask"))
         return torch.from_numpy(x) if "x" not in tensors else tensors["x"], t[:, None], m[:, None]

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .preprocess import num_channels
+from .preprocess import SCALE_UNIT_PX, base_inputs, is_scaled, num_channels
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights",
@@ -116,7 +116,10 @@ class XSectionNet(nn.Module):
     Parameters
     ----------
     backbone : ``"resnet18" | "resnet34" | "resnet50" | "resnet101"``
-    inputs : ``"ds"`` (depth + silhouette, 2 channels) or ``"rgbd"`` (RGB + depth, 4 channels)
+    inputs : ``"ds"`` (depth + silhouette, 2 channels) or ``"rgbd"`` (RGB + depth, 4 channels), or their
+        scale-free ``"+scale"`` layouts (``xsection_toolkit.trainer.preprocess``): the last channel (the crop's
+        pixel size, mm) bypasses the network, which predicts thickness (and log scale) in crop pixels; the outputs
+        are converted to metres with it
     pretrained : None or ``"none"`` (random), ``"imagenet"`` (torchvision weights, only if already in the torch hub cache), or a
         path to a torchvision ResNet state dict; random initialisation with a warning when not available
     decoder_channels : five decoder widths; default :func:`default_decoder_channels`
@@ -147,7 +150,8 @@ class XSectionNet(nn.Module):
         if len(self.decoder_channels) != 5:
             raise ValueError(f"decoder_channels needs 5 widths, got {self.decoder_channels}")
 
-        self.blend = nn.Conv2d(num_channels(inputs), 3, 3, padding=1)
+        self.scaled = is_scaled(inputs)
+        self.blend = nn.Conv2d(num_channels(base_inputs(inputs)), 3, 3, padding=1)
         resnet = getattr(tvm, backbone)(weights=None)
         self.weights_source = _load_encoder_weights(resnet, backbone, pretrained)
         self.encoder = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool,
@@ -161,7 +165,8 @@ class XSectionNet(nn.Module):
             # Start the log scale near a few millimetres, the order of the thickness errors, so the first steps
             # of the likelihood neither ignore nor explode on the residuals.
             with torch.no_grad():
-                self.decoder[-1].conv2.bias[1] = math.log(0.01)
+                # Scale-free outputs are in SCALE_UNIT_PX crop pixels (a few mm each at the default crops).
+                self.decoder[-1].conv2.bias[1] = math.log(0.3 if self.scaled else 0.01)
 
     def config(self) -> dict:
         """Constructor arguments that rebuild this architecture (weights aside)."""
@@ -181,6 +186,13 @@ class XSectionNet(nn.Module):
         """(thickness (N, 1, H, W) m, log scale (N, 1, H, W) or None without an uncertainty head)."""
         if x.shape[-2] % 32 or x.shape[-1] % 32:
             raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. 96x128)")
+        if self.scaled:
+            metres_per_unit = x[:, -1:, :1, :1] * (SCALE_UNIT_PX / 1000.0)  # (N, 1, 1, 1), from mm per pixel
+            t, log_scale = self._forward_image(x[:, :-1])
+            return t * metres_per_unit, None if log_scale is None else log_scale + torch.log(metres_per_unit)
+        return self._forward_image(x)
+
+    def _forward_image(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.decoder_kind == "plain":
             y = self.decoder(self.encode(x))
         else:

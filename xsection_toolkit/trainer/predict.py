@@ -24,7 +24,7 @@ import torch
 # The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
 from xsection_toolkit.dataset_spec.crop import crop_box_4x3, crop_object, paste_back
 
-from .preprocess import inpaint_depth, preprocess
+from .preprocess import base_inputs, inpaint_depth, is_scaled, pixel_size_m, preprocess
 
 CROP_SIZE = (128, 96)  # (width, height)
 
@@ -32,8 +32,11 @@ CROP_SIZE = (128, 96)  # (width, height)
 @torch.no_grad()
 def predict_crops(model, depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = None, inpaint: bool = True,
                   device: str | torch.device | None = None, batch_size: int = 50, imagenet_norm: bool = False,
-                  with_sigma: bool = False):
+                  with_sigma: bool = False, pixel_size: np.ndarray | None = None):
     """Network thickness for (N, h, w) crops (depth float32 m, mask uint8, rgb (N, h, w, 3) uint8).
+
+    ``pixel_size``: (N,) float32 metres per crop pixel (``preprocess.pixel_size_m``), needed by a model with a
+    ``"+scale"`` input layout.
 
     Returns (N, h, w) float32 metres, clamped at 0; with ``with_sigma`` the pair (thickness, sigma), sigma the
     predicted standard deviation (N, h, w) float32 m, or None for a model without an uncertainty head.
@@ -44,7 +47,7 @@ def predict_crops(model, depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | 
     for a in range(0, len(depth), batch_size):
         sl = slice(a, a + batch_size)
         x = preprocess(depth[sl], mask[sl], None if rgb is None else rgb[sl], inputs=model.inputs, inpaint=inpaint,
-                       imagenet_norm=imagenet_norm)
+                       imagenet_norm=imagenet_norm, pixel_size=None if pixel_size is None else pixel_size[sl])
         with torch.autocast(device.type, dtype=torch.float16, enabled=device.type == "cuda"):
             xt = torch.from_numpy(x).to(device)
             # Any module mapping (N, C, h, w) to (N, 1, h, w) thickness works; XSectionNet.predict adds sigma.
@@ -75,7 +78,8 @@ class FramePrediction:
 def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mapping[int, np.ndarray] | None = None,
                   boxes: Mapping[int, tuple] | None = None, inpaint: bool = True, crop_size: tuple[int, int] = CROP_SIZE,
                   min_pixels: int = 20, device=None, imagenet_norm: bool = False, margin: float = 1.0,
-                  amodal_masks: Mapping[int, np.ndarray] | None = None) -> FramePrediction:
+                  amodal_masks: Mapping[int, np.ndarray] | None = None, K: np.ndarray | None = None
+                  ) -> FramePrediction:
     """Thickness for every object of one RGB-D frame.
 
     Parameters
@@ -94,6 +98,8 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     amodal_masks : id -> (H, W) bool whole (unoccluded) silhouettes, required by a model trained with
         ``--mask-input amodal`` (``model.mask_input``): they are its silhouette input and crop box, while the
         visible ``masks`` still decide where the prediction is pasted
+    K : (3, 3) float64 intrinsics of the frame, required by a model with a ``"+scale"`` input layout (the pixel
+        size of each crop comes from its box and K)
 
     Returns
     -------
@@ -114,6 +120,9 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     if mask_input == "amodal" and amodal_masks is None:
         raise ValueError("predict_frame: the model was trained on amodal silhouettes (--mask-input amodal); give "
                          "amodal_masks (the render's 'amodal' pass); visible masks would be a different input")
+    if is_scaled(getattr(model, "inputs", "ds")) and K is None:
+        raise ValueError(f"predict_frame: the model's inputs {model.inputs!r} are scale-free; give the frame's "
+                         f"intrinsics K (each crop's pixel size comes from its box and K)")
     filled = inpaint_depth(depth) if inpaint else depth
     ids, crops_d, crops_m, crops_in, crops_c, crop_boxes, keys = [], [], [], [], [], {}, []
     for i, m in masks.items():
@@ -144,11 +153,14 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     sigma = np.zeros((H, W), np.float32) if getattr(model, "uncertainty", None) else None
     if not ids:
         return FramePrediction(thickness, owner, sigma=sigma)
-    if model.inputs == "rgbd" and rgb is None:
+    if base_inputs(model.inputs) == "rgbd" and rgb is None:
         raise ValueError("predict_frame: an rgbd model needs rgb")
-    pred, pred_sigma = predict_crops(model, np.stack(crops_d), np.stack(crops_in or crops_m),
+    crop_in = np.stack(crops_in or crops_m)
+    px = (pixel_size_m(np.stack(crops_d), crop_in, np.array([crop_boxes[i] for i in ids]), K, crop_size)
+          if is_scaled(model.inputs) else None)
+    pred, pred_sigma = predict_crops(model, np.stack(crops_d), crop_in,
                                      np.stack(crops_c) if crops_c else None, inpaint=False, device=device,
-                                     imagenet_norm=imagenet_norm, with_sigma=True)
+                                     imagenet_norm=imagenet_norm, with_sigma=True, pixel_size=px)
     # Far to near, so nearer objects overwrite farther ones where masks overlap.
     for k in sorted(range(len(ids)), key=lambda k: -keys[k]):
         i = ids[k]

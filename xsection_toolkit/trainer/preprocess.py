@@ -21,6 +21,14 @@ Channel layouts (``inputs``):
 
 - ``"ds"``: depth + silhouette, 2 channels ``[centred depth (dm), mask (0/1)]``
 - ``"rgbd"``: RGB + depth, 4 channels ``[r, g, b (0..1, or ImageNet-normalised), centred depth (dm)]``
+- ``"ds+scale"``, ``"rgbd+scale"``: the same in crop-pixel units, plus a last channel holding the crop's pixel
+  size. A crop is resized to 128x96 whatever the object's distance and size, so in metres the network cannot
+  tell a near small object from a far large one and must guess the absolute size; what it sees is shape. These
+  layouts make the problem scale-free: the centred depth is divided by the metric size of one crop pixel at the
+  object (``pixel_size_m``: mean object depth / focal length of the crop, from the crop box and K), so relief
+  and thickness are both in crop pixels, and :class:`~xsection_toolkit.trainer.model.XSectionNet` multiplies its
+  output back by that size (the last channel, in mm, constant over the crop). Both in units of
+  ``SCALE_UNIT_PX`` pixels, so object relief spans about +-1 again.
 """
 
 from __future__ import annotations
@@ -28,8 +36,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-INPUTS = {"ds": 2, "rgbd": 4}
+INPUTS = {"ds": 2, "rgbd": 4, "ds+scale": 3, "rgbd+scale": 5}
 DEPTH_SCALE = 10.0  # network depth units per metre
+SCALE_UNIT_PX = 10.0  # crop pixels per network unit of the "+scale" layouts
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
@@ -40,6 +49,50 @@ def num_channels(inputs: str) -> int:
         return INPUTS[inputs]
     except KeyError:
         raise ValueError(f"inputs must be one of {sorted(INPUTS)}, got {inputs!r}") from None
+
+
+def base_inputs(inputs: str) -> str:
+    """The image layout of ``inputs`` without the scale channel: ``"ds+scale"`` -> ``"ds"``."""
+    num_channels(inputs)
+    return inputs.removesuffix("+scale")
+
+
+def is_scaled(inputs: str) -> bool:
+    """Whether layout ``inputs`` is in crop-pixel units with a pixel-size channel (``"ds+scale"``, ...)."""
+    return base_inputs(inputs) != inputs
+
+
+def pixel_size_m(depth: np.ndarray, mask: np.ndarray, crop_boxes: np.ndarray, K: np.ndarray,
+                 crop_size: tuple[int, int]) -> np.ndarray:
+    """Metric size of one crop pixel at the object: mean object depth / the crop's focal length.
+
+    Parameters
+    ----------
+    depth : (N, H, W) float32 metres of the crops, 0 = missing
+    mask : (N, H, W) uint8/bool silhouettes (the mean is over their valid pixels; over all valid pixels of
+        a crop whose silhouette has none)
+    crop_boxes : (N, 4) float64 full-frame pixel-corner boxes the crops were cut from
+    K : (N, 3, 3) or (3, 3) float64 full-frame intrinsics
+    crop_size : (width, height) of the crops
+
+    Returns
+    -------
+    size : (N,) float32 metres per crop pixel
+    """
+    from xsection_toolkit.dataset_spec.crop import crop_intrinsics
+
+    depth = np.asarray(depth, np.float32)
+    n = len(depth)
+    Ks = np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3))
+    obj = np.asarray(mask).astype(bool) & (depth > 0)
+    out = np.empty(n, np.float32)
+    for i in range(n):
+        sel = obj[i] if obj[i].any() else depth[i] > 0
+        if not sel.any():
+            raise ValueError(f"pixel_size_m: crop {i} has no valid depth; its pixel size is undefined")
+        focal = crop_intrinsics(Ks[i], tuple(float(v) for v in crop_boxes[i]), crop_size)[0, 0]
+        out[i] = float(depth[i][sel].mean(dtype=np.float64)) / focal
+    return out
 
 
 def inpaint_depth(depth: np.ndarray, radius: float = 5.0) -> np.ndarray:
@@ -96,7 +149,8 @@ def centre_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def preprocess(depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = None, inputs: str = "ds",
-               inpaint: bool = False, imagenet_norm: bool = False, out: np.ndarray | None = None) -> np.ndarray:
+               inpaint: bool = False, imagenet_norm: bool = False, out: np.ndarray | None = None,
+               pixel_size: np.ndarray | float | None = None) -> np.ndarray:
     """Stack the network input from crops; works on one crop or a batch.
 
     Parameters
@@ -104,16 +158,21 @@ def preprocess(depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = Non
     depth : (H, W) or (N, H, W) float32 metres, 0 = missing
     mask : (H, W) or (N, H, W) uint8/bool silhouette
     rgb : (H, W, 3) or (N, H, W, 3) uint8, needed for ``inputs="rgbd"``
-    inputs : ``"ds"`` (2 channels) or ``"rgbd"`` (4 channels)
+    inputs : ``"ds"`` (2 channels), ``"rgbd"`` (4) or their ``"+scale"`` layouts (one more)
     inpaint : fill depth holes with Telea inpainting first (test time)
     imagenet_norm : normalise RGB with the ImageNet mean/std instead of plain [0, 1]
     out : optional (N, C, H, W) float32 array to write into (batched input only)
+    pixel_size : (N,) float32 or a float, metres per crop pixel (:func:`pixel_size_m`); required by, and only
+        used with, the ``"+scale"`` layouts
 
     Returns
     -------
-    x : (C, H, W) or (N, C, H, W) float32, contiguous; depth channel in ``1 / DEPTH_SCALE`` m units
+    x : (C, H, W) or (N, C, H, W) float32, contiguous; depth channel in ``1 / DEPTH_SCALE`` m units (``"+scale"``:
+        in ``SCALE_UNIT_PX`` crop pixels, last channel the pixel size in mm)
     """
-    num_channels(inputs)
+    base, scaled = base_inputs(inputs), is_scaled(inputs)
+    if scaled and pixel_size is None:
+        raise ValueError(f"preprocess: inputs {inputs!r} needs pixel_size (metres per crop pixel)")
     depth = np.asarray(depth, dtype=np.float32)
     batched = depth.ndim == 3
     if not batched:
@@ -125,9 +184,16 @@ def preprocess(depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = Non
     x = np.empty((n, num_channels(inputs), h, w), np.float32) if out is None else out
     if x.shape != (n, num_channels(inputs), h, w) or x.dtype != np.float32:
         raise ValueError(f"preprocess: out has shape {x.shape} {x.dtype}, needs {(n, num_channels(inputs), h, w)} float32")
-    d = x[:, 0] if inputs == "ds" else x[:, 3]
-    np.multiply(centre_depth(depth, mask), np.float32(DEPTH_SCALE), out=d)
-    if inputs == "ds":
+    d = x[:, 0] if base == "ds" else x[:, 3]
+    if scaled:
+        px = np.broadcast_to(np.asarray(pixel_size, np.float32).reshape(-1), (n,))
+        if not (np.isfinite(px).all() and (px > 0).all()):
+            raise ValueError(f"preprocess: pixel_size must be finite and > 0, got {px}")
+        np.divide(centre_depth(depth, mask), (px * np.float32(SCALE_UNIT_PX))[:, None, None], out=d)
+        x[:, -1] = (px * np.float32(1000.0))[:, None, None]
+    else:
+        np.multiply(centre_depth(depth, mask), np.float32(DEPTH_SCALE), out=d)
+    if base == "ds":
         x[:, 1] = mask
     else:
         if rgb is None:

@@ -45,7 +45,7 @@ from .data import EpochBatchSampler, ShardDataset, make_loader
 from .metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
 from .model import XSectionNet
 from .plots import training_curves
-from .preprocess import DEPTH_SCALE
+from .preprocess import DEPTH_SCALE, SCALE_UNIT_PX
 
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_rel", "val_rmse", "val_rmse_log",
               "lr", "seconds")
@@ -73,7 +73,7 @@ class TrainConfig:
     out: str = "runs/xsection"                            # run folder: checkpoints, metrics.csv, curves.png
     val_data: list[str] | None = None                     # folders for validation ("val" split); default: data
     backbone: str | None = None                           # resnet18/34/50/101; None: resnet50 or init_from's
-    inputs: str | None = None                             # "ds" or "rgbd"; None: "ds" or init_from's
+    inputs: str | None = None                             # "ds", "rgbd", "ds+scale" or "rgbd+scale"; None: "ds" or init_from's
     mask_input: str | None = None                         # silhouette input: "visible" mask or "amodal"; None: visible or init_from's
     decoder_channels: list[int] | None = None             # five decoder widths; None: model default
     decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
@@ -347,6 +347,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 "epoch": done_epoch, "batch_in_epoch": in_epoch, "step": step, "best_val_loss": best,
                 "rng": ckpt_io.rng_state(), "config": dataclasses.asdict(config), "model_config": model.config(),
                 "train_mean_thickness": baseline, "crop_size": list(train_ds.crop_size), "depth_scale": DEPTH_SCALE,
+                "scale_unit_px": SCALE_UNIT_PX,
                 "crop_margin": train_ds.crop_margin, "stale_epochs": stale_epochs,
                 "weights_source": weights_source}
 
