@@ -150,7 +150,7 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, default=40, help="epochs per run (early stopping may end it sooner)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers")
-    ap.add_argument("--fusion-runs", nargs="+", default=["ds-unet", "ds-unet-laplace"],
+    ap.add_argument("--fusion-runs", nargs="+", default=["ds-unet", "ds-unet-laplace", "ds-scale-unet", "ds-scale-unet-laplace"],
                     help="runs whose predictions are fused (DS runs unless --tabletop-rgb)")
     ap.add_argument("--no-write", action="store_true", help="do not write benchmarks/results/learning.md")
     ap.add_argument("--no-train", action="store_true", help="train nothing: report the runs under --out as they "

@@ -24,6 +24,7 @@ from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
 from xsection_toolkit.trainer.predict import predict_frame  # noqa: E402
 from xsection_toolkit.trainer.preprocess import (  # noqa: E402
     DEPTH_SCALE,
+    SCALE_DEPTH_CLIP,
     SCALE_UNIT_PX,
     centre_depth,
     inpaint_depth,
@@ -561,7 +562,12 @@ def test_scale_free_input_is_the_same_for_a_twice_as_large_twice_as_far_object_a
     np.testing.assert_allclose(x2[:, :2], x1[:, :2], atol=1e-5)           # relief in crop pixels, silhouette
     np.testing.assert_allclose(x2[:, 2], 2 * x1[:, 2], rtol=1e-6)          # the pixel size channel (mm)
     np.testing.assert_allclose(x1[:, 2], p1[0] * 1000, rtol=1e-6)
-    np.testing.assert_allclose(x1[0, 0], centre_depth(d1, m)[0] / (p1[0] * SCALE_UNIT_PX), rtol=1e-5, atol=1e-6)
+    want = np.clip(centre_depth(d1, m)[0] / (p1[0] * SCALE_UNIT_PX), -SCALE_DEPTH_CLIP, SCALE_DEPTH_CLIP)
+    np.testing.assert_allclose(x1[0, 0], want, rtol=1e-5, atol=1e-6)
+    far = d1.copy()
+    far[0, :8] = 9.0                                                      # a far wall behind a depth edge
+    x_far = preprocess(far, m, inputs="ds+scale", pixel_size=p1)
+    assert x_far[0, 0].max() == SCALE_DEPTH_CLIP and np.abs(x_far[0, 0][m[0] > 0]).max() < SCALE_DEPTH_CLIP
     metric1, metric2 = preprocess(d1, m), preprocess(d2, m)
     assert np.abs(metric2[:, 0] - metric1[:, 0]).max() > 0.1            # the metric layout sees a different input
     torch.manual_seed(0)

@@ -28,7 +28,10 @@ Channel layouts (``inputs``):
   object (``pixel_size_m``: mean object depth / focal length of the crop, from the crop box and K), so relief
   and thickness are both in crop pixels, and :class:`~xsection_toolkit.trainer.model.XSectionNet` multiplies its
   output back by that size (the last channel, in mm, constant over the crop). Both in units of
-  ``SCALE_UNIT_PX`` pixels, so object relief spans about +-1 again.
+  ``SCALE_UNIT_PX`` pixels, so object relief spans about +-1 again. The depth channel is clipped at
+  ``+-SCALE_DEPTH_CLIP`` units (160 crop pixels, more than a crop is wide): the background's relief in crop
+  pixels reaches +-250 units at a depth edge (measured on the learning benchmark's set, against +-12 for the
+  objects), and such inputs made the first training epochs diverge; past a crop's width it carries no shape.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import numpy as np
 INPUTS = {"ds": 2, "rgbd": 4, "ds+scale": 3, "rgbd+scale": 5}
 DEPTH_SCALE = 10.0  # network depth units per metre
 SCALE_UNIT_PX = 10.0  # crop pixels per network unit of the "+scale" layouts
+SCALE_DEPTH_CLIP = 16.0  # |centred depth| limit of the "+scale" layouts, in network units
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 
@@ -190,6 +194,7 @@ def preprocess(depth: np.ndarray, mask: np.ndarray, rgb: np.ndarray | None = Non
         if not (np.isfinite(px).all() and (px > 0).all()):
             raise ValueError(f"preprocess: pixel_size must be finite and > 0, got {px}")
         np.divide(centre_depth(depth, mask), (px * np.float32(SCALE_UNIT_PX))[:, None, None], out=d)
+        np.clip(d, -SCALE_DEPTH_CLIP, SCALE_DEPTH_CLIP, out=d)
         x[:, -1] = (px * np.float32(1000.0))[:, None, None]
     else:
         np.multiply(centre_depth(depth, mask), np.float32(DEPTH_SCALE), out=d)
