@@ -167,6 +167,7 @@ class BlenderRenderer:
         # (hidden when a view needs fewer), so Cycles' persistent data sees edits, not new datablocks.
         self._light_pool: list = []
         self._persistent_data_stale = False  # set when a datablock Cycles may still hold was freed
+        self._rgb_samples: int | None = None  # sample count of the last RGB render
         self.views_rendered = 0
         self._requested_device = device
         self._hits_materials: dict[tuple, tuple] = {}  # (hits, objects) -> (material, AOVs of the view layer)
@@ -554,6 +555,13 @@ class BlenderRenderer:
                 cyc.adaptive_threshold = rs.adaptive_threshold
             cyc.use_light_tree = rs.light_tree
             compat.set_sampling_pattern(cyc, rs.sampling_pattern, f"{scene.source}: field 'render.sampling_pattern'")
+            if self._rgb_samples not in (None, rs.samples):
+                # Cycles' persistent scene keeps the blue-noise sequence of an earlier RGB sample count (measured on
+                # 5.0.1: 2-spp views after one 4-spp view differ from a fresh session's in 40-60% of pixels);
+                # rebuilding it on a change keeps every view a function of its own scene.
+                self.scene.render.use_persistent_data = False
+                self.scene.render.use_persistent_data = True
+            self._rgb_samples = rs.samples
             if rs.denoise:
                 compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from xsection_toolkit.dataset_spec.config import ConfigError, load_config
-from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, SceneError, scene_from_dict
+from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, SceneError, load_scene, scene_from_dict
 from xsection_toolkit.pipelines.synthetic import SyntheticDataset
 
 pytestmark = pytest.mark.blender
@@ -49,7 +49,7 @@ def test_blue_noise_pattern_changes_the_rgb_render(renderer):
                                 "render": {"samples": 4, "denoise": False, "region": "full"}})
     ds = SyntheticDataset(config)
     scene = ds.scene(ds.plan(0))
-    assert scene.render.sampling_pattern == "tabulated_sobol"  # the default until a measurement says otherwise
+    assert scene.render.sampling_pattern == "blue_noise"  # the default: +0.2 dB at the same cost (BENCHMARKS.md)
 
     def rgb(pattern):
         res = renderer.render(dataclasses.replace(scene, render=dataclasses.replace(
@@ -88,3 +88,43 @@ def test_bad_sampling_values_name_the_field(tmp_path):
         scene_from_dict({"camera": {"K": [[100, 0, 80], [0, 100, 60], [0, 0, 1]], "width": 160, "height": 120,
                                     "world_from_camera": np.eye(4).tolist()},
                          "objects": [], "render": {"sampling_pattern": "blue"}})
+
+
+@pytest.mark.parametrize("pattern", ["blue_noise", "tabulated_sobol"])
+def test_a_view_renders_as_in_a_fresh_session_after_views_at_other_sample_counts(renderer, tmp_path, pattern):
+    """Cycles' persistent scene kept the blue-noise sequence of an earlier RGB sample count: 2-spp views after a
+    4-spp one differed from a fresh process's in 40-60 % of their pixels, so a dataset depended on what the
+    session had rendered before it."""
+    import json
+    import subprocess
+    import sys
+
+    import h5py
+    import trimesh
+
+    mesh = tmp_path / "can.ply"
+    trimesh.creation.cylinder(radius=0.03, height=0.08, sections=64).export(mesh)
+
+    def scene_file(samples, name):
+        d = {"camera": {"K": [[60.0, 0, 23.5], [0, 60.0, 17.5], [0, 0, 1]], "width": 48, "height": 36,
+                        "world_from_camera": np.eye(4).tolist()},
+             "objects": [{"mesh": str(mesh), "world_from_object": [
+                 [1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0.35], [0, 0, 0, 1]]}],
+             "lights": [{"type": "point", "position": [0.2, -0.3, 0.0], "intensity": 20.0}],
+             "render": {"samples": samples, "seed": 3, "denoise": False, "sampling_pattern": pattern,
+                        "passes": ["rgb"]}}
+        path = tmp_path / f"{name}.json"
+        path.write_text(json.dumps(d))
+        return path
+
+    view = scene_file(2, "view")
+    out = tmp_path / "fresh.h5"
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "render-scene", str(view), "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    with h5py.File(out) as h5:
+        fresh = h5["rgb"][()]
+    renderer.render(load_scene(scene_file(4, "other")))
+    again = renderer.render(load_scene(view))
+    assert (again.alpha > 0.5).sum() > 100
+    np.testing.assert_array_equal(again.rgb, fresh)
