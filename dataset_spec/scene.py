@@ -132,7 +132,8 @@ class RenderSettings:
     denoise_quality: str = "high"  # OIDN quality: high | balanced | fast
     denoise_prefilter: str = "none"  # OIDN guide prefilter: none | fast | accurate
     denoise_guides: str = "albedo_normal"  # OIDN guides: none | albedo | albedo_normal
-    sampling_pattern: str = "tabulated_sobol"  # Cycles' sample sequence: auto | tabulated_sobol | blue_noise
+    # Blue noise: the same time per sample, +0.2 dB object PSNR at 16 spp (BENCHMARKS.md, sampling pattern)
+    sampling_pattern: str = "blue_noise"  # Cycles' sample sequence: auto | tabulated_sobol | blue_noise
 
 #: RenderSettings fields a scene file may set by name, with nothing but a type to check.
 SAMPLING_FIELDS = ("max_bounces", "adaptive_threshold", "light_tree", "denoise_quality", "denoise_prefilter",
