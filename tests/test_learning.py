@@ -408,7 +408,7 @@ def test_uncertain_pixels_get_exactly_the_df_profile_and_certain_ones_the_thickn
     depth = np.full((120, 160), d, np.float32)
     thick = np.full((120, 160), t, np.float32)
     sigma = np.zeros((120, 160), np.float32)
-    sigma[:, :79] = 0.3  # 0.75 t > 0.5 t: too uncertain on the left
+    sigma[:, :79] = 0.5  # 1.25 t > 1 t (the default ratio): too uncertain on the left
     vol = _two_columns(tau)
     stats = vol.integrate(depth, K_COL, np.eye(4), thickness_m=thick, thickness_sigma_m=sigma)
     assert stats.thickness_dropped == 79 * 120
@@ -435,11 +435,11 @@ def test_sigma_threshold_is_relative_and_inclusive_and_inputs_are_checked():
     tau, d, t = 0.05, 1.0, 0.4
     depth = np.full((120, 160), d, np.float32)
     thick = np.full((120, 160), t, np.float32)
-    at = np.full((120, 160), np.float32(0.5) * np.float32(t), np.float32)
+    at = np.full((120, 160), np.float32(t), np.float32)  # sigma == t: at the default ratio, kept
     vol = _two_columns(tau)
     assert vol.integrate(depth, K_COL, np.eye(4), thickness_m=thick, thickness_sigma_m=at).thickness_dropped == 0
     vol = _two_columns(tau)
-    s = vol.integrate(depth, K_COL, np.eye(4), thickness_m=thick, thickness_sigma_m=at, max_sigma_ratio=0.4)
+    s = vol.integrate(depth, K_COL, np.eye(4), thickness_m=thick, thickness_sigma_m=at, max_sigma_ratio=0.9)
     assert s.thickness_dropped == 120 * 160
     with pytest.raises(ValueError, match="thickness_sigma_m: given without thickness_m"):
         vol.integrate(depth, K_COL, np.eye(4), thickness_sigma_m=at)

@@ -32,12 +32,12 @@ Per-frame update (one pixel ray, all quantities planar z in metres, ``tau`` = ``
 
     - **uncertain thickness** (``thickness_sigma_m`` given, e.g. the trainer's ``--uncertainty`` head): a pixel
       whose predicted thickness std exceeds ``max_sigma_ratio`` times its thickness, ``sigma > r t`` (default
-      ``r = DEFAULT_MAX_SIGMA_RATIO = 0.5``), gets the **DF update**: the front-surface ramp up to ``d + tau``,
+      ``r = DEFAULT_MAX_SIGMA_RATIO = 1``: the thickness is not known to better than itself), gets the **DF update**: the front-surface ramp up to ``d + tau``,
       and no interior or back surface. Implemented by setting ``t = 0`` on such pixels before the kernel, which
       is exactly the DF rule above (the kernel's ``t > 0`` test falls through to ``z > d + tau -> skip``, and its
       per-tile limits use ``d + tau`` for ``t == 0``). Pixels with ``sigma <= r t`` keep the thickness update
       unchanged; ``sigma == 0`` everywhere is the plain thickness update. Why relative: a back surface that is
-      uncertain by more than half the thickness cannot be told from the front, and writing ``-1`` up to an
+      uncertain by more than the thickness itself cannot be told from the front, and writing ``-1`` up to an
       overestimated back surface is what costs thickness fusion its precision.
 
     - **solid intervals** (``intervals_m`` (H, W, L, 2), e.g. a renderer's ``layers``: the first L spans
@@ -113,7 +113,10 @@ __all__ = [
 ]
 
 OCCUPANCY_RULES = ("paper", "inside")
-DEFAULT_MAX_SIGMA_RATIO = 0.5  # keep a pixel's thickness update while sigma <= this * thickness
+# Keep a pixel's thickness update while sigma <= this * thickness. 1 (signal to noise 1), not 0.5: a calibrated
+# head's sigma is the size of its error, about 0.7 of the mean thickness on the learning benchmark, so 0.5 sent
+# almost every pixel to the DF update (BENCHMARKS.md, learning: uncertainty threshold on a second sequence).
+DEFAULT_MAX_SIGMA_RATIO = 1.0
 UNKNOWN, FREE, OCCUPIED = -1, 0, 1
 FILE_FORMAT = "xsection-tsdf"
 FILE_VERSION = 1
