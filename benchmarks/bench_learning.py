@@ -46,7 +46,7 @@ RUNS = {
     "ds-scale-unet": {"inputs": "ds+scale", "decoder": "unet"},
     "ds-scale-unet-laplace": {"inputs": "ds+scale", "decoder": "unet", "uncertainty": "laplace"},
 }
-DEFAULT_RUNS = ["ds-plain", "ds-unet", "rgbd-unet", "ds-unet-laplace"]
+DEFAULT_RUNS = ["ds-plain", "ds-unet", "rgbd-unet", "ds-unet-laplace", "ds-scale-unet-laplace"]
 METRIC_ROWS = (("rmse", "RMSE (m)"), ("rmse_log", "RMSE (log)"), ("abs_rel", "abs rel"), ("sq_rel", "sqr rel"))
 
 
