@@ -45,6 +45,7 @@ RUNS = {
     # Scale-free: relief and thickness in crop pixels, converted back to metres with each crop's pixel size.
     "ds-scale-unet": {"inputs": "ds+scale", "decoder": "unet"},
     "ds-scale-unet-laplace": {"inputs": "ds+scale", "decoder": "unet", "uncertainty": "laplace"},
+    "rgbd-scale-unet-laplace": {"inputs": "rgbd+scale", "decoder": "unet", "uncertainty": "laplace"},
 }
 DEFAULT_RUNS = ["ds-plain", "ds-unet", "rgbd-unet", "ds-unet-laplace", "ds-scale-unet-laplace"]
 METRIC_ROWS = (("rmse", "RMSE (m)"), ("rmse_log", "RMSE (log)"), ("abs_rel", "abs rel"), ("sq_rel", "sqr rel"))
