@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 from conftest import require
+from fusion_reference import running_average, voxel_pixels
 
 from xsection_toolkit.dataset_spec.camera import CameraError, look_at
 from xsection_toolkit.fusion import (
@@ -54,15 +55,7 @@ def host_volume(*args, **kwargs):
 def reference_integrate(T, Wt, grid, tau, depth, K, world_from_camera, thickness=None, mask=None, wn=1.0,
                         carve_behind=False):
     H, W = depth.shape
-    c = grid.centers().reshape(-1, 3)
-    cam = np.linalg.inv(world_from_camera)
-    p = c @ cam[:3, :3].T + cam[:3, 3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.floor(K[0, 0] * p[:, 0] / z + K[0, 2] + 0.5)
-        v = np.floor(K[1, 1] * p[:, 1] / z + K[1, 2] + 0.5)
-    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    ui, vi = np.where(ok, u, 0).astype(int), np.where(ok, v, 0).astype(int)
+    z, ui, vi, ok = voxel_pixels(grid, K, world_from_camera, W, H)
     d = depth[vi, ui].astype(np.float64)
     valid = ok & (d > 0)
     if mask is not None:
@@ -74,10 +67,7 @@ def reference_integrate(T, Wt, grid, tau, depth, K, world_from_camera, thickness
     phi = np.where(thick, np.maximum(front, back), front)
     limit = np.where(thick, np.inf if carve_behind else d + t + tau, d + tau)
     upd = valid & (z <= limit)
-    Tf, Wf = T.reshape(-1), Wt.reshape(-1)
-    Tn = np.where(upd, (Wf * Tf + wn * phi) / (Wf + wn), Tf)
-    Wn = np.where(upd, Wf + wn, Wf)
-    return Tn.reshape(T.shape), Wn.reshape(T.shape)
+    return running_average(T, Wt, upd, phi, wn)
 
 
 def paper_phi(z, d, t, tau):

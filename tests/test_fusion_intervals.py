@@ -7,6 +7,7 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
+from fusion_reference import running_average, voxel_pixels
 
 from xsection_toolkit.dataset_spec.camera import look_at
 from xsection_toolkit.fusion import OutOfBoundsWarning, TSDFVolume
@@ -123,15 +124,8 @@ def scene(rng):
 
 def brute_force(T, Wt, grid, tau, iv, K, world_from_camera, mask=None, wn=1.0, carve=False):
     """Every voxel, no culling: the rule vectorised (min over intervals of max(front, back), clipped)."""
-    c = grid.centers().reshape(-1, 3)
-    cam = np.linalg.inv(world_from_camera)
-    p = c @ cam[:3, :3].T + cam[:3, 3]
-    z = p[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.floor(K[0, 0] * p[:, 0] / z + K[0, 2] + 0.5)
-        v = np.floor(K[1, 1] * p[:, 1] / z + K[1, 2] + 0.5)
-    ok = (z > 0) & (u >= 0) & (u < iv.shape[1]) & (v >= 0) & (v < iv.shape[0])
-    ray = iv[np.where(ok, v, 0).astype(int), np.where(ok, u, 0).astype(int)].astype(np.float64)  # (N, L, 2)
+    z, ui, vi, ok = voxel_pixels(grid, K, world_from_camera, iv.shape[1], iv.shape[0])
+    ray = iv[vi, ui].astype(np.float64)  # (N, L, 2)
     e, x = ray[..., 0], ray[..., 1]
     present = e > 0
     prof = np.where(x > e, np.maximum(e - z[:, None], z[:, None] - x), e - z[:, None]) / tau
@@ -141,10 +135,8 @@ def brute_force(T, Wt, grid, tau, iv, K, world_from_camera, mask=None, wn=1.0, c
     limit = np.where(xl > el, np.inf if carve else xl + tau, el + tau)
     upd = ok & present[:, 0] & (z <= limit)
     if mask is not None:
-        upd &= mask[np.where(ok, v, 0).astype(int), np.where(ok, u, 0).astype(int)]
-    Tf, Wf = T.reshape(-1), Wt.reshape(-1)
-    return (np.where(upd, (Wf * Tf + wn * phi) / (Wf + wn), Tf).reshape(T.shape),
-            np.where(upd, Wf + wn, Wf).reshape(T.shape))
+        upd &= mask[vi, ui]
+    return running_average(T, Wt, upd, phi, wn)
 
 
 @pytest.mark.parametrize("trial", range(4))
