@@ -43,14 +43,14 @@ from .nodegraph import build_material, graph_aovs, load_graph
 
 DATA_FILTER_WIDTH_PX = 0.01
 MAX_CACHED_MESHES = 64
-
-
-class RenderError(RuntimeError):
-    """A render call that did not produce its image (cancelled, or the file not written)."""
 # Transparent bounces of the all-hits render: the ray must reach every object behind any number of walls.
 HITS_MAX_TRANSPARENT_BOUNCES = 1024
 # Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
 HITS_SPARE = 2
+
+
+class RenderError(RuntimeError):
+    """A render call that did not produce its image (cancelled, or the file not written)."""
 
 
 @dataclass
@@ -166,7 +166,9 @@ class BlenderRenderer:
         # Objects (per mesh, see _CachedMesh.objects) and lights are kept between views and re-parameterised
         # (hidden when a view needs fewer), so Cycles' persistent data sees edits, not new datablocks.
         self._light_pool: list = []
-        self._persistent_data_stale = False  # set when a datablock Cycles may still hold was freed
+        # Set when Cycles' persistent scene must be rebuilt: a datablock it may still hold was freed, or the RGB
+        # sample count changed.
+        self._persistent_data_stale = False
         self._rgb_samples: int | None = None  # sample count of the last RGB render
         self.views_rendered = 0
         self._requested_device = device
@@ -459,6 +461,13 @@ class BlenderRenderer:
             passes += ("layers",)
         meshes = self.build(scene)
         self._check_camera_outside(scene, meshes)
+        if "rgb" in passes:
+            if self._rgb_samples not in (None, scene.render.samples):
+                # Cycles' persistent scene keeps the blue-noise sequence of an earlier RGB sample count (measured
+                # on 5.0.1: 2-spp views after one 4-spp view differ from a fresh session's in 40-60% of pixels);
+                # rebuilding it on a change keeps every view a function of its own scene.
+                self._persistent_data_stale = True
+            self._rgb_samples = scene.render.samples
         if self._persistent_data_stale:
             # Turning persistent data off frees Cycles' copy of the scene; the next render rebuilds it whole.
             self.scene.render.use_persistent_data = False
@@ -555,13 +564,6 @@ class BlenderRenderer:
                 cyc.adaptive_threshold = rs.adaptive_threshold
             cyc.use_light_tree = rs.light_tree
             compat.set_sampling_pattern(cyc, rs.sampling_pattern, f"{scene.source}: field 'render.sampling_pattern'")
-            if self._rgb_samples not in (None, rs.samples):
-                # Cycles' persistent scene keeps the blue-noise sequence of an earlier RGB sample count (measured on
-                # 5.0.1: 2-spp views after one 4-spp view differ from a fresh session's in 40-60% of pixels);
-                # rebuilding it on a change keeps every view a function of its own scene.
-                self.scene.render.use_persistent_data = False
-                self.scene.render.use_persistent_data = True
-            self._rgb_samples = rs.samples
             if rs.denoise:
                 compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:

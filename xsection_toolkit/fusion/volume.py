@@ -32,8 +32,8 @@ Per-frame update (one pixel ray, all quantities planar z in metres, ``tau`` = ``
 
     - **uncertain thickness** (``thickness_sigma_m`` given, e.g. the trainer's ``--uncertainty`` head): a pixel
       whose predicted thickness std exceeds ``max_sigma_ratio`` times its thickness, ``sigma > r t`` (default
-      ``r = DEFAULT_MAX_SIGMA_RATIO = 1``: the thickness is not known to better than itself), gets the **DF update**: the front-surface ramp up to ``d + tau``,
-      and no interior or back surface. Implemented by setting ``t = 0`` on such pixels before the kernel, which
+      ``r = DEFAULT_MAX_SIGMA_RATIO = 1``: past it the thickness is not known to better than itself), gets the
+      **DF update**: the front-surface ramp up to ``d + tau``, and no interior or back surface. Implemented by setting ``t = 0`` on such pixels before the kernel, which
       is exactly the DF rule above (the kernel's ``t > 0`` test falls through to ``z > d + tau -> skip``, and its
       per-tile limits use ``d + tau`` for ``t == 0``). Pixels with ``sigma <= r t`` keep the thickness update
       unchanged; ``sigma == 0`` everywhere is the plain thickness update. Why relative: a back surface that is

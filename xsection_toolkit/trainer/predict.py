@@ -155,10 +155,10 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
         return FramePrediction(thickness, owner, sigma=sigma)
     if base_inputs(model.inputs) == "rgbd" and rgb is None:
         raise ValueError("predict_frame: an rgbd model needs rgb")
-    crop_in = np.stack(crops_in or crops_m)
-    px = (pixel_size_m(np.stack(crops_d), crop_in, np.array([crop_boxes[i] for i in ids]), K, crop_size)
+    crop_d, crop_in = np.stack(crops_d), np.stack(crops_in or crops_m)
+    px = (pixel_size_m(crop_d, crop_in, np.array([crop_boxes[i] for i in ids]), K, crop_size)
           if is_scaled(model.inputs) else None)
-    pred, pred_sigma = predict_crops(model, np.stack(crops_d), crop_in,
+    pred, pred_sigma = predict_crops(model, crop_d, crop_in,
                                      np.stack(crops_c) if crops_c else None, inpaint=False, device=device,
                                      imagenet_norm=imagenet_norm, with_sigma=True, pixel_size=px)
     # Far to near, so nearer objects overwrite farther ones where masks overlap.
