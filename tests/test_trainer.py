@@ -547,6 +547,9 @@ def test_pixel_size_by_hand():
         pixel_size_m(np.zeros((1, 96, 128), np.float32), mask[:1], boxes[:1], K, (128, 96))
     with pytest.raises(ValueError, match="needs pixel_size"):
         preprocess(depth[0], mask[0], inputs="ds+scale")
+    for bad in (0.0, -0.004, np.nan):
+        with pytest.raises(ValueError, match="pixel_size must be finite and > 0"):
+            preprocess(depth[0], mask[0], inputs="ds+scale", pixel_size=bad)
 
 
 def test_scale_free_input_is_the_same_for_a_twice_as_large_twice_as_far_object_and_the_output_doubles():
@@ -611,6 +614,11 @@ def test_training_and_prediction_with_scale_free_inputs(toy, tmp_path):
     assert s["best_val_loss"] < v0 / 3, (v0, s["best_val_loss"])
     model, ck = ckpt_io.load_model(tmp_path / "run" / "best.pt")
     assert model.inputs == "ds+scale" and ck["scale_unit_px"] == SCALE_UNIT_PX
+    other_unit = {k: v for k, v in ck.items() if k != "format"}
+    other_unit["scale_unit_px"] = 2 * SCALE_UNIT_PX       # trained in other units: its metres would be off 2x
+    ckpt_io.save(tmp_path / "other-unit.pt", other_unit)
+    with pytest.raises(ValueError, match=r"other-unit\.pt: field 'scale_unit_px' is 20"):
+        ckpt_io.load_model(tmp_path / "other-unit.pt")
     c = ellipsoid_crop(np.random.default_rng(9))
     frame_depth = np.zeros((240, 320), np.float32)
     frame_depth[72:168, 96:224] = c["depth"]
