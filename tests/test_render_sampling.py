@@ -119,8 +119,9 @@ def test_a_view_renders_as_in_a_fresh_session_after_views_at_other_sample_counts
 
     view = scene_file(2, "view")
     out = tmp_path / "fresh.h5"
+    # A 48x36 view renders in seconds; the limit turns a hung child into a failure naming it.
     r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "render-scene", str(view), "--out", str(out)],
-                       capture_output=True, text=True)
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     with h5py.File(out) as h5:
         fresh = h5["rgb"][()]
