@@ -33,7 +33,7 @@ import numpy as np
 import OpenEXR
 import trimesh
 
-from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, blender_camera_params
+from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, PinholeCamera, blender_camera_params
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
 from xsection_toolkit.shaders import HITS_GRAPH, ID_STRIDE, THICKNESS_GRAPH
@@ -68,11 +68,16 @@ class RenderResult:
       interval along the ray inside matter (the union of all objects), zeros where the ray has fewer than
       k + 1 intervals; ``layers[..., 0, :]`` = (depth, depth + thickness) where no other object overlaps it;
     - ``crop``: (x0, y0, x1, y1) of the region in full-frame pixel-corner coordinates;
+    - ``rgb_crop``, ``rgb_size``: where ``rgb`` and ``alpha`` lie when they were rendered on another pixel grid
+      (``RenderSettings.rgb_camera``): their region in that camera's frame and its (width, height); None
+      otherwise (``rgb`` and ``alpha`` are then of ``crop`` like the rest);
     - ``stats``: timings and per-object diagnostics (watertight, pixels, pixels without an exit).
     """
 
     crop: tuple
     full_size: tuple
+    rgb_crop: tuple | None = None
+    rgb_size: tuple | None = None
     rgb: np.ndarray | None = None
     alpha: np.ndarray | None = None
     depth: np.ndarray | None = None
@@ -89,11 +94,13 @@ class RenderResult:
                 if getattr(self, k) is not None}
 
     def full_frame(self) -> dict:
-        """The arrays pasted into zero-filled full-frame arrays: (H, W, ...), and (N_objects, H, W) for amodal."""
-        w, h = self.full_size
-        x0, y0, x1, y1 = self.crop
+        """The arrays pasted into zero-filled full-frame arrays: (H, W, ...), and (N_objects, H, W) for amodal;
+        ``rgb`` and ``alpha`` into the frame of the RGB camera (``rgb_size``) when they were rendered on its grid."""
         out = {}
         for key, a in self.arrays().items():
+            on_rgb_grid = key in ("rgb", "alpha") and self.rgb_size is not None
+            w, h = self.rgb_size if on_rgb_grid else self.full_size
+            x0, y0, x1, y1 = self.rgb_crop if on_rgb_grid else self.crop
             if key == "amodal":
                 full = np.zeros((a.shape[0], h, w), a.dtype)
                 full[:, y0:y1, x0:x1] = a
@@ -403,8 +410,11 @@ class BlenderRenderer:
         self._set_camera(scene)
         return meshes
 
-    def _set_camera(self, scene: Scene) -> None:
-        cam = scene.camera
+    def _set_camera(self, scene: Scene, cam: PinholeCamera | None = None, crop: tuple | None = None) -> None:
+        """Point the Blender camera as ``scene``'s, with intrinsics and frame of ``cam`` (default the scene's)
+        and its render border at ``crop`` (default ``scene.render.crop``; the full frame if that is None)."""
+        if cam is None:
+            cam, crop = scene.camera, scene.render.crop
         params = blender_camera_params(cam.K, cam.width, cam.height)
         data = self.camera.data
         data.type = "PERSP"
@@ -419,7 +429,7 @@ class BlenderRenderer:
         r.resolution_x, r.resolution_y = cam.width, cam.height
         r.pixel_aspect_x, r.pixel_aspect_y = params["pixel_aspect_x"], params["pixel_aspect_y"]
         self.camera.matrix_world = _mat(np.asarray(scene.world_from_camera) @ BLENDER_FROM_OPENCV)
-        crop = scene.render.crop or (0, 0, cam.width, cam.height)
+        crop = tuple(crop) if crop is not None else (0, 0, cam.width, cam.height)
         x0, y0, x1, y1 = crop
         full = crop == (0, 0, cam.width, cam.height)
         r.use_border = not full
@@ -480,7 +490,19 @@ class BlenderRenderer:
         size = (crop[3] - crop[1], crop[2] - crop[0])
         if "rgb" in passes:
             t = time.perf_counter()
-            rgba = self._render_pass("rgb", scene, size)
+            rgb_cam = scene.render.rgb_camera
+            if rgb_cam is not None:
+                rgb_crop = tuple(int(v) for v in (scene.render.rgb_crop or (0, 0, rgb_cam.width, rgb_cam.height)))
+                if not (0 <= rgb_crop[0] < rgb_crop[2] <= rgb_cam.width and
+                        0 <= rgb_crop[1] < rgb_crop[3] <= rgb_cam.height):
+                    raise SceneError(f"{scene.source}: field 'render.rgb_crop': {list(rgb_crop)} is not inside "
+                                     f"the {rgb_cam.width}x{rgb_cam.height} frame of render.rgb_camera")
+                result.rgb_crop, result.rgb_size = rgb_crop, (rgb_cam.width, rgb_cam.height)
+                self._set_camera(scene, rgb_cam, rgb_crop)
+                rgba = self._render_pass("rgb", scene, (rgb_crop[3] - rgb_crop[1], rgb_crop[2] - rgb_crop[0]))
+                self._set_camera(scene)
+            else:
+                rgba = self._render_pass("rgb", scene, size)
             result.rgb, result.alpha = _rgba_to_srgb8(rgba)
             result.stats["rgb_s"] = time.perf_counter() - t
         all_hits = bool({"amodal", "layers"} & set(passes))
@@ -557,7 +579,8 @@ class BlenderRenderer:
             rs = scene.render
             cyc.samples = rs.samples
             cyc.use_denoising = rs.denoise
-            cyc.filter_width = 1.5
+            cyc.pixel_filter_type = rs.pixel_filter.upper()
+            cyc.filter_width = rs.pixel_filter_width
             cyc.max_bounces = rs.max_bounces
             cyc.use_adaptive_sampling = rs.adaptive_threshold > 0
             if rs.adaptive_threshold > 0:
@@ -570,6 +593,7 @@ class BlenderRenderer:
             self.view_layer.material_override = material or self.data_material
             cyc.samples = 1
             cyc.use_denoising = False
+            cyc.pixel_filter_type = "BLACKMAN_HARRIS"
             cyc.filter_width = DATA_FILTER_WIDTH_PX
             cyc.max_bounces = 0
             cyc.use_adaptive_sampling = False

@@ -3,7 +3,8 @@
 The crop rule (every pipeline and the predictor's paste-back follow it): the mask is bilinear coverage >= 0.5;
 thickness is resampled over object pixels only and is exactly 0 where the mask is 0; depth is resampled per
 region (object pixels from object pixels, background from background, holes never blended in), so no crop
-pixel takes a depth between the object's and the background's that neither has; RGB is plain bilinear. The
+pixel takes a depth between the object's and the background's that neither has; RGB is plain bilinear (or
+rendered on the crop's own pixels, :func:`crop_grid_camera`, where the box is larger than the crop). The
 amodal mask follows the mask's rule; solid intervals (layers) follow the depth rule, layer by layer.
 
 Boxes are ``(x0, y0, x1, y1)`` floats in full-frame **pixel-corner** coordinates: the frame is
@@ -268,3 +269,41 @@ def render_region(box, width: int, height: int, pad: int = 1) -> tuple[int, int,
     r = (max(0, int(np.floor(x0)) - pad), max(0, int(np.floor(y0)) - pad),
          min(width, int(np.ceil(x1)) + pad), min(height, int(np.ceil(y1)) + pad))
     return r if r[2] > r[0] and r[3] > r[1] else None
+
+
+def crop_grid_camera(K: np.ndarray, width: int, height: int, box, size: tuple[int, int]
+                     ) -> tuple[np.ndarray, tuple[int, int], tuple[int, int, int, int]]:
+    """A camera whose pixel grid is the crop's, for rendering an image directly at crop resolution.
+
+    The crop grid (``size`` = (cw, ch) pixels over ``box`` of the ``width`` x ``height`` frame of ``K``) is
+    extended by whole crop pixels until it covers the frame, so the principal point lies inside it. Returns
+    ``(K_grid (3, 3) float64, (grid_width, grid_height), crop)``: ``crop`` = (a0, b0, a0 + cw, b0 + ch) is where
+    the crop's pixels lie in that grid; grid pixel (a0 + a, b0 + b) is crop pixel (a, b) of
+    :func:`crop_object` exactly (the same centres, :func:`crop_intrinsics`).
+    """
+    x0, y0, x1, y1 = (float(v) for v in box)
+    cw, ch = size
+    sx, sy = (x1 - x0) / cw, (y1 - y0) / ch
+    # The frame [0, W] x [0, H] in crop-pixel corner coordinates is [-x0 / sx, (W - x0) / sx] x (likewise).
+    a_lo, a_hi = min(0, int(np.floor(-x0 / sx))), max(cw, int(np.ceil((width - x0) / sx)))
+    b_lo, b_hi = min(0, int(np.floor(-y0 / sy))), max(ch, int(np.ceil((height - y0) / sy)))
+    Kg = crop_intrinsics(K, box, size)
+    Kg[0, 2] -= a_lo
+    Kg[1, 2] -= b_lo
+    return Kg, (a_hi - a_lo, b_hi - b_lo), (-a_lo, -b_lo, -a_lo + cw, -b_lo + ch)
+
+
+def region_in_crop(region, box, size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """Integer crop pixels (a0, b0, a1, b1) covering a full-frame pixel ``region`` (x0, y0, x1, y1), clipped to
+    the crop; None if they do not meet."""
+    x0, y0, x1, y1 = (float(v) for v in box)
+    sx, sy = (x1 - x0) / size[0], (y1 - y0) / size[1]
+    r = (max(0, int(np.floor((region[0] - x0) / sx))), max(0, int(np.floor((region[1] - y0) / sy))),
+         min(size[0], int(np.ceil((region[2] - x0) / sx))), min(size[1], int(np.ceil((region[3] - y0) / sy))))
+    return r if r[2] > r[0] and r[3] > r[1] else None
+
+
+def inside_frame(box, size: tuple[int, int], width: int, height: int) -> np.ndarray:
+    """(ch, cw) float32 in [0, 1]: how much of each crop pixel's bilinear taps fall inside the frame (the weight
+    :func:`crop_and_resize` gives a full-frame image, since it zero-pads outside)."""
+    return crop_and_resize(np.ones((height, width), np.float32), box, size, "linear")

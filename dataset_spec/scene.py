@@ -114,6 +114,12 @@ class RenderSettings:
         Linear RGB of the uniform world (environment) light.
     world_strength : float
         Strength of the world light (Blender's background strength, dimensionless).
+    rgb_camera : PinholeCamera or None
+        Renders the ``"rgb"`` pass on this camera's pixel grid instead (same pose): a coarser grid than the
+        frame's, e.g. an object crop's (``dataset_spec.crop.crop_grid_camera``), samples and denoises fewer
+        pixels. None (the default): the scene camera.
+    rgb_crop : (x0, y0, x1, y1) tuple of int or None
+        Region of the ``"rgb"`` pass in ``rgb_camera``'s frame (None: its full frame); only with ``rgb_camera``.
     """
 
     samples: int = 16
@@ -124,6 +130,10 @@ class RenderSettings:
     world_color: tuple = (0.05, 0.05, 0.05)
     world_strength: float = 1.0
     layers: int = 1
+    rgb_camera: PinholeCamera | None = None
+    rgb_crop: tuple | None = None
+    pixel_filter: str = "blackman_harris"  # RGB pass: Cycles' pixel filter, blackman_harris | gaussian | box
+    pixel_filter_width: float = 1.5  # its width in pixels (box 1.0: each pixel's own area)
     # Path tracing and denoising of the RGB pass (the data pass is always 1 spp without a denoiser);
     # BENCHMARKS.md measures each against a 512-spp reference.
     max_bounces: int = 4

@@ -1,7 +1,8 @@
 """Compositing a rendered object over a real (or procedural) RGB-D background frame.
 
 - RGB: alpha-over with the renderer's straight alpha, ``out = a * obj + (1 - a) * bg`` in sRGB values, which is
-  how an RGBA PNG would be composited by any image tool.
+  how an RGBA PNG would be composited by any image tool; in the full frame, or in the crop when the object was
+  rendered on the crop's own pixel grid (``render.rgb_grid: crop``).
 - Depth: the object must sit in front of the background. Where the background under the object's 4:3
   crop box is nearer than ``object's far side + min_gap_m``, the **whole background depth is shifted back**
   by the difference (a constant offset keeps the background's own shape); then object pixels take the
@@ -16,6 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from scipy import ndimage
+
+from xsection_toolkit.dataset_spec import crop
 
 
 def fit_background(rgb: np.ndarray, depth_m: np.ndarray, width: int, height: int, allow_upscale: bool = False,
@@ -44,6 +47,13 @@ def composite(obj_rgb: np.ndarray, alpha: np.ndarray, obj_depth: np.ndarray, sil
     """
     a = alpha[..., None].astype(np.float32)
     rgb = np.clip(a * obj_rgb.astype(np.float32) + (1 - a) * bg_rgb.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+    depth, shift = composite_depth(obj_depth, silhouette, bg_depth, region, min_gap_m)
+    return rgb, depth, shift
+
+
+def composite_depth(obj_depth: np.ndarray, silhouette: np.ndarray, bg_depth: np.ndarray, region=None,
+                    min_gap_m: float = 0.05) -> tuple[np.ndarray, float]:
+    """The depth half of :func:`composite`: (depth (H, W) float32 m, background shift in m)."""
     shift = 0.0
     if silhouette.any():
         far = float(obj_depth[silhouette].max())
@@ -57,7 +67,23 @@ def composite(obj_rgb: np.ndarray, alpha: np.ndarray, obj_depth: np.ndarray, sil
             shift = max(0.0, far + min_gap_m - float(valid.min()))
     depth = np.where(bg_depth > 0, bg_depth + shift, 0.0).astype(np.float32)
     depth[silhouette] = obj_depth[silhouette]
-    return rgb, depth, shift
+    return depth, shift
+
+
+def composite_rgb_crop(obj_rgb: np.ndarray, alpha: np.ndarray, bg_rgb: np.ndarray, box, size: tuple[int, int]
+                       ) -> np.ndarray:
+    """RGB of an object crop rendered on the crop's own grid, over the background's crop.
+
+    obj_rgb : (ch, cw, 3) uint8 straight-alpha sRGB and alpha : (ch, cw) float32, on the grid of
+    ``dataset_spec.crop.crop_grid_camera``; bg_rgb : (H, W, 3) uint8 full frame, resampled into the crop as
+    every crop is (bilinear). Crop pixels past the frame edge stay black like a frame-grid crop's: the object
+    there is weighted by how much of the pixel lies inside the frame. Returns (ch, cw, 3) uint8.
+    """
+    h, w = bg_rgb.shape[:2]
+    bg = crop.crop_and_resize(bg_rgb.astype(np.float32), box, size, "linear")
+    a = alpha[..., None].astype(np.float32)
+    inside = crop.inside_frame(box, size, w, h)[..., None]
+    return np.clip(a * inside * obj_rgb.astype(np.float32) + (1 - a) * bg + 0.5, 0, 255).astype(np.uint8)
 
 
 def corrupt_depth(depth: np.ndarray, silhouette: np.ndarray, rng: np.random.Generator,

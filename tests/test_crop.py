@@ -178,3 +178,42 @@ def test_frame_to_crop_matrix_inverts_crop_to_frame_matrix():
 def test_empty_mask_has_no_crop_box():
     with pytest.raises(ValueError, match="empty mask"):
         crop.crop_box_4x3(np.zeros((4, 4), bool))
+
+
+def test_the_crop_grid_camera_sees_each_point_at_its_crop_pixel():
+    """A point projects with the grid camera to its crop coordinates (frame_to_crop_matrix) plus the offset."""
+    from xsection_toolkit.dataset_spec.camera import project
+
+    K = np.array([[500.0, 0, 310.0], [0, 520.0, 250.0], [0, 0, 1]])
+    pts = np.array([[0.05, -0.03, 0.6], [-0.2, 0.1, 1.3], [0.0, 0.0, 0.4]])
+    for box in [(400.0, 60.0, 592.0, 204.0), (-30.5, 300.2, 170.5, 450.95), (10.0, 10.0, 74.0, 58.0)]:
+        Kg, (gw, gh), (a0, b0, a1, b1) = crop.crop_grid_camera(K, 640, 480, box, (128, 96))
+        assert (a1 - a0, b1 - b0) == (128, 96) and 0 <= a0 and a1 <= gw and 0 <= b0 and b1 <= gh
+        assert -0.5 <= Kg[0, 2] <= gw - 0.5 and -0.5 <= Kg[1, 2] <= gh - 0.5  # a camera check_intrinsics accepts
+        uv_frame = project(K, pts)
+        want = uv_frame @ crop.frame_to_crop_matrix(box, (128, 96))[:, :2].T + crop.frame_to_crop_matrix(box, (128, 96))[:, 2]
+        np.testing.assert_allclose(project(Kg, pts) - [a0, b0], want, atol=1e-9)
+
+
+def test_region_in_crop_covers_the_region_and_stays_in_the_crop():
+    box, size = (100.0, 50.0, 292.0, 194.0), (128, 96)  # 1.5 frame px per crop px
+    assert crop.region_in_crop((130, 80, 250, 170), box, size) == (20, 20, 100, 80)
+    assert crop.region_in_crop((131, 81, 250, 171), box, size) == (20, 20, 100, 81)
+    assert crop.region_in_crop((0, 0, 640, 480), box, size) == (0, 0, 128, 96)
+    assert crop.region_in_crop((300, 0, 400, 40), box, size) is None
+
+
+def test_composite_rgb_crop_is_black_past_the_frame_edge_like_a_frame_crop():
+    """A crop box reaching past the frame: an object rendered on the crop grid sees on past the frame's edge,
+    but the stored crop is black there, as a frame-grid render (zero outside the frame) resampled would be."""
+    from xsection_toolkit.pipelines import compose
+
+    box, size = (-64.0, 0.0, 192.0, 192.0), (128, 96)  # the left quarter of the crop lies outside the frame
+    obj = np.full((96, 128, 3), 200, np.uint8)
+    alpha = np.ones((96, 128), np.float32)
+    bg = np.full((480, 640, 3), 50, np.uint8)
+    out = compose.composite_rgb_crop(obj, alpha, bg, box, size)
+    assert np.all(out[:, :31] == 0) and np.all(out[:, 33:] == 200)
+    half = compose.composite_rgb_crop(obj, np.full((96, 128), 0.5, np.float32), bg, box, size)
+    assert np.all(half[:, :31] == 0) and np.all(half[:, 33:] == 125)  # 0.5 * 200 + 0.5 * 50
+    assert np.all(compose.composite_rgb_crop(obj, np.zeros_like(alpha), bg, box, size)[:, 33:] == 50)

@@ -289,6 +289,41 @@ def test_rgb_is_lit_straight_alpha_and_covers_the_silhouette(renderer, meshes):
     assert ratio > 0.5 * res.rgb[inner].mean() / res.rgb[ring].mean() and ratio > 0.75, ratio
 
 
+def test_rgb_on_a_crop_grid_is_the_frame_image_at_crop_resolution(renderer, meshes):
+    """``rgb_camera`` renders the RGB pass on a crop's own pixels: the same object at the crop mask's place,
+    coloured as the frame render resampled into the crop; the data passes stay on the frame's grid."""
+    import dataclasses
+
+    from xsection_toolkit.dataset_spec import crop
+    from xsection_toolkit.dataset_spec.camera import PinholeCamera
+
+    scene = scene_from_dict(scene_dict([("sphere.ply", pose(t=(0.0, 0.0, 0.05)))], samples=16), meshes)
+    scene = dataclasses.replace(scene, render=dataclasses.replace(scene.render, denoise=True))
+    frame = renderer.render(scene)
+    box = crop.crop_box_4x3(frame.instance == 1)
+    size = (32, 24)  # the sphere's box is about 2x that: the grid is coarser than the frame's
+    assert box[2] - box[0] > 1.5 * size[0]
+    Kg, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(K, W, H, box, size)
+    on_grid = dataclasses.replace(scene, render=dataclasses.replace(
+        scene.render, rgb_camera=PinholeCamera(Kg, *grid_size), rgb_crop=(a0, b0, a1, b1)))
+    res = renderer.render(on_grid)
+    assert res.rgb.shape == (24, 32, 3) and res.alpha.shape == (24, 32)
+    assert res.rgb_crop == (a0, b0, a1, b1) and res.rgb_size == grid_size
+    np.testing.assert_array_equal(res.instance, frame.instance)  # data passes: the scene camera's frame
+    assert res.full_frame()["rgb"].shape == (grid_size[1], grid_size[0], 3)
+    mask = crop.crop_mask_of(frame.instance == 1, box, size) > 0
+    assert iou(res.alpha > 0.5, mask) > 0.95
+    want = crop.crop_and_resize(frame.rgb, box, size, "linear")
+    inner = ndimage.binary_erosion(mask, iterations=2)
+    assert inner.sum() > 100
+    diff = np.abs(res.rgb[inner].astype(float) - want[inner].astype(float))
+    # Measured 0.33 (mean) on this sphere (IoU 0.99); the grid one crop pixel off gives 6.2 (IoU 0.90).
+    assert diff.mean() < 2.0, diff.mean()
+    with pytest.raises(SceneError, match=r"render\.rgb_crop"):
+        renderer.render(dataclasses.replace(on_grid, render=dataclasses.replace(
+            on_grid.render, rgb_crop=(0, 0, grid_size[0] + 1, 10))))
+
+
 def test_open_mesh_is_reported_not_watertight(renderer, meshes):
     scene = scene_from_dict(scene_dict([("open.ply", pose((80, 0, 0), (0, 0, 0.04)))]), meshes)
     res = renderer.render(scene)

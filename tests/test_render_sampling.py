@@ -34,10 +34,17 @@ def test_config_keys_reach_the_scene_and_cycles(renderer):
     assert np.isclose(cyc.adaptive_threshold, 0.05)
     assert (cyc.denoising_quality, cyc.denoising_prefilter, cyc.denoising_input_passes) == \
         ("BALANCED", "NONE", "RGB_ALBEDO")
-    # The data pass of the same view keeps every pixel at its one sample.
+    assert (cyc.pixel_filter_type, cyc.filter_width) == ("BLACKMAN_HARRIS", 1.5)  # the RGB pass's default
+    # The data pass of the same view keeps every pixel at its one sample, at the pixel centre.
     renderer.render(dataclasses.replace(scene, render=dataclasses.replace(scene.render, passes=("depth",))))
     assert not cyc.use_adaptive_sampling
     assert cyc.sampling_pattern == "TABULATED_SOBOL"
+    assert cyc.pixel_filter_type == "BLACKMAN_HARRIS" and cyc.filter_width < 0.05
+    boxed = dataclasses.replace(scene.render, pixel_filter="box", pixel_filter_width=1.0)
+    renderer.render(dataclasses.replace(scene, render=boxed), ("rgb",))
+    assert (cyc.pixel_filter_type, cyc.filter_width) == ("BOX", 1.0)
+    renderer.render(dataclasses.replace(scene, render=dataclasses.replace(boxed, passes=("depth",))))
+    assert cyc.pixel_filter_type == "BLACKMAN_HARRIS" and cyc.filter_width < 0.05
 
 
 def test_blue_noise_pattern_changes_the_rgb_render(renderer):
