@@ -8,7 +8,7 @@ views_per_object: 96
 image: {width: 640, height: 480, intrinsics: nyu}
 background: {type: procedural, count: 64, holes: true}
 crop: {width: 128, height: 96}
-render: {samples: 2, denoise: false, region: crop, sampling_pattern: tabulated_sobol}  # as configs/learning.yaml
+render: {samples: 2, denoise: false, region: crop, sampling_pattern: tabulated_sobol, rgb_grid: frame}  # as configs/learning.yaml
 samples_per_shard: 48
 validation_fraction: 0.1
 holdout_objects: [tomato_soup_can, mustard_bottle]

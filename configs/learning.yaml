@@ -9,7 +9,7 @@ views_per_object: 24
 image: {width: 640, height: 480, intrinsics: nyu}
 background: {type: procedural, count: 64, holes: true}
 crop: {width: 128, height: 96}
-render: {samples: 4, denoise: false, region: crop, sampling_pattern: tabulated_sobol}  # undenoised: the pattern buys nothing; keeps rendered sets reusable
+render: {samples: 4, denoise: false, region: crop, sampling_pattern: tabulated_sobol, rgb_grid: frame}  # undenoised: pattern and grid left as they were, so rendered sets stay reusable
 samples_per_shard: 12
 validation_fraction: 0.1
 holdout_objects: [tomato_soup_can, mustard_bottle]

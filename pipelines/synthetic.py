@@ -8,11 +8,13 @@ temporary name and renamed when complete, so a rerun skips complete shards and r
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
 import time
 from collections import defaultdict
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +55,8 @@ def _hashed_config(config: dict) -> dict:
         out.get("render", {}).pop("layers", None)
     if out.get("render", {}).get("sampling_pattern", "tabulated_sobol") == "tabulated_sobol":
         out.get("render", {}).pop("sampling_pattern", None)
+    if out.get("render", {}).get("rgb_grid", "frame") == "frame":
+        out.get("render", {}).pop("rgb_grid", None)
     return out
 
 
@@ -95,6 +99,9 @@ class SyntheticDataset:
         if self.clutter_config["enabled"]:
             self._init_clutter(config, load_object_source, check_models, REPAIR_DEFAULT)
         self._fitted_backgrounds: dict[int, tuple] = {}
+        # Backgrounds of coming samples, fitted on one thread while Cycles renders (numpy and cv2 release the GIL).
+        self._prefetcher: ThreadPoolExecutor | None = None
+        self._pending_backgrounds: dict[int, Future] = {}
         if self.backgrounds is not None and len(self.backgrounds):
             self.background(0)  # a frame that does not fit the camera fails here, before any render
 
@@ -161,13 +168,30 @@ class SyntheticDataset:
         Kept in a small cache: procedural frames cost tens of ms to ray-cast and NYU frames a file read.
         """
         if background_id not in self._fitted_backgrounds:
+            pending = self._pending_backgrounds.pop(background_id, None)
+            fitted = pending.result() if pending is not None else self._fit_background(background_id)
             if len(self._fitted_backgrounds) >= 64:
                 self._fitted_backgrounds.pop(next(iter(self._fitted_backgrounds)))
-            bg = self.backgrounds.get(background_id)
-            rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.background_resize,
-                                                where=f"{self.backgrounds.name}: {bg.id}: field 'background'")
-            self._fitted_backgrounds[background_id] = (rgb, depth, bg.id)
+            self._fitted_backgrounds[background_id] = fitted
         return self._fitted_backgrounds[background_id]
+
+    def prefetch_background(self, background_id: int) -> None:
+        """Start fitting background ``background_id`` on a helper thread; :meth:`background` then waits for it
+        (and raises what it raised). Procedural rooms cost about 0.1 s each, which then overlaps the render."""
+        if (self.backgrounds is None or background_id in self._fitted_backgrounds
+                or background_id in self._pending_backgrounds):
+            return
+        if len(self._pending_backgrounds) >= 2:  # a prefetch nobody asked for (the next sample went elsewhere)
+            self._pending_backgrounds.pop(next(iter(self._pending_backgrounds)))
+        if self._prefetcher is None:
+            self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="xsection-background")
+        self._pending_backgrounds[background_id] = self._prefetcher.submit(self._fit_background, background_id)
+
+    def _fit_background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
+        bg = self.backgrounds.get(background_id)
+        rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.background_resize,
+                                            where=f"{self.backgrounds.name}: {bg.id}: field 'background'")
+        return rgb, depth, bg.id
 
     @property
     def num_samples(self) -> int:
@@ -261,6 +285,8 @@ class SyntheticDataset:
 
     def render_item(self, renderer, index: int, stats: dict) -> list[dict]:
         """The one shard record of sample ``index`` (see :func:`render_sample`)."""
+        if index + 1 < self.num_samples:
+            self.prefetch_background(self.plan(index + 1).background_id)
         return [render_sample(self, renderer, index, stats)]
 
     def note(self, warnings: list[str]) -> None:
@@ -288,19 +314,72 @@ class SyntheticDataset:
                 "held_out_objects": sorted(self.objects[i].name for i in self.held_out)}
 
 
+#: The pixel filter of an RGB pass on the crop's grid: each crop pixel's own area, as a sensor pixel integrates.
+#: Against a route-free reference (3x finer, box-averaged) it scores 38.0 dB where Cycles' default
+#: Blackman-Harris 1.5 px scores 36.4 and the frame route 37.9 (BENCHMARKS.md, render quality).
+CROP_GRID_FILTER = {"pixel_filter": "box", "pixel_filter_width": 1.0}
+
+
+def _rgb_on_crop_grid(ds: SyntheticDataset) -> bool:
+    """Whether the RGB pass is rendered after the data passes, on the crop's grid where that is coarser
+    (``render.rgb_grid: crop``; crop regions without clutter, whose crop is the only view of the render)."""
+    r = ds.config["render"]
+    return r.get("rgb_grid", "frame") == "crop" and r["region"] == "crop" and not ds.clutter_config["enabled"]
+
+
 def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, timings: dict,
-                 region: tuple | None = None):
+                 region: tuple | None = None, crop_grid: bool = False):
     """Render the scene of plan ``p`` (with a clutter ``placement`` or None, over ``region`` or the default one):
-    (scene, result, full-frame arrays)."""
+    (scene, result, full-frame arrays).
+
+    With ``crop_grid`` the RGB pass is left to :func:`render_rgb` unless the crop surely takes the frame's grid:
+    the silhouette lies inside the region, so the crop box of the region bounds the crop's.
+    """
     t = time.perf_counter()
     scene = ds.scene(p, placement, region)
     timings["plan"] += time.perf_counter() - t
-    result = renderer.render(scene)
+    data_only = crop_grid and (scene.render.crop is None or _crop_larger(ds, crop.crop_box_4x3(scene.render.crop,
+                                                                                               ds.config["crop"]["margin"])))
+    passes = tuple(k for k in scene.render.passes if k != "rgb") if data_only else None
+    result = renderer.render(scene, passes)
+    _count(ds, result, timings)
+    return scene, result, result.full_frame()
+
+
+def _count(ds: SyntheticDataset, result, timings: dict) -> None:
     ds.note(result.warnings)
     timings["render_rgb"] += result.stats.get("rgb_s", 0.0)
     timings["render_data"] += result.stats.get("data_s", 0.0)
     timings["render_build"] += result.stats.get("build_s", 0.0)
-    return scene, result, result.full_frame()
+
+
+def _crop_larger(ds: SyntheticDataset, box) -> bool:
+    """Whether a crop box is larger than the crop (the crop shrinks it; the 4:3 box and crop scale alike)."""
+    return box[2] - box[0] > ds.crop_size[0]
+
+
+def render_rgb(ds: SyntheticDataset, renderer, scene, region: tuple, box, full: dict, timings: dict):
+    """The RGB pass of a view whose data passes are rendered (:func:`_rgb_on_crop_grid`).
+
+    A crop box larger than the crop: rendered on the crop's own pixels (``crop.crop_grid_camera``) over the
+    part that ``region`` (the data render's, full-frame px) covers, returned as (rgb (ch, cw, 3) uint8
+    straight alpha, alpha (ch, cw) float32). Otherwise on the frame's pixels like the data passes: put into
+    ``full`` ("rgb", "alpha"), returns None.
+    """
+    size = ds.crop_size
+    if not _crop_larger(ds, box):  # the crop enlarges: the frame's pixels are the finer grid
+        result = renderer.render(scene, ("rgb",))
+        _count(ds, result, timings)
+        full.update({k: v for k, v in result.full_frame().items() if k in ("rgb", "alpha")})
+        return None
+    K_grid, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(ds.K, ds.width, ds.height, box, size)
+    ra0, rb0, ra1, rb1 = crop.region_in_crop(region, box, size)  # the silhouette is in both: they meet
+    settings = dataclasses.replace(scene.render, rgb_camera=PinholeCamera(K_grid, *grid_size),
+                                   rgb_crop=(a0 + ra0, b0 + rb0, a0 + ra1, b0 + rb1), **CROP_GRID_FILTER)
+    result = renderer.render(dataclasses.replace(scene, render=settings), ("rgb",))
+    _count(ds, result, timings)
+    grid = result.full_frame()
+    return grid["rgb"][b0:b1, a0:a1], grid["alpha"][b0:b1, a0:a1]
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
@@ -315,6 +394,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     layers = ds.config["render"].get("layers", 1)
     lo, hi = cl["occlusion"] if cl["enabled"] else (0.0, 1.0)
     best, best_miss = None, None
+    on_crop_grid = _rgb_on_crop_grid(ds)
     for attempt in range(MAX_VIEW_ATTEMPTS):
         t = time.perf_counter()
         p = ds.plan(index, attempt)
@@ -327,7 +407,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
                 timings["clutter_plan"] += time.perf_counter() - t
                 if not placement.camera_above:  # jitter or roll took the camera under the support plane
                     break
-            scene, result, full = _render_view(ds, renderer, p, placement, timings)
+            scene, result, full = _render_view(ds, renderer, p, placement, timings, crop_grid=on_crop_grid)
             silhouette = full["instance"] == 1
             if silhouette.sum() < ds.config["min_visible_px"]:
                 continue
@@ -362,6 +442,9 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
             region = (min(need[0], x0), min(need[1], y0), max(need[2], x1), max(need[3], y1))
             scene, result, full = _render_view(ds, renderer, p, placement, timings, region)
             silhouette, amodal = full["instance"] == 1, full["amodal"][0] > 0
+    rgb_on_grid = None
+    if on_crop_grid and result.rgb is None:
+        rgb_on_grid = render_rgb(ds, renderer, scene, result.crop, box, full, timings)
     t = time.perf_counter()
     if ds.backgrounds is not None:
         bg_rgb, bg_depth, bg_id = ds.background(p.background_id)
@@ -378,14 +461,19 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         rendered = np.zeros_like(silhouette)
         x0, y0, x1, y1 = crop.render_region(box, ds.width, ds.height) or (0, 0, 0, 0)
         rendered[y0:y1, x0:x1] = full["instance"][y0:y1, x0:x1] > 0
-    rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], rendered, bg_rgb, bg_depth,
-                                          region=box, min_gap_m=c["min_gap_m"])
+    size = ds.crop_size
+    if rgb_on_grid is None:
+        rgb, depth, shift = compose.composite(full["rgb"], full["alpha"], full["depth"], rendered, bg_rgb, bg_depth,
+                                              region=box, min_gap_m=c["min_gap_m"])
+    else:
+        depth, shift = compose.composite_depth(full["depth"], rendered, bg_depth, region=box, min_gap_m=c["min_gap_m"])
+        rgb = None
+        rgb_crop = compose.composite_rgb_crop(*rgb_on_grid, bg_rgb, box, size)
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:
         depth = compose.corrupt_depth(depth, silhouette, np.random.default_rng(p.seed), c["depth_noise_m"],
                                       c["hole_fraction"])
     timings["compose"] += time.perf_counter() - t
     t = time.perf_counter()
-    size = ds.crop_size
     params = {**p.params(), "attempt": attempt, "background_shift_m": shift, "background": bg_id,
               "render_region": list(result.crop)}
     extra = {}
@@ -398,10 +486,13 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
                                   "instance": k + 2}
                                  for k, (sid, pose, material) in enumerate(placement.distractors)]
         params["support_plane_z"] = placement.plane_z
+    if rgb_on_grid is not None:
+        params["rgb_grid"] = "crop"  # rendered on the crop's pixels, not resampled from the frame's
     sample = {
         **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"],
                            amodal=amodal if cl["enabled"] else None, layers=full.get("layers") if layers > 1 else None),
         **extra,
+        **({"rgb": rgb_crop} if rgb_on_grid is not None else {}),
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,
         "world_from_object": scene.objects[0].world_from_object, "background_id": p.background_id,
@@ -432,6 +523,9 @@ def cli_add_arguments(p) -> None:
     p.add_argument("--samples-per-shard", type=int, help="override samples_per_shard")
     p.add_argument("--samples", type=int, help="override render.samples (RGB samples per pixel)")
     p.add_argument("--region", choices=["crop", "full"], help="render only the crop region (default) or the full frame")
+    p.add_argument("--rgb-grid", choices=["crop", "frame"],
+                   help="override render.rgb_grid: render the RGB of a crop larger than the crop size on the crop's own "
+                        "pixels (crop, the default) or on the camera's, resampled (frame)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda", "optix"],
                    help="override render.device (auto: a GPU when Cycles sees one, else the CPU)")
     engine.add_run_arguments(p)
@@ -450,6 +544,7 @@ def config_from_args(args) -> dict:
     if args.samples_per_shard is not None:
         overrides["samples_per_shard"] = args.samples_per_shard
     render = {k: v for k, v in (("samples", args.samples), ("region", args.region),
+                                ("rgb_grid", getattr(args, "rgb_grid", None)),
                                 ("device", getattr(args, "device", None))) if v is not None}
     if render:
         overrides["render"] = render

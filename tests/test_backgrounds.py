@@ -337,3 +337,48 @@ def test_load_background_source(tmp_path, nyu_mat):
         load_background_source({"type": "nyu"})
     with pytest.raises(BackgroundError, match=r"unknown field.*'mat'"):
         load_background_source({"type": "nyu", "mat": "x.mat"})
+
+
+# ------------------------------------------------------------------------------- prefetch in a dataset
+
+
+def _small_dataset(tmp_path, background):
+    from xsection_toolkit.dataset_spec.config import load_config
+    from xsection_toolkit.pipelines.synthetic import SyntheticDataset
+
+    return SyntheticDataset(load_config(None, {"objects": {"type": "embedded", "names": ["bowl"]},
+                                               "views_per_object": 4, "background": background,
+                                               "image": {"width": 160, "height": 120, "intrinsics": "nyu"}}))
+
+
+def test_a_prefetched_background_is_the_one_fitted_in_place(tmp_path):
+    """The helper thread fits exactly what :meth:`background` would, and only once."""
+    ds = _small_dataset(tmp_path, {"type": "procedural", "count": 4})
+    direct = [ds._fit_background(i) for i in range(4)]
+    ds.prefetch_background(2)
+    ds.prefetch_background(2)  # already pending: not fitted twice
+    assert list(ds._pending_backgrounds) == [2]
+    got = ds.background(2)
+    assert not ds._pending_backgrounds and 2 in ds._fitted_backgrounds
+    for a, b in zip(got, direct[2]):
+        np.testing.assert_array_equal(a, b)
+    ds.prefetch_background(2)  # fitted already: nothing to do
+    assert not ds._pending_backgrounds
+    for i in (0, 1, 3):  # at most two wait at a time; the oldest unasked one is dropped
+        ds.prefetch_background(i)
+    assert list(ds._pending_backgrounds) == [1, 3]
+    np.testing.assert_array_equal(ds.background(0)[0], direct[0][0])  # dropped: fitted when asked for
+
+
+def test_a_failed_prefetch_raises_where_the_background_is_asked_for(tmp_path):
+    folder = tmp_path / "bg"
+    folder.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(folder / f"{i:06d}-color.png"), np.zeros((120, 160, 3), np.uint8))
+        cv2.imwrite(str(folder / f"{i:06d}-depth.png"), np.full((120, 160), 1000, np.uint16))
+    np.savetxt(folder / "K.txt", [[130.0, 0, 79.5], [0, 130.0, 59.5], [0, 0, 1]])
+    ds = _small_dataset(tmp_path, {"type": "folder", "root": str(folder)})
+    (folder / "000001-color.png").write_bytes(b"not a png")
+    ds.prefetch_background(1)
+    with pytest.raises(BackgroundError, match="000001-color.png"):
+        ds.background(1)

@@ -20,3 +20,18 @@ def test_top_level_help_is_light():
            "print('torch' in sys.modules, 'bpy' in sys.modules)"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.stdout.split() == ["False", "False"], r.stdout + r.stderr
+
+
+def test_dataset_render_flags_override_the_config():
+    import argparse
+
+    from xsection_toolkit.pipelines.synthetic import cli_add_arguments, config_from_args
+
+    p = argparse.ArgumentParser()
+    cli_add_arguments(p)
+    out = ["--out", "unused"]
+    config = config_from_args(p.parse_args([*out, "--rgb-grid", "frame", "--region", "crop", "--samples", "8"]))
+    assert (config["render"]["rgb_grid"], config["render"]["region"], config["render"]["samples"]) == ("frame", "crop", 8)
+    assert config_from_args(p.parse_args(out))["render"]["rgb_grid"] == "crop"  # the default
+    with pytest.raises(SystemExit):
+        p.parse_args([*out, "--rgb-grid", "half"])

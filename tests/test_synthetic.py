@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 import pytest
 import yaml
+from scipy import ndimage
 
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.config import ConfigError, load_config
@@ -97,9 +98,12 @@ def test_composited_depth_is_in_front_of_the_background(small_dataset, renderer)
 def test_crops_match_full_frame_renders_at_the_stored_box(small_dataset, renderer):
     """Crop-region rendering gives the same crops as rendering the full frame and cropping afterwards."""
     root, config, _ = small_dataset
-    full_cfg = json.loads(json.dumps(config))
+    # Both on the frame's pixel grid: a full-frame render has no crop grid (test_rgb_on_the_crop_grid_...).
+    crop_cfg = json.loads(json.dumps(config))
+    crop_cfg["render"]["rgb_grid"] = "frame"
+    full_cfg = json.loads(json.dumps(crop_cfg))
     full_cfg["render"]["region"] = "full"
-    ds_crop, ds_full = synthetic.SyntheticDataset(config), synthetic.SyntheticDataset(full_cfg)
+    ds_crop, ds_full = synthetic.SyntheticDataset(crop_cfg), synthetic.SyntheticDataset(full_cfg)
     for index in (2, 7):
         a = synthetic.render_sample(ds_crop, renderer, index)
         b = synthetic.render_sample(ds_full, renderer, index)
@@ -113,6 +117,59 @@ def test_crops_match_full_frame_renders_at_the_stored_box(small_dataset, rendere
         full = renderer.render(ds_full.scene(p)).full_frame()
         c = crop_object(a["crop_box"], (128, 96), full["instance"] == 1, thickness=full["thickness"])
         np.testing.assert_allclose(c["thickness"], a["thickness"], atol=1e-5)
+
+
+def test_rgb_on_the_crop_grid_agrees_with_the_frame_route(small_dataset, renderer):
+    """``render.rgb_grid: crop`` renders a crop larger than 128x96 on the crop's own pixels: the same object in
+    the same place over the same background, with mask, depth and thickness untouched; smaller crops, and every
+    crop of ``rgb_grid: frame``, take the frame's pixels as before (no ``rgb_grid`` in their params)."""
+    _, config, _ = small_dataset
+    sharp = json.loads(json.dumps(config))
+    sharp["render"].update(samples=16, denoise=True)  # little noise, so the two grids can be compared
+    framed = json.loads(json.dumps(sharp))
+    framed["render"]["rgb_grid"] = "frame"
+    ds_grid, ds_frame = synthetic.SyntheticDataset(sharp), synthetic.SyntheticDataset(framed)
+    routes = []
+    import bpy
+
+    for index in (0, 3, 4, 8):
+        a = synthetic.render_sample(ds_grid, renderer, index)
+        # A crop-grid RGB pass, the last render of its sample, integrates each crop pixel's own area.
+        filtered = (bpy.context.scene.cycles.pixel_filter_type, bpy.context.scene.cycles.filter_width)
+        b = synthetic.render_sample(ds_frame, renderer, index)
+        for key in ("mask", "depth", "thickness", "crop_box"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=f"sample {index}: {key}")
+        assert "rgb_grid" not in b["params"]
+        larger = a["crop_box"][2] - a["crop_box"][0] > 128
+        routes.append(larger)
+        assert a["params"].get("rgb_grid") == ("crop" if larger else None)
+        assert filtered == ("BOX", 1.0) or not larger
+        if not larger:
+            np.testing.assert_array_equal(a["rgb"], b["rgb"])
+            continue
+        m = a["mask"] == 1
+        inner, outer = ndimage.binary_erosion(m, iterations=2), ~ndimage.binary_dilation(m, iterations=3)
+        d = np.abs(a["rgb"].astype(float) - b["rgb"].astype(float))
+        # Measured: object 0.93-1.02 (16 spp, denoised, two grids), mean brightness within 0.1, background 0.
+        assert d[inner].mean() < 3.0 and d[outer].mean() < 0.5, (index, d[inner].mean(), d[outer].mean())
+        assert np.abs(a["rgb"][inner].mean() - b["rgb"][inner].mean()) < 1.0
+    assert any(routes) and not all(routes), routes  # both routes were taken
+    # Datasets made before the key (the frame's grid) keep their hash; the crop grid makes new ones.
+    keyless = {**framed, "render": {k: v for k, v in framed["render"].items() if k != "rgb_grid"}}
+    assert spec.config_hash(synthetic._hashed_config(framed)) == spec.config_hash(synthetic._hashed_config(keyless))
+    assert spec.config_hash(synthetic._hashed_config(sharp)) != spec.config_hash(synthetic._hashed_config(framed))
+
+
+def test_each_item_starts_the_next_samples_background(small_dataset, renderer):
+    from collections import defaultdict
+
+    _, config, _ = small_dataset
+    ds = synthetic.SyntheticDataset(config)
+    ds.render_item(renderer, 0, defaultdict(float))
+    nxt = ds.plan(1).background_id
+    assert nxt in ds._pending_backgrounds or nxt in ds._fitted_backgrounds
+    [sample] = ds.render_item(renderer, 1, defaultdict(float))
+    assert sample["params"]["background"] == ds.background(nxt)[2]
 
 
 def test_plan_is_a_pure_function_of_config_and_index(small_dataset):
