@@ -3,7 +3,9 @@ view) rendered as tiny regions around the object centre, RGB at 1 spp without de
 
 The region is cut small so that 1,000 views take minutes; everything that is built or re-parameterised per
 view (pooled objects and lights, cached meshes and materials, Cycles' persistent scene) is exercised as in a
-dataset run. RSS is read from /proc every ``--every`` views.
+dataset run. ``--route pipeline`` renders whole samples through ``SyntheticDataset.render_item`` instead
+(RGB 1 spp without denoising, so also the crop-grid RGB camera of ``render.rgb_grid: crop``, the composite and
+the background cache and its prefetch thread). RSS is read from /proc every ``--every`` views.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import dataclasses
 import resource
 import sys
 import time
+from collections import defaultdict
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -43,26 +46,36 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--views", type=int, default=1000)
     ap.add_argument("--every", type=int, default=100)
+    ap.add_argument("--route", choices=("views", "pipeline"), default="views",
+                    help="views: tiny regions through the renderer; pipeline: whole samples through render_item")
+    ap.add_argument("--name", default="render_memory", help="result file name under benchmarks/results/")
     args = ap.parse_args()
-    ds = SyntheticDataset(load_config(ROOT / "configs/default.yaml"))
+    pipeline = args.route == "pipeline"
+    overrides = {"render": {"samples": 1, "denoise": False}} if pipeline else None
+    ds = SyntheticDataset(load_config(ROOT / "configs/default.yaml", overrides))
     renderer = BlenderRenderer()
     marks = []
     t0 = time.perf_counter()
     for i in range(args.views):
-        renderer.render(tiny(ds.scene(ds.plan(i % ds.num_samples))))
+        if pipeline:
+            ds.render_item(renderer, i % ds.num_samples, defaultdict(float))
+        else:
+            renderer.render(tiny(ds.scene(ds.plan(i % ds.num_samples))))
         if (i + 1) % args.every == 0:
             marks.append((i + 1, rss_mib()))
             print(f"view {i + 1}: RSS {marks[-1][1]:.0f} MiB", flush=True)
     per_view = 1000 * (time.perf_counter() - t0) / args.views
     renderer.close()
     first = marks[0][1]
+    what = ("whole samples through render_item (RGB 1 spp, no denoiser, crop regions, rgb_grid "
+            f"{ds.config['render']['rgb_grid']})" if pipeline else "16x16 px regions, RGB 1 spp + data pass")
     rows = [f"{args.views} views of the default config's scenes (samples cycled over all {ds.num_samples}, all "
-            f"{len(ds.objects)} objects), 16x16 px regions, RGB 1 spp + data pass, {per_view:.0f} ms/view.", "",
+            f"{len(ds.objects)} objects), {what}, {per_view:.0f} ms/view.", "",
             "| views | RSS (MiB) | vs first mark |", "|---|---|---|"]
     rows += [f"| {n} | {r:.0f} | {r - first:+.0f} |" for n, r in marks]
     rows += ["", f"Growth from view {marks[0][0]} to view {marks[-1][0]}: {marks[-1][1] - first:+.0f} MiB; "
                  f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB."]
-    write_result("render_memory", "Render session memory over many views", rows)
+    write_result(args.name, "Render session memory over many views", rows)
 
 
 if __name__ == "__main__":

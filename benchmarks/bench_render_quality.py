@@ -1,15 +1,24 @@
 """Image quality and speed of RGB render settings against a 512-sample reference, on default-config crops.
 
 The test set is the first ``--crops`` samples of the default config (configs/default.yaml) as
-``pipelines.synthetic.SyntheticDataset`` plans them, rendered as their crop regions (RGB pass only). The
-reference of each crop is rendered once at 512 spp without denoising under the settings of commit a60285b
-(4 bounces) and cached under ``out/render_quality_ref/``. Quality is measured on the object region (reference
-alpha > 0.5) of the straight-alpha sRGB uint8 image: PSNR over all object pixels of the set and the mean
-SSIM (Gaussian window, sigma 1.5, on luma) over object pixels.
+``pipelines.synthetic.SyntheticDataset`` plans them. The reference of each is rendered once at 512 spp without
+denoising under the settings of commit a60285b (4 bounces) and cached under ``out/render_quality_ref/``.
 
-Every variant renders every crop in turn (crop 0 in variants A, B, ..., then crop 1, ...), so the load of
-other processes falls on all variants alike; speed is reported as the ratio of each variant's total RGB time
-to the first variant's.
+``--space crop`` (the default) judges what a shard stores: the RGB crop (128x96) composited over the sample's
+background, on the object's crop mask. A variant with ``rgb_grid: frame`` renders the object's region on the
+frame's pixels and resamples it into the crop (bilinear), as commit a60285b did; one with ``rgb_grid: crop``
+renders crops whose box is larger than the crop on the crop's own pixels (``pipelines.synthetic.render_rgb``).
+Each is scored against three references: the a60285b route at 512 spp ("frame ref"), the route of
+``rgb_grid: crop`` at 512 spp ("crop ref", the same as the frame ref for crops not larger than the crop), and,
+for the larger-box crops where the routes differ, a route-free one: a grid 3x finer than the crop's at 128 spp,
+averaged over each crop pixel (``CropView.supersampled``). Each route scores best against its own 512-spp
+reference, whatever its noise; the route-free one judges both alike.
+``--space region`` is the older measure: the RGB region at frame resolution against the region reference.
+
+Quality: PSNR over all object pixels of the set and the mean SSIM (Gaussian window, sigma 1.5, on luma) over
+object pixels, of straight-alpha sRGB uint8 images. Every variant renders every crop in turn (crop 0 in
+variants A, B, ..., then crop 1, ...), so the load of other processes falls on all variants alike; speed is
+the ratio of each variant's total RGB time to the first variant's.
 """
 
 from __future__ import annotations
@@ -30,12 +39,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
+from xsection_toolkit.dataset_spec import crop  # noqa: E402
+from xsection_toolkit.dataset_spec.camera import PinholeCamera  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
-from xsection_toolkit.pipelines.synthetic import SyntheticDataset  # noqa: E402
+from xsection_toolkit.pipelines import compose  # noqa: E402
+from xsection_toolkit.pipelines.synthetic import CROP_GRID_FILTER, SyntheticDataset, render_rgb  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 REF_DIR = ROOT / "out" / "render_quality_ref"
 REF_SAMPLES = 512
+SUPER, SUPER_SAMPLES = 3, 128  # the route-free reference: 9 x 128 = 1,152 samples per crop pixel
 
 #: The RGB settings of commit a60285b (Blender's defaults where it set none).
 LEGACY = {"max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
@@ -44,7 +57,7 @@ _FAST_PF = {**LEGACY, "denoise_prefilter": "fast"}
 #: RenderSettings overrides of each variant that can be named on the command line.
 VARIANTS: dict[str, dict] = {
     "default": {},
-    "legacy": LEGACY,
+    "legacy": {**LEGACY, "rgb_grid": "frame"},  # a60285b: its settings, on the frame's grid
     "prefilter-fast": _FAST_PF,
     "prefilter-none": {**LEGACY, "denoise_prefilter": "none"},
     "quality-balanced": {**_FAST_PF, "denoise_quality": "balanced"},
@@ -72,9 +85,19 @@ VARIANTS: dict[str, dict] = {
     "spp-14": {"samples": 14},
     "spp-12": {"samples": 12},
     "spp-10": {"samples": 10},
+    # The RGB pass on the crop's pixel grid (``rgb_grid``; crop space only), with fewer samples on top.
+    "frame-grid": {"rgb_grid": "frame"},
+    "crop-grid": {"rgb_grid": "crop"},
+    "crop-grid-spp-12": {"rgb_grid": "crop", "samples": 12},
+    "crop-grid-spp-14": {"rgb_grid": "crop", "samples": 14},
+    "crop-grid-spp-24": {"rgb_grid": "crop", "samples": 24},
+    "crop-grid-spp-32": {"rgb_grid": "crop", "samples": 32},
+    "crop-grid-spp-48": {"rgb_grid": "crop", "samples": 48},
 }
+#: Variant keys that choose the route, not RenderSettings fields.
+ROUTE_KEYS = ("rgb_grid",)
 #: The reference: many samples, no denoiser, the settings of commit a60285b.
-REFERENCE = {**LEGACY, "samples": REF_SAMPLES, "denoise": False}
+REFERENCE = {**LEGACY, "samples": REF_SAMPLES, "denoise": False}  # rendered on each route's grid
 
 
 def luma(rgb: np.ndarray) -> np.ndarray:
@@ -104,7 +127,7 @@ def quality(images: list[np.ndarray], refs: list[tuple[np.ndarray, np.ndarray]])
     return psnr, float(np.concatenate(ssim).mean())
 
 
-def reference_path(index: int, scene) -> Path:
+def reference_path(index: int, scene, route: str = "region") -> Path:
     """Cache file of a crop's reference, keyed by what it shows (camera, objects, lights, seed, region)."""
     r = scene.render
     d = {"camera": [scene.camera.K.tolist(), scene.camera.width, scene.camera.height,
@@ -115,20 +138,160 @@ def reference_path(index: int, scene) -> Path:
                      None if li.target is None else np.asarray(li.target).tolist()] for li in scene.lights],
          "render": [r.seed, list(r.crop) if r.crop else None, list(r.world_color), r.world_strength]}
     key = hashlib.sha256(json.dumps([d, REF_SAMPLES], sort_keys=True).encode()).hexdigest()
-    return REF_DIR / f"{index:04d}_{key[:12]}.npz"
+    return REF_DIR / (f"{index:04d}_{key[:12]}.npz" if route == "region" else f"{index:04d}_{key[:12]}_{route}.npz")
+
+
+def _cached(path: Path, make) -> dict:
+    if path.exists():
+        with np.load(path) as f:
+            return dict(f)
+    arrays = make()
+    REF_DIR.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.rename(path)
+    return arrays
 
 
 def reference(renderer, ds, index: int, scene) -> tuple[np.ndarray, np.ndarray]:
-    path = reference_path(index, scene)
-    if path.exists():
-        with np.load(path) as f:
-            return f["rgb"], f["alpha"]
-    res = renderer.render(dataclasses.replace(scene, render=dataclasses.replace(scene.render, **REFERENCE)), ("rgb",))
-    REF_DIR.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, rgb=res.rgb, alpha=res.alpha)
-    tmp.rename(path)
-    return res.rgb, res.alpha
+    """(rgb (h, w, 3) uint8, alpha (h, w) float32) of the 512-spp render of ``scene``'s region."""
+    def make():
+        res = renderer.render(_with(scene, REFERENCE), ("rgb",))
+        return {"rgb": res.rgb, "alpha": res.alpha}
+    ref = _cached(reference_path(index, scene), make)
+    return ref["rgb"], ref["alpha"]
+
+
+def _with(scene, overrides: dict):
+    settings = {k: v for k, v in overrides.items() if k not in ROUTE_KEYS}
+    return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **settings))
+
+
+class CropView:
+    """One test crop in crop space: its data render, box, mask and background, and the RGB routes onto it."""
+
+    def __init__(self, ds, renderer, index: int, scene):
+        self.ds, self.index, self.scene = ds, index, scene
+        res = renderer.render(scene, tuple(k for k in scene.render.passes if k != "rgb"))
+        self.region, self.full = res.crop, res.full_frame()
+        self.silhouette = self.full["instance"] == 1
+        self.box = crop.crop_box_4x3(self.silhouette, ds.config["crop"]["margin"])
+        self.mask = crop.crop_mask_of(self.silhouette, self.box, ds.crop_size)
+        self.bg_rgb, self.bg_depth, _ = ds.background(ds.plan(index).background_id)
+        self.on_grid = self.box[2] - self.box[0] > ds.crop_size[0]
+
+    def composite_frame(self, rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+        """(ch, cw, 3) uint8 crop of a frame-grid region render composited over the background."""
+        full_rgb = np.zeros((self.ds.height, self.ds.width, 3), np.uint8)
+        full_alpha = np.zeros((self.ds.height, self.ds.width), np.float32)
+        x0, y0, x1, y1 = self.region
+        full_rgb[y0:y1, x0:x1], full_alpha[y0:y1, x0:x1] = rgb, alpha
+        out, _, _ = compose.composite(full_rgb, full_alpha, self.full["depth"], self.silhouette, self.bg_rgb,
+                                      self.bg_depth, region=self.box)
+        return crop.crop_and_resize(out, self.box, self.ds.crop_size, "linear")
+
+    def render(self, renderer, overrides: dict) -> np.ndarray:
+        """(ch, cw, 3) uint8 composited RGB crop of this view under ``overrides`` (RenderSettings + route)."""
+        scene = _with(self.scene, overrides)
+        if overrides.get("rgb_grid", self.ds.config["render"]["rgb_grid"]) == "frame":
+            res = renderer.render(scene, ("rgb",))
+            return self.composite_frame(res.rgb, res.alpha)
+        full = dict(self.full)
+        on_grid = render_rgb(self.ds, renderer, scene, self.region, self.box, full, {"render_rgb": 0.0,
+                             "render_data": 0.0, "render_build": 0.0})
+        if on_grid is None:
+            x0, y0, x1, y1 = self.region
+            return self.composite_frame(full["rgb"][y0:y1, x0:x1], full["alpha"][y0:y1, x0:x1])
+        return compose.composite_rgb_crop(*on_grid, self.bg_rgb, self.box, self.ds.crop_size)
+
+    def supersampled(self, renderer) -> np.ndarray:
+        """(ch, cw, 3) uint8: the route-free reference of a larger-box crop, composited like the others.
+
+        Rendered on a grid ``SUPER`` times finer than the crop's (``SUPER_SAMPLES`` spp, the reference settings)
+        and averaged over each crop pixel's ``SUPER`` x ``SUPER`` block in linear, premultiplied colour: the
+        crop pixel's footprint, box-filtered, with neither route's resampling in it.
+        """
+        def make():
+            cw, ch = self.ds.crop_size
+            fine = (SUPER * cw, SUPER * ch)
+            Kg, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(self.ds.K, self.ds.width, self.ds.height,
+                                                                    self.box, fine)
+            r0, s0, r1, s1 = crop.region_in_crop(self.region, self.box, fine)
+            scene = _with(self.scene, {**REFERENCE, "samples": SUPER_SAMPLES})
+            scene = dataclasses.replace(scene, render=dataclasses.replace(
+                scene.render, rgb_camera=PinholeCamera(Kg, *grid_size), rgb_crop=(a0 + r0, b0 + s0, a0 + r1, b0 + s1)))
+            grid = renderer.render(scene, ("rgb",)).full_frame()
+            rgb, alpha = grid["rgb"][b0:b1, a0:a1], grid["alpha"][b0:b1, a0:a1]
+            premult = _srgb_to_linear(rgb) * alpha[..., None]
+            block = lambda x: x.reshape(ch, SUPER, cw, SUPER, *x.shape[2:]).mean(axis=(1, 3))  # noqa: E731
+            a = block(alpha.astype(np.float64))
+            lin = np.where(a[..., None] > 1e-6, block(premult) / np.maximum(a[..., None], 1e-6), 0.0)
+            return {"rgb": _linear_to_srgb8(lin), "alpha": a.astype(np.float32)}
+        ref = _cached(reference_path(self.index, self.scene, f"super{SUPER}x{SUPER_SAMPLES}"), make)
+        return compose.composite_rgb_crop(ref["rgb"], ref["alpha"], self.bg_rgb, self.box, self.ds.crop_size)
+
+    def references(self, renderer) -> tuple[np.ndarray, np.ndarray]:
+        """(frame ref, crop ref): (ch, cw, 3) uint8 composited crops of the two routes at 512 spp."""
+        rgb, alpha = reference(renderer, self.ds, self.index, self.scene)
+        frame_ref = self.composite_frame(rgb, alpha)
+        if not self.on_grid:
+            return frame_ref, frame_ref
+        path = reference_path(self.index, self.scene, "crop_grid_" + "_".join(map(str, CROP_GRID_FILTER.values())))
+        grid_ref = _cached(path, lambda: {"rgb": self.render(renderer, {**REFERENCE, "rgb_grid": "crop"})})["rgb"]
+        return frame_ref, grid_ref
+
+
+def _srgb_to_linear(rgb: np.ndarray) -> np.ndarray:
+    c = rgb.astype(np.float64) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _linear_to_srgb8(lin: np.ndarray) -> np.ndarray:
+    c = np.clip(lin, 0.0, 1.0)
+    return np.round(255.0 * np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)).astype(np.uint8)
+
+
+def main_crop_space(args) -> None:
+    ds = SyntheticDataset(load_config(ROOT / "configs/default.yaml"))
+    renderer = BlenderRenderer()
+    t = time.perf_counter()
+    views = [CropView(ds, renderer, i, ds.scene(ds.plan(i))) for i in range(args.crops)]
+    refs = [v.references(renderer) for v in views]
+    grid = [i for i, v in enumerate(views) if v.on_grid]
+    supers = {i: views[i].supersampled(renderer) for i in grid}
+    print(f"references ready in {time.perf_counter() - t:.0f} s", flush=True)
+    views[0].render(renderer, {})  # warm
+    images = {v: [] for v in args.variants}
+    seconds = {v: [] for v in args.variants}
+    for view in views:
+        for v in args.variants:
+            t = time.perf_counter()
+            images[v].append(view.render(renderer, VARIANTS[v]))
+            seconds[v].append(time.perf_counter() - t)
+    renderer.close()
+    masks = [v.mask.astype(np.float32) for v in views]
+    first = args.variants[0]
+    rows = [f"{args.crops} default-config crops (samples 0..{args.crops - 1}; {len(grid)} of them with a box larger "
+            f"than the {ds.crop_size[0]}x{ds.crop_size[1]} crop, which `rgb_grid: crop` renders on the crop's "
+            f"pixels; {int(sum(m.sum() for m in masks))} object pixels), RGB crops composited over their "
+            f"backgrounds, scored on the crop mask; references {REF_SAMPLES} spp without denoising (4 bounces). "
+            f"Variants interleaved crop by crop; time = the RGB pass and its resampling.", "",
+            f"Larger-box crops are also scored against a route-free reference: {SUPER}x{SUPER} finer than the crop "
+            f"at {SUPER_SAMPLES} spp, box-averaged per crop pixel (`CropView.supersampled`).", "",
+            "| variant | settings | ms per crop (median) | time vs first | PSNR vs frame ref (dB) | PSNR vs crop ref "
+            "(dB) | larger-box crops: vs crop ref | larger-box crops: vs route-free ref | SSIM vs frame ref |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    for v in args.variants:
+        psnr_f, ssim_f = quality(images[v], [(r[0], m) for r, m in zip(refs, masks)])
+        psnr_c, _ = quality(images[v], [(r[1], m) for r, m in zip(refs, masks)])
+        psnr_g, _ = quality([images[v][i] for i in grid], [(refs[i][1], masks[i]) for i in grid])
+        psnr_s, _ = quality([images[v][i] for i in grid], [(supers[i], masks[i]) for i in grid])
+        ratio = sum(seconds[v]) / sum(seconds[first])
+        rows.append(f"| {v} | {json.dumps(VARIANTS[v]) if VARIANTS[v] else 'config defaults'} | "
+                    f"{1000 * statistics.median(seconds[v]):.0f} | {ratio:.2f} | {psnr_f:.2f} | {psnr_c:.2f} | "
+                    f"{psnr_g:.2f} | {psnr_s:.2f} | {ssim_f:.4f} |")
+        print(rows[-1], flush=True)
+    write_result(args.name, "Render quality of stored RGB crops against 512-spp references (default config)", rows)
 
 
 def main() -> None:
@@ -136,7 +299,12 @@ def main() -> None:
     ap.add_argument("--crops", type=int, default=24)
     ap.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS))
     ap.add_argument("--name", default="render_quality", help="result file name under benchmarks/results/")
+    ap.add_argument("--space", choices=("crop", "region"), default="crop",
+                    help="crop: the stored, composited RGB crop (default); region: the RGB region at frame resolution")
     args = ap.parse_args()
+    if args.space == "crop":
+        main_crop_space(args)
+        return
     ds = SyntheticDataset(load_config(ROOT / "configs/default.yaml"))
     scenes = [ds.scene(ds.plan(i)) for i in range(args.crops)]
     renderer = BlenderRenderer()
@@ -148,7 +316,7 @@ def main() -> None:
     seconds = {v: [] for v in args.variants}
     for sc in scenes:
         for v in args.variants:
-            s = dataclasses.replace(sc, render=dataclasses.replace(sc.render, **VARIANTS[v]))
+            s = _with(sc, VARIANTS[v])
             t = time.perf_counter()
             res = renderer.render(s, ("rgb",))
             seconds[v].append(time.perf_counter() - t)

@@ -1,8 +1,8 @@
 """Crops per second of the default config: this tree against an older commit, side by side in one run.
 
 Each variant is a Python process with its own warm Blender session, rendering samples of the default config
-(configs/default.yaml) through ``pipelines.synthetic.render_sample`` (plan, both render passes, composite,
-crop: what ``make dataset`` does per crop). The driver hands the same sample to each variant in turn and
+(configs/default.yaml) through ``SyntheticDataset.render_item`` (plan, render passes, composite, crop: what the
+shard engine of ``make dataset`` calls per crop). The driver hands the same sample to each variant in turn and
 waits for it, so only one renders at a time and the load of other processes falls on all of them alike; the
 order of the variants alternates from sample to sample (ABAB, then BABA).
 
@@ -32,10 +32,11 @@ SUBPACKAGES = ("dataset_spec", "shaders", "blender_addon", "pipelines")
 
 WORKER = r"""
 import json, sys, time
+from collections import defaultdict
 from pathlib import Path
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer
 from xsection_toolkit.dataset_spec.config import load_config
-from xsection_toolkit.pipelines.synthetic import SyntheticDataset, render_sample
+from xsection_toolkit.pipelines.synthetic import SyntheticDataset
 root, overrides, threads = Path(sys.argv[1]), json.loads(sys.argv[2]), json.loads(sys.argv[3])
 ds = SyntheticDataset(load_config(root / "configs/default.yaml", {"render": overrides} if overrides else None))
 renderer = BlenderRenderer(threads=threads)
@@ -43,7 +44,9 @@ print(json.dumps({"ready": renderer.blender_version}), flush=True)
 for line in sys.stdin:
     index = int(line)
     t = time.perf_counter()
-    render_sample(ds, renderer, index)
+    ds.render_item(renderer, index, defaultdict(float))  # what the shard engine calls per sample
+    for pending in list(getattr(ds, "_pending_backgrounds", {}).values()):
+        pending.result()  # work started for the next sample is this one's: it must not overlap another variant
     print(json.dumps({"index": index, "s": time.perf_counter() - t}), flush=True)
 """
 
@@ -102,6 +105,7 @@ def main() -> None:
     ap.add_argument("--variant", action="append", default=[], metavar="NAME=JSON",
                     help="this tree with render.* overrides (repeatable)")
     ap.add_argument("--threads", type=int, default=None, help="Cycles threads of every variant (default: all)")
+    ap.add_argument("--name", default="render_throughput", help="result file name under benchmarks/results/")
     args = ap.parse_args()
     extra = [(v.split("=", 1)[0], json.loads(v.split("=", 1)[1])) for v in args.variant]
     with tempfile.TemporaryDirectory(prefix="xsection-baseline-") as tmp:
@@ -123,7 +127,7 @@ def main() -> None:
             v.close()
     base = variants[0]
     rows = [f"{args.samples} default-config crops (samples 0..{args.samples - 1}) per variant through "
-            f"`render_sample`, variants interleaved crop by crop in one run ({wall:.0f} s), Cycles threads "
+            f"`render_item`, variants interleaved crop by crop in one run ({wall:.0f} s), Cycles threads "
             f"{args.threads or 'all'}; bpy {variants[1].version}.", "",
             "| variant | render.* overrides | crops/s | s per crop (median) | speed vs base |", "|---|---|---|---|---|"]
     for v in variants:
@@ -132,7 +136,7 @@ def main() -> None:
         rows.append(f"| {v.name} | {json.dumps(v.overrides) if v.overrides else '-'} | {rate:.2f} | {med:.3f} | "
                     f"{sum(base.seconds) / sum(v.seconds):.2f}x |")
         print(rows[-1], flush=True)
-    write_result("render_throughput", "Render throughput: this tree against the baseline, side by side", rows)
+    write_result(args.name, "Render throughput: this tree against the baseline, side by side", rows)
 
 
 if __name__ == "__main__":
