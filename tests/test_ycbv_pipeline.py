@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import h5py
 import numpy as np
 import pytest
@@ -87,16 +89,32 @@ def test_alignment_measures_the_wrong_pose_over_the_union(fixture_root, renderer
     assert float(bad[0]["align_p90_m"]) > 0.05
 
 
+def assert_rejected(report: dict, out, capfd, expected: int = 1) -> None:
+    """``objects_rejected_alignment == expected``, or fail with every object's alignment figures, also written
+    past pytest's capture: these tests flake in long runs only (issue 10), and an xfail shows no message."""
+    got = report["stats"]["objects_rejected_alignment"]
+    if got == expected:
+        return
+    dropped = [line for line in capfd.readouterr().err.splitlines() if "dropped" in line]
+    kept = [(int(r["frame"]), r["params"]["class_name"], round(r["params"]["align_iou"], 3),
+             round(1000 * float(r["align_median_m"]), 2), round(r["params"]["align_bad_fraction"], 3))
+            for r in load(out)]
+    why = (f"objects_rejected_alignment {got} (want {expected}); stats {dict(report['stats'])}; dropped: {dropped}; "
+           f"kept (frame, class, IoU, median mm, bad fraction): {kept}")
+    print(f"\nYCB-Video alignment flake (issue 10): {why}", file=sys.__stderr__, flush=True)
+    raise AssertionError(why)
+
+
 @pytest.mark.xfail(strict=False, reason="flaky in long clean-clone runs (the wrong pose not rejected, or rejected "
                    "twice) though it passes alone; the per-mesh object fix did not cure it; open in issue 10")
-def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, renderer):
+def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, renderer, capfd):
     import argparse
 
     root, _ = fixture_root
     config = YCBVConfig(frames_per_video=3, frames_per_shard=4, min_visible_px=100, max_align_median_m=0.005,
                         min_align_iou=None, max_align_bad_fraction=None)
     report = ycbv_pipeline.run(root, config, tmp_path / "filtered", progress=False, renderer=renderer)
-    assert report["stats"]["objects_rejected_alignment"] == 1
+    assert_rejected(report, tmp_path / "filtered", capfd)
     p = argparse.ArgumentParser()
     ycbv_pipeline.cli_add_arguments(p)
     args = p.parse_args(["--root", str(root), "--out", "x", "--max-align-median-mm", "0", "--min-align-iou", "0"])
@@ -107,15 +125,15 @@ def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, rend
 
 @pytest.mark.xfail(strict=False, reason="flaky in long clean-clone runs (the wrong pose not rejected, or rejected "
                    "twice) though it passes alone; the per-mesh object fix did not cure it; open in issue 10")
-def test_a_2cm_pose_error_is_caught_by_default(tmp_path, renderer):
+def test_a_2cm_pose_error_is_caught_by_default(tmp_path, renderer, capfd):
     root = tmp_path / "ycbv2"
     info = write_fixture(root, videos=(60,), frames_per_video=2, depth_fn=blender_depth_fn(renderer),
                          wrong_pose_frames={(60, 2): {"object": 0, "translation_m": (0.02, 0.0, 0.0)}})
     wrong_class = info["wrong_pose_frames"][(60, 2)]["class_name"]
     report = ycbv_pipeline.run(root, YCBVConfig(frames_per_video=2, min_visible_px=100), tmp_path / "out",
                                progress=False, renderer=renderer)
+    assert_rejected(report, tmp_path / "out", capfd)
     rows = load(tmp_path / "out")
-    assert report["stats"]["objects_rejected_alignment"] == 1
     assert not [r for r in rows if int(r["frame"]) == 2 and r["params"]["class_name"] == wrong_class]
     kept_in_frame_2 = sum(int(r["frame"]) == 2 for r in rows)
     assert kept_in_frame_2 == len(info["objects"][(60, 2)]) - 1 - report["stats"].get("objects_rejected_neighbour", 0)
