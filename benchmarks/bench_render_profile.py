@@ -12,7 +12,8 @@ stats and from ``bpy.app.handlers``:
 - **readback**: ``render_post`` to the arrays (file write and read, decoding).
 
 Every sample count is rendered on the same views, interleaved view by view, so the load of other processes
-falls on all of them alike.
+falls on all of them alike. ``--grid crop`` renders each view's RGB pass as the default config does
+(``render.rgb_grid: crop``): on the crop's own pixels where the crop box is larger than the crop.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ import bpy  # noqa: E402
 from common import write_result  # noqa: E402
 
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
+from xsection_toolkit.dataset_spec import crop  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
-from xsection_toolkit.pipelines.synthetic import SyntheticDataset  # noqa: E402
+from xsection_toolkit.pipelines.synthetic import SyntheticDataset, crop_grid_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,10 +95,22 @@ def profile_view(renderer, clock, scene, passes):
     return stages
 
 
+def on_crop_grid(ds, renderer, scene):
+    """``scene`` with its RGB pass on the crop grid where the pipeline puts it (the box from a data render)."""
+    res = renderer.render(scene, tuple(k for k in scene.render.passes if k != "rgb"))
+    box = crop.crop_box_4x3(res.full_frame()["instance"] == 1, ds.config["crop"]["margin"])
+    if box[2] - box[0] <= ds.crop_size[0]:
+        return scene
+    return crop_grid_scene(ds, scene, res.crop, box)[0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--samples", type=int, nargs="+", default=[1, 4, 16, 64])
+    ap.add_argument("--grid", choices=("frame", "crop"), default="frame",
+                    help="RGB pass on the frame's pixels (a60285b's way) or as render.rgb_grid: crop puts it")
+    ap.add_argument("--name", default="render_profile", help="result file name under benchmarks/results/")
     args = ap.parse_args()
     base = load_config(ROOT / "configs/default.yaml")
     ds = SyntheticDataset(base)
@@ -105,6 +119,9 @@ def main() -> None:
     renderer = BlenderRenderer()
     clock = StageClock()
     scenes = [ds.scene(ds.plan(i)) for i in range(args.views)]
+    if args.grid == "crop":
+        scenes = [on_crop_grid(ds, renderer, sc) for sc in scenes]
+    rgb_px = [(c[2] - c[0]) * (c[3] - c[1]) for c in (s.render.rgb_crop or s.render.crop for s in scenes)]
     # Warm: meshes and kernels loaded, so the first variant does not pay the session's start.
     renderer.render(scenes[0])
     times: dict[tuple, list[dict]] = {v: [] for v in variants}
@@ -118,9 +135,9 @@ def main() -> None:
     def med(v, key):
         return 1000 * statistics.median(t[key] for t in times[v])
 
-    rows = [f"{args.views} views of the default config (samples 0..{args.views - 1}, crop regions "
-            f"{statistics.median((s.render.crop[2] - s.render.crop[0]) * (s.render.crop[3] - s.render.crop[1]) for s in scenes):.0f} px "
-            "median area), each variant rendered on every view in turn; medians in ms per view.", "",
+    rows = [f"{args.views} views of the default config (samples 0..{args.views - 1}, RGB on the {args.grid} grid: "
+            f"{statistics.median(rgb_px):.0f} px median RGB area, {sum(s.render.rgb_camera is not None for s in scenes)} "
+            "on a crop grid), each variant rendered on every view in turn; medians in ms per view.", "",
             "| spp | OIDN | build | RGB sync | RGB trace (+denoise) | RGB readback | data pass | total |",
             "|---|---|---|---|---|---|---|---|"]
     for v in variants:
@@ -138,7 +155,7 @@ def main() -> None:
     mx, my = statistics.fmean(xs), statistics.fmean(ys)
     slope = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
     rows.append(f"- {slope:.1f} ms per sample, {my - slope * mx:.0f} ms at 0 samples")
-    write_result("render_profile", "Render profile (default config, one view)", rows)
+    write_result(args.name, "Render profile (default config, one view)", rows)
 
 
 if __name__ == "__main__":

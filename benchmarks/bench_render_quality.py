@@ -40,10 +40,14 @@ from common import write_result  # noqa: E402
 
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
 from xsection_toolkit.dataset_spec import crop  # noqa: E402
-from xsection_toolkit.dataset_spec.camera import PinholeCamera  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
 from xsection_toolkit.pipelines import compose  # noqa: E402
-from xsection_toolkit.pipelines.synthetic import CROP_GRID_FILTER, SyntheticDataset, render_rgb  # noqa: E402
+from xsection_toolkit.pipelines.synthetic import (  # noqa: E402
+    CROP_GRID_FILTER,
+    SyntheticDataset,
+    crop_grid_scene,
+    render_rgb,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 REF_DIR = ROOT / "out" / "render_quality_ref"
@@ -213,13 +217,11 @@ class CropView:
         """
         def make():
             cw, ch = self.ds.crop_size
-            fine = (SUPER * cw, SUPER * ch)
-            Kg, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(self.ds.K, self.ds.width, self.ds.height,
-                                                                    self.box, fine)
-            r0, s0, r1, s1 = crop.region_in_crop(self.region, self.box, fine)
+            # Blackman-Harris 1.5 px on the fine grid, as the reference settings render: a third of a crop pixel.
             scene = _with(self.scene, {**REFERENCE, "samples": SUPER_SAMPLES})
+            scene, (a0, b0, a1, b1) = crop_grid_scene(self.ds, scene, self.region, self.box, (SUPER * cw, SUPER * ch))
             scene = dataclasses.replace(scene, render=dataclasses.replace(
-                scene.render, rgb_camera=PinholeCamera(Kg, *grid_size), rgb_crop=(a0 + r0, b0 + s0, a0 + r1, b0 + s1)))
+                scene.render, pixel_filter="blackman_harris", pixel_filter_width=1.5))
             grid = renderer.render(scene, ("rgb",)).full_frame()
             rgb, alpha = grid["rgb"][b0:b1, a0:a1], grid["alpha"][b0:b1, a0:a1]
             premult = _srgb_to_linear(rgb) * alpha[..., None]

@@ -366,20 +366,28 @@ def render_rgb(ds: SyntheticDataset, renderer, scene, region: tuple, box, full: 
     straight alpha, alpha (ch, cw) float32). Otherwise on the frame's pixels like the data passes: put into
     ``full`` ("rgb", "alpha"), returns None.
     """
-    size = ds.crop_size
     if not _crop_larger(ds, box):  # the crop enlarges: the frame's pixels are the finer grid
         result = renderer.render(scene, ("rgb",))
         _count(ds, result, timings)
         full.update({k: v for k, v in result.full_frame().items() if k in ("rgb", "alpha")})
         return None
+    on_grid, (a0, b0, a1, b1) = crop_grid_scene(ds, scene, region, box)
+    result = renderer.render(on_grid, ("rgb",))
+    _count(ds, result, timings)
+    grid = result.full_frame()
+    return grid["rgb"][b0:b1, a0:a1], grid["alpha"][b0:b1, a0:a1]
+
+
+def crop_grid_scene(ds: SyntheticDataset, scene, region: tuple, box, size: tuple[int, int] | None = None):
+    """``scene`` with its RGB pass on the pixel grid of crop ``box`` at ``size`` (default the crop size; a
+    multiple of it for a finer reference) over the part ``region`` (full-frame px) covers, box-filtered per
+    grid pixel: (scene, (a0, b0, a1, b1) where the crop's pixels lie in that grid's frame)."""
+    size = size or ds.crop_size
     K_grid, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(ds.K, ds.width, ds.height, box, size)
     ra0, rb0, ra1, rb1 = crop.region_in_crop(region, box, size)  # the silhouette is in both: they meet
     settings = dataclasses.replace(scene.render, rgb_camera=PinholeCamera(K_grid, *grid_size),
                                    rgb_crop=(a0 + ra0, b0 + rb0, a0 + ra1, b0 + rb1), **CROP_GRID_FILTER)
-    result = renderer.render(dataclasses.replace(scene, render=settings), ("rgb",))
-    _count(ds, result, timings)
-    grid = result.full_frame()
-    return grid["rgb"][b0:b1, a0:a1], grid["alpha"][b0:b1, a0:a1]
+    return dataclasses.replace(scene, render=settings), (a0, b0, a1, b1)
 
 
 def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | None = None) -> dict:
