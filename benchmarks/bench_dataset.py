@@ -44,9 +44,13 @@ def interleaved(views: int) -> dict:
         synthetic.render_sample(sets["crop"], renderer, views)  # warm (meshes, kernels, denoiser)
         for i in range(views):
             for region in (("crop", "full") if i % 2 == 0 else ("full", "crop")):
+                ds, stats = sets[region], defaultdict(float)
                 t = time.perf_counter()
-                synthetic.render_sample(sets[region], renderer, i)
+                ds.render_item(renderer, i, stats)  # what the shard engine calls, background prefetch included
+                for pending in list(ds._pending_backgrounds.values()):
+                    pending.result()  # started by this item: its cost, not the other route's
                 seconds[region].append(time.perf_counter() - t)
+                seconds[region + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
     return seconds
 
 
@@ -60,11 +64,14 @@ def main() -> None:
     if args.interleaved:
         sec = interleaved(args.interleaved)
         crop_rate, full_rate = len(sec["crop"]) / sum(sec["crop"]), len(sec["full"]) / sum(sec["full"])
-        rows = ["| rendering | crops | crops/s (warm session, plan to crop) |", "|---|---|---|",
-                f"| crop region (default) | {len(sec['crop'])} | {crop_rate:.2f} |",
-                f"| full frame, then crop | {len(sec['full'])} | {full_rate:.2f} |", "",
-                f"Crop-region rendering: **{crop_rate / full_rate:.1f}x** the throughput of the full-frame way, the "
-                f"same samples rendered both ways in turn (ABAB) in one session."]
+        crop_render, full_render = (1000 * sum(sec[k]) / len(sec[k]) for k in ("crop_render", "full_render"))
+        rows = ["| rendering | crops | crops/s (warm session, plan to crop) | render calls, ms per crop |",
+                "|---|---|---|---|",
+                f"| crop region (default) | {len(sec['crop'])} | {crop_rate:.2f} | {crop_render:.0f} |",
+                f"| full frame, then crop | {len(sec['full'])} | {full_rate:.2f} | {full_render:.0f} |", "",
+                f"Crop-region rendering: **{crop_rate / full_rate:.1f}x** the throughput of the full-frame way "
+                f"({full_render / crop_render:.1f}x in the render calls alone), the same samples rendered both ways "
+                f"in turn (ABAB) in one session through `render_item`."]
         write_result("dataset_interleaved", "Synthetic pipeline: crop region against full frame, interleaved", rows)
         return
     crop = measure("crop", args.views)
