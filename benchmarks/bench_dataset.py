@@ -47,8 +47,7 @@ def interleaved(views: int) -> dict:
                 ds, stats = sets[region], defaultdict(float)
                 t = time.perf_counter()
                 ds.render_item(renderer, i, stats)  # what the shard engine calls, background prefetch included
-                for pending in list(ds._pending_backgrounds.values()):
-                    pending.result()  # started by this item: its cost, not the other route's
+                ds.wait_for_prefetch()  # started by this item: its cost, not the other route's
                 seconds[region].append(time.perf_counter() - t)
                 seconds[region + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
     return seconds

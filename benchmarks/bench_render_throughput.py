@@ -45,8 +45,8 @@ for line in sys.stdin:
     index = int(line)
     t = time.perf_counter()
     ds.render_item(renderer, index, defaultdict(float))  # what the shard engine calls per sample
-    for pending in list(getattr(ds, "_pending_backgrounds", {}).values()):
-        pending.result()  # work started for the next sample is this one's: it must not overlap another variant
+    # Work started for the next sample is this one's: it must not overlap another variant (a60285b has none).
+    getattr(ds, "wait_for_prefetch", lambda: None)()
     print(json.dumps({"index": index, "s": time.perf_counter() - t}), flush=True)
 """
 

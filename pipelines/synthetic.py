@@ -187,6 +187,12 @@ class SyntheticDataset:
             self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="xsection-background")
         self._pending_backgrounds[background_id] = self._prefetcher.submit(self._fit_background, background_id)
 
+    def wait_for_prefetch(self) -> None:
+        """Block until every background :meth:`prefetch_background` started is fitted (a benchmark charges it to
+        the sample that started it); a failed fit raises later, in :meth:`background`."""
+        for pending in list(self._pending_backgrounds.values()):
+            pending.exception()
+
     def _fit_background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
         bg = self.backgrounds.get(background_id)
         rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.background_resize,
@@ -338,8 +344,7 @@ def _render_view(ds: SyntheticDataset, renderer, p: plan.SamplePlan, placement, 
     t = time.perf_counter()
     scene = ds.scene(p, placement, region)
     timings["plan"] += time.perf_counter() - t
-    data_only = crop_grid and (scene.render.crop is None or _crop_larger(ds, crop.crop_box_4x3(scene.render.crop,
-                                                                                               ds.config["crop"]["margin"])))
+    data_only = crop_grid and _crop_larger(ds, crop.crop_box_4x3(scene.render.crop, ds.config["crop"]["margin"]))
     passes = tuple(k for k in scene.render.passes if k != "rgb") if data_only else None
     result = renderer.render(scene, passes)
     _count(ds, result, timings)
@@ -475,8 +480,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
                                               region=box, min_gap_m=c["min_gap_m"])
     else:
         depth, shift = compose.composite_depth(full["depth"], rendered, bg_depth, region=box, min_gap_m=c["min_gap_m"])
-        rgb = None
-        rgb_crop = compose.composite_rgb_crop(*rgb_on_grid, bg_rgb, box, size)
+        rgb, rgb_crop = None, compose.composite_rgb_crop(*rgb_on_grid, bg_rgb, box, size)
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:
         depth = compose.corrupt_depth(depth, silhouette, np.random.default_rng(p.seed), c["depth_noise_m"],
                                       c["hole_fraction"])
@@ -494,13 +498,10 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
                                   "instance": k + 2}
                                  for k, (sid, pose, material) in enumerate(placement.distractors)]
         params["support_plane_z"] = placement.plane_z
-    if rgb_on_grid is not None:
-        params["rgb_grid"] = "crop"  # rendered on the crop's pixels, not resampled from the frame's
     sample = {
         **crop.crop_object(box, size, silhouette, rgb=rgb, depth=depth, thickness=full["thickness"],
                            amodal=amodal if cl["enabled"] else None, layers=full.get("layers") if layers > 1 else None),
         **extra,
-        **({"rgb": rgb_crop} if rgb_on_grid is not None else {}),
         "object_id": p.object_id, "crop_box": np.array(box), "K": ds.K,
         "image_size": np.array([ds.width, ds.height]), "world_from_camera": p.world_from_camera,
         "world_from_object": scene.objects[0].world_from_object, "background_id": p.background_id,
@@ -508,6 +509,9 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         "sequence": -1, "frame": -1, "align_median_m": np.float32("nan"), "align_p90_m": np.float32("nan"),
         "params": params,
     }
+    if rgb_on_grid is not None:  # rendered on the crop's pixels, not resampled from the frame's
+        sample["rgb"] = rgb_crop
+        params["rgb_grid"] = "crop"
     timings["crop"] += time.perf_counter() - t
     return sample
 

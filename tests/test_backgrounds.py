@@ -380,5 +380,6 @@ def test_a_failed_prefetch_raises_where_the_background_is_asked_for(tmp_path):
     ds = _small_dataset(tmp_path, {"type": "folder", "root": str(folder)})
     (folder / "000001-color.png").write_bytes(b"not a png")
     ds.prefetch_background(1)
+    ds.wait_for_prefetch()  # waits without raising: the error belongs to whoever asks for the background
     with pytest.raises(BackgroundError, match="000001-color.png"):
         ds.background(1)

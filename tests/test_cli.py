@@ -35,3 +35,7 @@ def test_dataset_render_flags_override_the_config():
     assert config_from_args(p.parse_args(out))["render"]["rgb_grid"] == "crop"  # the default
     with pytest.raises(SystemExit):
         p.parse_args([*out, "--rgb-grid", "half"])
+    from xsection_toolkit.dataset_spec.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=r"field 'render\.rgb_grid': 'half' is not one of"):
+        load_config(None, {"render": {"rgb_grid": "half"}})
