@@ -31,7 +31,9 @@ def shares(report: dict) -> str:
 
 
 def interleaved(views: int) -> dict:
-    """Seconds per crop of crop-region and full-frame rendering, the same samples alternating in one session."""
+    """Seconds per crop of each (region, denoiser) route, the same samples taken by every route in turn, in one
+    session: crop region and full frame, each with the in-process denoiser (the default) and with Cycles' own
+    (the two give the same image, so the faster full-frame route is the one to beat)."""
     import time
     from collections import defaultdict
 
@@ -39,17 +41,19 @@ def interleaved(views: int) -> dict:
 
     sets = {region: synthetic.SyntheticDataset(load_config(ROOT / "configs" / "default.yaml",
                                                            {"render": {"region": region}})) for region in ("crop", "full")}
+    routes = [(region, own) for region in ("crop", "full") for own in (True, False)]
     seconds: dict = defaultdict(list)
     with BlenderRenderer() as renderer:
         synthetic.render_sample(sets["crop"], renderer, views)  # warm (meshes, kernels, denoiser)
         for i in range(views):
-            for region in (("crop", "full") if i % 2 == 0 else ("full", "crop")):
-                ds, stats = sets[region], defaultdict(float)
+            for region, own in (routes if i % 2 == 0 else routes[::-1]):
+                ds, stats, key = sets[region], defaultdict(float), f"{region}_{'own' if own else 'cycles'}"
+                renderer.in_process_denoise = own
                 t = time.perf_counter()
                 ds.render_item(renderer, i, stats)  # what the shard engine calls, background prefetch included
                 ds.wait_for_prefetch()  # started by this item: its cost, not the other route's
-                seconds[region].append(time.perf_counter() - t)
-                seconds[region + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
+                seconds[key].append(time.perf_counter() - t)
+                seconds[key + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
     return seconds
 
 
@@ -62,15 +66,19 @@ def main() -> None:
     args = ap.parse_args()
     if args.interleaved:
         sec = interleaved(args.interleaved)
-        crop_rate, full_rate = len(sec["crop"]) / sum(sec["crop"]), len(sec["full"]) / sum(sec["full"])
-        crop_render, full_render = (1000 * sum(sec[k]) / len(sec[k]) for k in ("crop_render", "full_render"))
+        rate = {k: len(v) / sum(v) for k, v in sec.items() if not k.endswith("_render")}
+        render_ms = {k: 1000 * sum(sec[k + "_render"]) / len(sec[k]) for k in rate}
+        names = {"crop_own": "crop region (default: in-process denoiser)", "crop_cycles": "crop region, Cycles' denoiser",
+                 "full_own": "full frame, then crop (in-process denoiser)", "full_cycles": "full frame, then crop, Cycles' denoiser"}
         rows = ["| rendering | crops | crops/s (warm session, plan to crop) | render calls, ms per crop |",
-                "|---|---|---|---|",
-                f"| crop region (default) | {len(sec['crop'])} | {crop_rate:.2f} | {crop_render:.0f} |",
-                f"| full frame, then crop | {len(sec['full'])} | {full_rate:.2f} | {full_render:.0f} |", "",
-                f"Crop-region rendering: **{crop_rate / full_rate:.1f}x** the throughput of the full-frame way "
-                f"({full_render / crop_render:.1f}x in the render calls alone), the same samples rendered both ways "
-                f"in turn (ABAB) in one session through `render_item`."]
+                "|---|---|---|---|"]
+        rows += [f"| {names[k]} | {len(sec[k])} | {rate[k]:.2f} | {render_ms[k]:.0f} |" for k in names]
+        full = max(("full_own", "full_cycles"), key=rate.get)  # the faster full-frame route is the baseline
+        rows += ["", f"Crop-region rendering: **{rate['crop_own'] / rate[full]:.1f}x** the throughput of the faster "
+                     f"full-frame way ({names[full]}; {render_ms[full] / render_ms['crop_own']:.1f}x in the render calls "
+                     f"alone); with Cycles' denoiser on both, {rate['crop_cycles'] / rate['full_cycles']:.1f}x. The same "
+                     "samples are rendered by every route in turn (order reversed every other sample) in one session "
+                     "through `render_item`."]
         write_result("dataset_interleaved", "Synthetic pipeline: crop region against full frame, interleaved", rows)
         return
     crop = measure("crop", args.views)

@@ -16,6 +16,7 @@ def set_float_exr(image_settings) -> None:
     image_settings.file_format = "OPEN_EXR"
     image_settings.color_mode = "RGBA"
     image_settings.color_depth = "32"
+    image_settings.exr_codec = "NONE"  # read once and deleted: compressing it is time spent for nothing
 
 
 def set_multilayer_exr(image_settings) -> None:
@@ -28,6 +29,7 @@ def set_multilayer_exr(image_settings) -> None:
         image_settings.media_type = "MULTI_LAYER_IMAGE"
     image_settings.file_format = "OPEN_EXR_MULTILAYER"
     image_settings.color_depth = "32"
+    image_settings.exr_codec = "NONE"
     image_settings.use_exr_interleave = True
 
 

@@ -3,7 +3,8 @@
 Per view it renders up to two images:
 
 - an **RGB** render with the scene's lights and materials, ``render.samples`` samples, the configured
-  denoiser and the Standard view transform;
+  denoiser and the Standard view transform (on the CPU a crop is denoised in this process, ``oidn.py``: the
+  image Cycles' denoiser gives, without the OIDN device it starts for every call);
 - a **data** render at 1 sample per pixel with a 0.01 px pixel filter and the thickness shader as the view
   layer's material override, which yields depth, instance ids and thickness exactly per pixel
   (``shaders/README.md``). When the ``"amodal"`` or ``"layers"`` pass is asked for, this data render uses the
@@ -38,7 +39,7 @@ from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_in
 from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
 from xsection_toolkit.shaders import HITS_GRAPH, ID_STRIDE, THICKNESS_GRAPH
 
-from . import compat
+from . import compat, oidn
 from .nodegraph import build_material, graph_aovs, load_graph
 
 DATA_FILTER_WIDTH_PX = 0.01
@@ -47,6 +48,9 @@ MAX_CACHED_MESHES = 64
 HITS_MAX_TRANSPARENT_BOUNCES = 1024
 # Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
 HITS_SPARE = 2
+# Largest RGB image denoised in process: above it the guide passes' file round trip costs more than the OIDN
+# device start it saves (measured: 20-40 ms saved per crop of up to 128x96 px, ~150 ms lost per 640x480 frame).
+IN_PROCESS_DENOISE_MAX_PX = 128 * 96 * 4
 
 
 class RenderError(RuntimeError):
@@ -160,8 +164,15 @@ class BlenderRenderer:
         if threads:
             self.scene.render.threads = threads
 
-    def __init__(self, threads: int | None = None, workdir: Path | None = None, device: str = "auto"):
-        """``device``: auto | cpu | cuda | optix (``compat.select_device``); ``threads``: CPU threads."""
+    def __init__(self, threads: int | None = None, workdir: Path | None = None, device: str = "auto",
+                 in_process_denoise: bool = True):
+        """``device``: auto | cpu | cuda | optix (``compat.select_device``); ``threads``: CPU threads.
+
+        ``in_process_denoise``: on the CPU, denoise RGB images of up to ``IN_PROCESS_DENOISE_MAX_PX`` pixels
+        (crops) on one OIDN device kept for the session (``blender_addon/oidn.py``: the same image as Cycles'
+        denoiser, without its per-call device start); the attribute of that name can be changed between views
+        (False: Cycles denoises every image).
+        """
         if BlenderRenderer._instance_alive:
             raise RuntimeError("a BlenderRenderer is already open in this process; reuse it (bpy state is global)")
         BlenderRenderer._instance_alive = True
@@ -179,6 +190,7 @@ class BlenderRenderer:
         self._rgb_samples: int | None = None  # sample count of the last RGB render
         self.views_rendered = 0
         self._requested_device = device
+        self.in_process_denoise = in_process_denoise
         self._hits_materials: dict[tuple, tuple] = {}  # (hits, objects) -> (material, AOVs of the view layer)
         try:
             self._setup()
@@ -195,6 +207,9 @@ class BlenderRenderer:
         self.scene = sc
         sc.render.engine = "CYCLES"
         self._device = compat.select_device(sc, self._requested_device)
+        # On the CPU the RGB pass is denoised here, on one OIDN device kept for the session, exactly as Cycles
+        # would (blender_addon/oidn.py); a GPU keeps Cycles' own denoiser on the GPU.
+        self._denoiser = oidn.open_denoiser() if self._device["type"] == "CPU" else None
         self.set_threads(self.threads)
         sc.render.resolution_percentage = 100
         sc.render.film_transparent = True
@@ -230,6 +245,8 @@ class BlenderRenderer:
         if not BlenderRenderer._instance_alive:
             return
         self._clear_pools()
+        if self._denoiser is not None:
+            self._denoiser.close()
         self._own_tmp.cleanup()
         BlenderRenderer._instance_alive = False
 
@@ -499,10 +516,10 @@ class BlenderRenderer:
                                      f"the {rgb_cam.width}x{rgb_cam.height} frame of render.rgb_camera")
                 result.rgb_crop, result.rgb_size = rgb_crop, (rgb_cam.width, rgb_cam.height)
                 self._set_camera(scene, rgb_cam, rgb_crop)
-                rgba = self._render_pass("rgb", scene, (rgb_crop[3] - rgb_crop[1], rgb_crop[2] - rgb_crop[0]))
+                rgba = self._render_rgb(scene, (rgb_crop[3] - rgb_crop[1], rgb_crop[2] - rgb_crop[0]), result)
                 self._set_camera(scene)
             else:
-                rgba = self._render_pass("rgb", scene, size)
+                rgba = self._render_rgb(scene, size, result)
             result.rgb, result.alpha = _rgba_to_srgb8(rgba)
             result.stats["rgb_s"] = time.perf_counter() - t
         all_hits = bool({"amodal", "layers"} & set(passes))
@@ -572,13 +589,15 @@ class BlenderRenderer:
             if scene.objects else np.zeros((0, *size), bool)
         return hits, counts, amodal.astype(np.uint8)
 
-    def _render_pass(self, kind: str, scene: Scene, size: tuple, material=None, multilayer: bool = False):
+    def _render_pass(self, kind: str, scene: Scene, size: tuple, material=None, multilayer: bool = False,
+                     own_denoise: bool = False):
+        """Render one pass of the region; ``own_denoise`` (RGB): Cycles does not denoise, the file holds the guides."""
         sc, cyc = self.scene, self.scene.cycles
         if kind == "rgb":
             self.view_layer.material_override = None
             rs = scene.render
             cyc.samples = rs.samples
-            cyc.use_denoising = rs.denoise
+            cyc.use_denoising = rs.denoise and not own_denoise
             cyc.pixel_filter_type = rs.pixel_filter.upper()
             cyc.filter_width = rs.pixel_filter_width
             cyc.max_bounces = rs.max_bounces
@@ -587,7 +606,7 @@ class BlenderRenderer:
                 cyc.adaptive_threshold = rs.adaptive_threshold
             cyc.use_light_tree = rs.light_tree
             compat.set_sampling_pattern(cyc, rs.sampling_pattern, f"{scene.source}: field 'render.sampling_pattern'")
-            if rs.denoise:
+            if rs.denoise and not own_denoise:
                 compat.set_denoiser(cyc, rs.denoise_quality, rs.denoise_prefilter, rs.denoise_guides)
         else:
             self.view_layer.material_override = material or self.data_material
@@ -608,8 +627,17 @@ class BlenderRenderer:
         # The file of the previous view must never be read as this one's: a cancelled render or a failed write
         # leaves it in place, with the same size, and would pass every later check.
         path.unlink(missing_ok=True)
-        with _quiet_stdout():
-            status = _render_still()
+        if own_denoise:  # the guides of an in-process denoise come as passes of a multilayer file
+            self.view_layer.cycles.denoising_store_passes = True
+            compat.set_multilayer_exr(sc.render.image_settings)
+            multilayer = True
+        try:
+            with _quiet_stdout():
+                status = _render_still()
+        finally:
+            if own_denoise:
+                self.view_layer.cycles.denoising_store_passes = False
+                compat.set_float_exr(sc.render.image_settings)
         if status != {"FINISHED"} or not path.is_file():
             raise RenderError(f"{scene.source}: the {kind} render of view {self.views_rendered} ended "
                               f"{sorted(status)} and {'wrote' if path.is_file() else 'did not write'} {path}; "
@@ -624,6 +652,34 @@ class BlenderRenderer:
             raise RuntimeError(f"Blender rendered {got[1]}x{got[0]} px for a "
                                f"{size[1]}x{size[0]} region; render border rounding is off")
         return pixels
+
+    def _render_rgb(self, scene: Scene, size: tuple, result: RenderResult) -> np.ndarray:
+        """(h, w, 4) float32 premultiplied RGBA of the RGB pass, denoised here or by Cycles."""
+        here = self.in_process_denoise and self._denoiser is not None and size[0] * size[1] <= IN_PROCESS_DENOISE_MAX_PX
+        if not (scene.render.denoise and here):
+            return self._render_pass("rgb", scene, size)
+        channels = self._render_pass("rgb", scene, size, multilayer=True, own_denoise=True)
+        t = time.perf_counter()
+        rgba = self._denoised_rgba(channels, scene.render)
+        result.stats["denoise_s"] = time.perf_counter() - t
+        return rgba
+
+    def _denoised_rgba(self, channels: dict, rs) -> np.ndarray:
+        """(h, w, 4) float32 premultiplied RGBA of the RGB pass, denoised as Cycles' denoiser would.
+
+        ``channels``: the multilayer file's passes (``_read_exr_layers``); ``rs``: the scene's RenderSettings.
+        Cycles hands OIDN the Combined pass as the sum of its samples unless adaptive sampling gives pixels
+        different counts (then the mean), and keeps the noisy alpha.
+        """
+        rgb = np.stack([channels[f"Combined.{c}"] for c in "RGB"], axis=-1)
+        scale = 1.0 if rs.adaptive_threshold > 0 else float(rs.samples)
+        albedo = normal = None
+        if rs.denoise_guides in ("albedo", "albedo_normal"):
+            albedo = np.stack([channels[f"Denoising Albedo.{c}"] for c in "RGB"], axis=-1)
+        if rs.denoise_guides == "albedo_normal":
+            normal = np.stack([channels[f"Denoising Normal.{c}"] for c in "XYZ"], axis=-1)
+        denoised = self._denoiser.denoise(rgb * scale, albedo, normal, rs.denoise_quality, rs.denoise_prefilter)
+        return np.concatenate([denoised / scale, channels["Combined.A"][..., None]], axis=-1).astype(np.float32)
 
     def _decode_data(self, data: np.ndarray, scene: Scene, meshes, passes, result: RenderResult) -> None:
         z_entry, z_exit, ids = data[..., 0], data[..., 1], np.rint(data[..., 2]).astype(np.int64)

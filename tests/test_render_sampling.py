@@ -26,7 +26,11 @@ def test_config_keys_reach_the_scene_and_cycles(renderer):
     ds = SyntheticDataset(config)
     scene = ds.scene(ds.plan(0))
     assert {k: getattr(scene.render, k) for k in SAMPLING_FIELDS} == CHOSEN
-    res = renderer.render(scene, ("rgb",))
+    renderer.in_process_denoise = False  # Cycles' denoiser takes the settings; the in-process one: test_denoise.py
+    try:
+        res = renderer.render(scene, ("rgb",))
+    finally:
+        renderer.in_process_denoise = True
     assert res.rgb is not None and (res.alpha > 0.5).any()
     cyc = bpy.context.scene.cycles
     assert (cyc.max_bounces, cyc.use_adaptive_sampling, cyc.use_light_tree) == (2, True, False)
