@@ -5,7 +5,8 @@ The region is cut small so that 1,000 views take minutes; everything that is bui
 view (pooled objects and lights, cached meshes and materials, Cycles' persistent scene) is exercised as in a
 dataset run. ``--route pipeline`` renders whole samples through ``SyntheticDataset.render_item`` instead
 (RGB 1 spp without denoising, so also the crop-grid RGB camera of ``render.rgb_grid: crop``, the composite and
-the background cache and its prefetch thread). RSS is read from /proc every ``--every`` views.
+the background cache and its prefetch thread); ``--denoise`` adds the denoiser (on the CPU the in-process OIDN
+device of ``blender_addon/oidn.py``). RSS is read from /proc every ``--every`` views.
 """
 
 from __future__ import annotations
@@ -48,12 +49,14 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=100)
     ap.add_argument("--route", choices=("views", "pipeline"), default="views",
                     help="views: tiny regions through the renderer; pipeline: whole samples through render_item")
+    ap.add_argument("--denoise", action="store_true", help="pipeline route: denoise the 1-spp RGB")
+    ap.add_argument("--cycles-denoiser", action="store_true", help="with --denoise: Cycles denoises, not this process")
     ap.add_argument("--name", default="render_memory", help="result file name under benchmarks/results/")
     args = ap.parse_args()
     pipeline = args.route == "pipeline"
-    overrides = {"render": {"samples": 1, "denoise": False}} if pipeline else None
+    overrides = {"render": {"samples": 1, "denoise": args.denoise}} if pipeline else None
     ds = SyntheticDataset(load_config(ROOT / "configs/default.yaml", overrides))
-    renderer = BlenderRenderer()
+    renderer = BlenderRenderer(in_process_denoise=not args.cycles_denoiser)
     marks = []
     t0 = time.perf_counter()
     for i in range(args.views):
@@ -67,7 +70,8 @@ def main() -> None:
     per_view = 1000 * (time.perf_counter() - t0) / args.views
     renderer.close()
     first = marks[0][1]
-    what = ("whole samples through render_item (RGB 1 spp, no denoiser, crop regions, rgb_grid "
+    denoiser = ("in-process OIDN" if renderer.denoises_in_process() else "Cycles' OIDN") if args.denoise else "no denoiser"
+    what = (f"whole samples through render_item (RGB 1 spp, {denoiser}, crop regions, rgb_grid "
             f"{ds.config['render']['rgb_grid']})" if pipeline else "16x16 px regions, RGB 1 spp + data pass")
     rows = [f"{args.views} views of the default config's scenes (samples cycled over all {ds.num_samples}, all "
             f"{len(ds.objects)} objects), {what}, {per_view:.0f} ms/view.", "",

@@ -47,6 +47,17 @@ _SIGNATURES = {
 }
 
 
+def _malloc_trim():
+    """The C library's ``malloc_trim`` (glibc), or a no-op where it has none."""
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return lambda _pad: 0
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
 class DenoiseError(RuntimeError):
     """OIDN reported an error (its message is in the text)."""
 
@@ -164,4 +175,7 @@ class Denoiser:
                 self._filter({name: images[name], "output": images[name]}, quality, None)
         images["output"] = np.empty_like(images["color"])
         self._filter(images, quality, clean_aux=prefilter in ("none", "accurate"))
+        # The filter's scratch memory (megabytes, a new size every crop) is freed into the heap, where freed
+        # blocks of varying sizes fragmented it: RSS grew 75-115 MiB over 600-1,000 views without this.
+        _MALLOC_TRIM(0)
         return images["output"][::-1]

@@ -152,6 +152,10 @@ class BlenderRenderer:
         """``bpy.app.version_string`` of this session (recorded in every shard)."""
         return bpy.app.version_string
 
+    def denoises_in_process(self) -> bool:
+        """Whether crops' RGB passes are denoised in this process (``in_process_denoise`` and OIDN found)."""
+        return self.in_process_denoise and self._denoiser is not None
+
     @property
     def render_device(self) -> dict:
         """{"type": "CPU" | "CUDA" | "OPTIX", "name": device name(s)} that Cycles renders on."""
@@ -655,7 +659,7 @@ class BlenderRenderer:
 
     def _render_rgb(self, scene: Scene, size: tuple, result: RenderResult) -> np.ndarray:
         """(h, w, 4) float32 premultiplied RGBA of the RGB pass, denoised here or by Cycles."""
-        here = self.in_process_denoise and self._denoiser is not None and size[0] * size[1] <= IN_PROCESS_DENOISE_MAX_PX
+        here = self.denoises_in_process() and size[0] * size[1] <= IN_PROCESS_DENOISE_MAX_PX
         if not (scene.render.denoise and here):
             return self._render_pass("rgb", scene, size)
         channels = self._render_pass("rgb", scene, size, multilayer=True, own_denoise=True)

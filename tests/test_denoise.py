@@ -52,8 +52,11 @@ def render_both(renderer, scene, crop_grid: bool = False):
 def test_the_library_inside_bpy_is_found(renderer):
     from xsection_toolkit.blender_addon import oidn
 
-    assert oidn.library_path() is not None and renderer._denoiser is not None
+    assert oidn.library_path() is not None and renderer.denoises_in_process()
     assert renderer._denoiser.version >= 20300
+    renderer.in_process_denoise = False
+    assert not renderer.denoises_in_process()
+    renderer.in_process_denoise = True
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
