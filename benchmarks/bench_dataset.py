@@ -69,7 +69,8 @@ def main() -> None:
         rate = {k: len(v) / sum(v) for k, v in sec.items() if not k.endswith("_render")}
         render_ms = {k: 1000 * sum(sec[k + "_render"]) / len(sec[k]) for k in rate}
         names = {"crop_own": "crop region (default: in-process denoiser)", "crop_cycles": "crop region, Cycles' denoiser",
-                 "full_own": "full frame, then crop (in-process denoiser)", "full_cycles": "full frame, then crop, Cycles' denoiser"}
+                 "full_own": "full frame, then crop (default: a frame is over the in-process size limit)",
+                 "full_cycles": "full frame, then crop, Cycles' denoiser"}
         rows = ["| rendering | crops | crops/s (warm session, plan to crop) | render calls, ms per crop |",
                 "|---|---|---|---|"]
         rows += [f"| {names[k]} | {len(sec[k])} | {rate[k]:.2f} | {render_ms[k]:.0f} |" for k in names]
