@@ -31,29 +31,35 @@ def shares(report: dict) -> str:
 
 
 def interleaved(views: int) -> dict:
-    """Seconds per crop of each (region, denoiser) route, the same samples taken by every route in turn, in one
-    session: crop region and full frame, each with the in-process denoiser (the default) and with Cycles' own
-    (the two give the same image, so the faster full-frame route is the one to beat)."""
+    """Seconds per crop of each route, the same samples taken by every route in turn, in one session: the crop
+    region (the default), the crop region with Cycles' denoiser instead of the in-process one, and the full frame
+    (over the in-process size limit, so Cycles denoises it either way).
+
+    Each route has its own dataset object, so it fits every background it meets once, as a run of its own would:
+    the first 16 samples of the default config meet 13 of its 32 rooms, all 110 meet 30."""
     import time
     from collections import defaultdict
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
 
-    sets = {region: synthetic.SyntheticDataset(load_config(ROOT / "configs" / "default.yaml",
-                                                           {"render": {"region": region}})) for region in ("crop", "full")}
-    routes = [(region, own) for region in ("crop", "full") for own in (True, False)]
+    routes = {"crop": ("crop", True), "crop_cycles": ("crop", False), "full": ("full", True)}
+    sets = {name: synthetic.SyntheticDataset(load_config(ROOT / "configs" / "default.yaml",
+                                                         {"render": {"region": region}}))
+            for name, (region, _) in routes.items()}
+    order = list(routes)
     seconds: dict = defaultdict(list)
     with BlenderRenderer() as renderer:
-        synthetic.render_sample(sets["crop"], renderer, views)  # warm (meshes, kernels, denoiser)
+        # Warm (kernels, denoiser) on a dataset object of its own, so no route's caches are filled.
+        synthetic.render_sample(synthetic.SyntheticDataset(load_config(ROOT / "configs" / "default.yaml")), renderer, 0)
         for i in range(views):
-            for region, own in (routes if i % 2 == 0 else routes[::-1]):
-                ds, stats, key = sets[region], defaultdict(float), f"{region}_{'own' if own else 'cycles'}"
-                renderer.in_process_denoise = own
+            for name in (order if i % 2 == 0 else order[::-1]):
+                ds, stats = sets[name], defaultdict(float)
+                renderer.in_process_denoise = routes[name][1]
                 t = time.perf_counter()
                 ds.render_item(renderer, i, stats)  # what the shard engine calls, background prefetch included
                 ds.wait_for_prefetch()  # started by this item: its cost, not the other route's
-                seconds[key].append(time.perf_counter() - t)
-                seconds[key + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
+                seconds[name].append(time.perf_counter() - t)
+                seconds[name + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
     return seconds
 
 
@@ -62,25 +68,26 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=3, help="views per object for the crop-region run (11 objects)")
     ap.add_argument("--full-views", type=int, default=1, help="views per object for the full-frame run")
     ap.add_argument("--interleaved", type=int, default=0, metavar="N",
-                    help="instead: samples 0..N-1 rendered both ways in turn in one warm session (for a loaded machine)")
+                    help="instead: samples 0..N-1 rendered by every route in turn in one warm session "
+                         "(110: the whole default dataset)")
+    ap.add_argument("--name", default=None, help="result file name under benchmarks/results/ (--interleaved)")
     args = ap.parse_args()
     if args.interleaved:
         sec = interleaved(args.interleaved)
         rate = {k: len(v) / sum(v) for k, v in sec.items() if not k.endswith("_render")}
         render_ms = {k: 1000 * sum(sec[k + "_render"]) / len(sec[k]) for k in rate}
-        names = {"crop_own": "crop region (default: in-process denoiser)", "crop_cycles": "crop region, Cycles' denoiser",
-                 "full_own": "full frame, then crop (default: a frame is over the in-process size limit)",
-                 "full_cycles": "full frame, then crop, Cycles' denoiser"}
+        names = {"crop": "crop region (default: in-process denoiser)", "crop_cycles": "crop region, Cycles' denoiser",
+                 "full": "full frame, then crop (Cycles' denoiser: a frame is over the in-process size limit)"}
         rows = ["| rendering | crops | crops/s (warm session, plan to crop) | render calls, ms per crop |",
                 "|---|---|---|---|"]
         rows += [f"| {names[k]} | {len(sec[k])} | {rate[k]:.2f} | {render_ms[k]:.0f} |" for k in names]
-        full = max(("full_own", "full_cycles"), key=rate.get)  # the faster full-frame route is the baseline
-        rows += ["", f"Crop-region rendering: **{rate['crop_own'] / rate[full]:.1f}x** the throughput of the faster "
-                     f"full-frame way ({names[full]}; {render_ms[full] / render_ms['crop_own']:.1f}x in the render calls "
-                     f"alone); with Cycles' denoiser on both, {rate['crop_cycles'] / rate['full_cycles']:.1f}x. The same "
-                     "samples are rendered by every route in turn (order reversed every other sample) in one session "
-                     "through `render_item`."]
-        write_result("dataset_interleaved", "Synthetic pipeline: crop region against full frame, interleaved", rows)
+        rows += ["", f"Crop-region rendering: **{rate['crop'] / rate['full']:.1f}x** the throughput of the full-frame "
+                     f"way ({render_ms['full'] / render_ms['crop']:.1f}x in the render calls alone); with Cycles' "
+                     f"denoiser on the crops too, {rate['crop_cycles'] / rate['full']:.1f}x. Samples "
+                     f"0-{args.interleaved - 1} are rendered by every route in turn (order reversed every other "
+                     "sample) in one session through `render_item`."]
+        write_result(args.name or "dataset_interleaved",
+                     "Synthetic pipeline: crop region against full frame, interleaved", rows)
         return
     crop = measure("crop", args.views)
     full = measure("full", args.full_views)
