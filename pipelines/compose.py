@@ -45,8 +45,15 @@ def composite(obj_rgb: np.ndarray, alpha: np.ndarray, obj_depth: np.ndarray, sil
 
     ``region`` (x0, y0, x1, y1) limits the check for a nearer background to where the crop will be taken.
     """
-    a = alpha[..., None].astype(np.float32)
-    rgb = np.clip(a * obj_rgb.astype(np.float32) + (1 - a) * bg_rgb.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+    # Where alpha is 0 the blend gives the background exactly: blend only the rectangle the object covers (a
+    # crop region's render is a small part of the frame, and the full-frame blend cost 30 ms).
+    rgb = bg_rgb.copy()
+    rows, cols = np.flatnonzero(alpha.any(axis=1)), np.flatnonzero(alpha.any(axis=0))
+    if rows.size:
+        y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        a = alpha[y0:y1, x0:x1, None].astype(np.float32)
+        rgb[y0:y1, x0:x1] = np.clip(a * obj_rgb[y0:y1, x0:x1].astype(np.float32)
+                                    + (1 - a) * bg_rgb[y0:y1, x0:x1].astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
     depth, shift = composite_depth(obj_depth, silhouette, bg_depth, region, min_gap_m)
     return rgb, depth, shift
 

@@ -217,3 +217,27 @@ def test_composite_rgb_crop_is_black_past_the_frame_edge_like_a_frame_crop():
     half = compose.composite_rgb_crop(obj, np.full((96, 128), 0.5, np.float32), bg, box, size)
     assert np.all(half[:, :31] == 0) and np.all(half[:, 33:] == 125)  # 0.5 * 200 + 0.5 * 50
     assert np.all(compose.composite_rgb_crop(obj, np.zeros_like(alpha), bg, box, size)[:, 33:] == 50)
+
+
+@pytest.mark.parametrize("cover", ["rectangle", "none", "whole", "corners"])
+def test_composite_blends_only_where_the_object_is_and_equals_the_whole_frame_blend(cover):
+    """``compose.composite`` blends the rectangle alpha covers; the result is the whole-frame alpha-over."""
+    from xsection_toolkit.pipelines import compose
+
+    rng = np.random.default_rng(3)
+    h, w = 48, 64
+    obj = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    bg = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    alpha = np.zeros((h, w), np.float32)
+    if cover == "rectangle":
+        alpha[10:30, 20:41] = rng.random((20, 21), dtype=np.float32)
+    elif cover == "whole":
+        alpha[:] = rng.random((h, w), dtype=np.float32)
+    elif cover == "corners":  # two far-apart pixels span the whole frame
+        alpha[0, 0], alpha[-1, -1] = 0.25, 1.0
+    a = alpha[..., None]
+    expected = np.clip(a * obj.astype(np.float32) + (1 - a) * bg.astype(np.float32) + 0.5, 0, 255).astype(np.uint8)
+    depth = np.where(alpha > 0.5, 1.0, 0.0).astype(np.float32)
+    rgb, _, _ = compose.composite(obj, alpha, depth, alpha > 0.5, bg, np.full((h, w), 2.0, np.float32))
+    np.testing.assert_array_equal(rgb, expected)
+    assert rgb is not bg and not np.shares_memory(rgb, bg)
