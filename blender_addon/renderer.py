@@ -49,7 +49,7 @@ HITS_MAX_TRANSPARENT_BOUNCES = 1024
 # Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
 HITS_SPARE = 2
 # Largest RGB image denoised in process: above it the guide passes' file round trip costs more than the OIDN
-# device start it saves (measured: 20-40 ms saved per crop of up to 128x96 px, ~150 ms lost per 640x480 frame).
+# device start it saves (BENCHMARKS.md: 1-10 % off a crop's render calls; a 640x480 frame about 5 % slower).
 IN_PROCESS_DENOISE_MAX_PX = 128 * 96 * 4
 
 
