@@ -6,7 +6,7 @@ exactly what Cycles gives it (``intern/cycles/integrator/denoiser_oidn.cpp``): t
 its samples (the mean when adaptive sampling varies the count per pixel), the denoising albedo and normal passes
 as means, rows bottom to top, ``hdr`` on, ``cleanAux`` unless the guide prefilter is ``fast``, the guides
 denoised first with the ``accurate`` prefilter, and the same quality. The result is Cycles' denoised image
-bit for bit (``tests/test_render_sampling.py``), so nothing downstream can tell which of the two denoised it.
+bit for bit (``tests/test_denoise.py``), so nothing downstream can tell which of the two denoised it.
 
 The binding is ``ctypes`` on the very library file Cycles loaded: a second OIDN build beside it (a wheel of its
 own) would share its soname and could bind to either. Where the library is not found, :func:`open_denoiser`
