@@ -570,23 +570,20 @@ class BlenderRenderer:
         (N_objects, h, w) uint8.
         """
         mat, aovs = self._hits_material(n_hits, len(scene.objects))
-        vl, cyc, settings = self.view_layer, self.scene.cycles, self.scene.render.image_settings
+        vl, cyc = self.view_layer, self.scene.cycles
         for name, kind in aovs:
             aov = vl.aovs.add()
             aov.name, aov.type = name, kind
-        interleave = settings.use_exr_interleave
-        compat.set_multilayer_exr(settings)
         bounces = cyc.transparent_max_bounces
         cyc.transparent_max_bounces = HITS_MAX_TRANSPARENT_BOUNCES
         try:
-            channels = self._render_pass("data", scene, size, material=mat, multilayer=True)
+            with self._multilayer_output():
+                channels = self._render_pass("data", scene, size, material=mat, multilayer=True)
         finally:
             # AOVs would otherwise be allocated and written by every later render, RGB included.
             for aov in list(vl.aovs):
                 vl.aovs.remove(aov)
             cyc.transparent_max_bounces = bounces
-            compat.set_float_exr(settings)
-            settings.use_exr_interleave = interleave
         hits = np.stack([np.stack([channels[f"xs_hit_{k}.{c}"] for c in "RGB"], -1) for k in range(n_hits)], 2)
         counts = np.rint(channels["xs_hits.X"]).astype(np.int32)
         amodal = np.stack([channels[f"xs_amodal_{j + 1}.X"] > 0.5 for j in range(len(scene.objects))]) \
@@ -595,7 +592,8 @@ class BlenderRenderer:
 
     def _render_pass(self, kind: str, scene: Scene, size: tuple, material=None, multilayer: bool = False,
                      own_denoise: bool = False):
-        """Render one pass of the region; ``own_denoise`` (RGB): Cycles does not denoise, the file holds the guides."""
+        """Render one pass of the region; ``multilayer``: read every pass of the file (the caller set the file up,
+        :meth:`_multilayer_output`); ``own_denoise`` (RGB): Cycles does not denoise, the caller does."""
         sc, cyc = self.scene, self.scene.cycles
         if kind == "rgb":
             self.view_layer.material_override = None
@@ -631,17 +629,8 @@ class BlenderRenderer:
         # The file of the previous view must never be read as this one's: a cancelled render or a failed write
         # leaves it in place, with the same size, and would pass every later check.
         path.unlink(missing_ok=True)
-        if own_denoise:  # the guides of an in-process denoise come as passes of a multilayer file
-            self.view_layer.cycles.denoising_store_passes = True
-            compat.set_multilayer_exr(sc.render.image_settings)
-            multilayer = True
-        try:
-            with _quiet_stdout():
-                status = _render_still()
-        finally:
-            if own_denoise:
-                self.view_layer.cycles.denoising_store_passes = False
-                compat.set_float_exr(sc.render.image_settings)
+        with _quiet_stdout():
+            status = _render_still()
         if status != {"FINISHED"} or not path.is_file():
             raise RenderError(f"{scene.source}: the {kind} render of view {self.views_rendered} ended "
                               f"{sorted(status)} and {'wrote' if path.is_file() else 'did not write'} {path}; "
@@ -662,7 +651,8 @@ class BlenderRenderer:
         here = self.denoises_in_process() and size[0] * size[1] <= IN_PROCESS_DENOISE_MAX_PX
         if not (scene.render.denoise and here):
             return self._render_pass("rgb", scene, size)
-        channels = self._render_pass("rgb", scene, size, multilayer=True, own_denoise=True)
+        with self._multilayer_output(denoising_passes=True):  # the guides come as passes of the file
+            channels = self._render_pass("rgb", scene, size, multilayer=True, own_denoise=True)
         t = time.perf_counter()
         rgba = self._denoised_rgba(channels, scene.render)
         result.stats["denoise_s"] = time.perf_counter() - t
@@ -683,7 +673,22 @@ class BlenderRenderer:
         if rs.denoise_guides == "albedo_normal":
             normal = np.stack([channels[f"Denoising Normal.{c}"] for c in "XYZ"], axis=-1)
         denoised = self._denoiser.denoise(rgb * scale, albedo, normal, rs.denoise_quality, rs.denoise_prefilter)
-        return np.concatenate([denoised / scale, channels["Combined.A"][..., None]], axis=-1).astype(np.float32)
+        return np.concatenate([denoised / scale, channels["Combined.A"][..., None]], axis=-1)
+
+    @contextlib.contextmanager
+    def _multilayer_output(self, denoising_passes: bool = False):
+        """Render calls inside write every pass (and AOV) to one multilayer EXR, with Cycles' denoising guide
+        passes too if ``denoising_passes``; afterwards the single-layer Combined file again."""
+        settings, vl = self.scene.render.image_settings, self.view_layer
+        interleave = settings.use_exr_interleave
+        compat.set_multilayer_exr(settings)
+        vl.cycles.denoising_store_passes = denoising_passes
+        try:
+            yield
+        finally:
+            vl.cycles.denoising_store_passes = False
+            compat.set_float_exr(settings)
+            settings.use_exr_interleave = interleave
 
     def _decode_data(self, data: np.ndarray, scene: Scene, meshes, passes, result: RenderResult) -> None:
         z_entry, z_exit, ids = data[..., 0], data[..., 1], np.rint(data[..., 2]).astype(np.int64)

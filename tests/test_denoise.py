@@ -112,22 +112,11 @@ def test_bad_arguments_are_refused(renderer):
 def test_float_pixels_equal_cycles_denoised_combined(renderer, scenes):
     """Below the 8-bit image: Cycles' noisy pass denoised here equals its denoised Combined pass exactly
     (OIDN's auto-exposure hides the sample-sum scale and most rounding in 8 bits; floats show them)."""
-    from xsection_toolkit.blender_addon import compat
-    from xsection_toolkit.blender_addon.renderer import _read_exr_layers
-
     scene = scenes[0]
     renderer.render(scene, ("rgb",))  # builds the view (objects, camera, region)
     x0, y0, x1, y1 = scene.render.crop
-    renderer.in_process_denoise = False
-    renderer.view_layer.cycles.denoising_store_passes = True
-    compat.set_multilayer_exr(renderer.scene.render.image_settings)
-    try:
-        renderer._render_pass("rgb", scene, (y1 - y0, x1 - x0), multilayer=True)
-        channels = _read_exr_layers(renderer.workdir / "rgb.exr")
-    finally:
-        renderer.view_layer.cycles.denoising_store_passes = False
-        compat.set_float_exr(renderer.scene.render.image_settings)
-        renderer.in_process_denoise = True
+    with renderer._multilayer_output(denoising_passes=True):  # Cycles denoises and stores its inputs
+        channels = renderer._render_pass("rgb", scene, (y1 - y0, x1 - x0), multilayer=True)
     noisy = {f"Combined.{c}": channels[f"Noisy Image.{c}"] for c in "RGBA"}
     guides = {k: v for k, v in channels.items() if k.startswith("Denoising ")}
     got = renderer._denoised_rgba({**noisy, **guides}, scene.render)
@@ -142,3 +131,17 @@ def test_large_images_are_left_to_cycles(renderer, scenes, monkeypatch):
     monkeypatch.setattr(renderer_module, "IN_PROCESS_DENOISE_MAX_PX", 100)
     res = renderer.render(scenes[0], ("rgb",))
     assert "denoise_s" not in res.stats
+
+
+def test_an_oidn_error_is_raised_with_its_message(renderer):
+    from xsection_toolkit.blender_addon.oidn import DenoiseError
+
+    with pytest.raises(DenoiseError, match="committing a filter: image size mismatch"):
+        renderer._denoiser.denoise(np.zeros((8, 8, 3), np.float32), np.zeros((4, 4, 3), np.float32))
+
+
+def test_without_the_library_cycles_denoises(monkeypatch):
+    from xsection_toolkit.blender_addon import oidn
+
+    monkeypatch.setattr(oidn, "library_path", lambda: None)
+    assert oidn.open_denoiser() is None  # the renderer then leaves denoising to Cycles (render_both covers that route)
