@@ -89,9 +89,37 @@ def test_alignment_measures_the_wrong_pose_over_the_union(fixture_root, renderer
     assert float(bad[0]["align_p90_m"]) > 0.05
 
 
+def test_fixture_depth_is_the_same_whatever_the_session_rendered_before(renderer, monkeypatch):
+    """The alignment check compares two data renders made at different points of one session (the fixture's depth,
+    the pipeline's render). Both must be functions of their own scene: RGB views at other sample counts, other
+    pixel grids and evicted meshes in between change no pixel."""
+    from xsection_toolkit.blender_addon import renderer as render_core
+    from xsection_toolkit.dataset_spec.config import load_config
+    from xsection_toolkit.pipelines.synthetic import SyntheticDataset
+    from xsection_toolkit.pipelines.ycbv import default_intrinsics
+    from xsection_toolkit.pipelines.ycbv_fixture import default_models
+
+    monkeypatch.setattr(render_core, "MAX_CACHED_MESHES", 4)  # each fixture render then evicts the last one's
+    models = default_models()
+    names = ("002_master_chef_can", "003_cracker_box", "061_foam_brick")
+    meshes = [models[n].copy().apply_translation(t) for n, t in
+              zip(names, ((-0.1, 0.0, 0.8), (0.1, 0.02, 0.9), (0.0, 0.1, 0.7)))]
+    depth_fn = blender_depth_fn(renderer)
+    first_depth, first_label = depth_fn(meshes, (2, 3, 21), default_intrinsics(1), 640, 480)
+    assert (first_label == 21).sum() > 100 and set(np.unique(first_label)) == {0, 2, 3, 21}
+    for samples, region in ((16, "crop"), (2, "crop"), (4, "full")):
+        config = load_config(None, {"views_per_object": 1, "image": {"width": 96, "height": 72, "intrinsics": "nyu"},
+                                    "background": {"type": "none"}, "render": {"samples": samples, "region": region}})
+        ds = SyntheticDataset(config)
+        assert renderer.render(ds.scene(ds.plan(0))).rgb is not None
+        depth, label = depth_fn(meshes, (2, 3, 21), default_intrinsics(1), 640, 480)
+        assert np.array_equal(label, first_label), f"after RGB at {samples} spp ({region})"
+        assert np.array_equal(depth, first_depth), f"after RGB at {samples} spp ({region})"
+
+
 def assert_rejected(report: dict, out, capfd, expected: int = 1) -> None:
-    """``objects_rejected_alignment == expected``, or fail with every object's alignment figures, also written
-    past pytest's capture: these tests flake in long runs only (issue 10), and an xfail shows no message."""
+    """``objects_rejected_alignment == expected``, or fail with every object's alignment figures (also written
+    past pytest's capture, so that a CI log says whether a threshold was borderline or a render stale)."""
     got = report["stats"]["objects_rejected_alignment"]
     if got == expected:
         return
@@ -101,12 +129,10 @@ def assert_rejected(report: dict, out, capfd, expected: int = 1) -> None:
             for r in load(out)]
     why = (f"objects_rejected_alignment {got} (want {expected}); stats {dict(report['stats'])}; dropped: {dropped}; "
            f"kept (frame, class, IoU, median mm, bad fraction): {kept}")
-    print(f"\nYCB-Video alignment flake (issue 10): {why}", file=sys.__stderr__, flush=True)
+    print(f"\nYCB-Video alignment count wrong: {why}", file=sys.__stderr__, flush=True)
     raise AssertionError(why)
 
 
-@pytest.mark.xfail(strict=False, reason="flaky in long clean-clone runs (the wrong pose not rejected, or rejected "
-                   "twice) though it passes alone; the per-mesh object fix did not cure it; open in issue 10")
 def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, renderer, capfd):
     import argparse
 
@@ -123,8 +149,6 @@ def test_alignment_thresholds_filter_the_wrong_pose(fixture_root, tmp_path, rend
     assert config.max_align_bad_fraction == 0.2 and config.align_tolerance_m == 0.02
 
 
-@pytest.mark.xfail(strict=False, reason="flaky in long clean-clone runs (the wrong pose not rejected, or rejected "
-                   "twice) though it passes alone; the per-mesh object fix did not cure it; open in issue 10")
 def test_a_2cm_pose_error_is_caught_by_default(tmp_path, renderer, capfd):
     root = tmp_path / "ycbv2"
     info = write_fixture(root, videos=(60,), frames_per_video=2, depth_fn=blender_depth_fn(renderer),
