@@ -28,6 +28,9 @@ from .backgrounds import NYU_HEIGHT, NYU_WIDTH, Background, BackgroundError, _as
 # Room faces are surfaces 0-5: 2 * axis + (0 for the low side, 1 for the high side); boxes follow from 6.
 FLOOR, CEILING = 4, 5
 FIRST_BOX = 6
+# Per-pixel random numbers (sensor noise, hole dropout) come in blocks of whole rows, one generator per block.
+NOISE_ROW_BLOCK = 16
+SENSOR_NOISE_STREAM, DROPOUT_STREAM = 4, 5
 
 
 @dataclass(frozen=True)
@@ -190,16 +193,43 @@ class ProceduralBackgrounds:
 
     # ---- ray casting
 
-    def render(self, i: int) -> dict:
-        """Frame ``i`` before holes: ``rgb`` (H, W, 3) uint8, ``depth_m`` (H, W) float32 (every pixel > 0),
-        ``surface`` (H, W) int32 surface id (0-5 room faces with :data:`FLOOR` = 4, then one per box), and
-        the :class:`RoomScene` as ``scene``."""
+    def render(self, i: int, window: tuple[int, int, int, int] | None = None) -> dict:
+        """Frame ``i`` before holes: ``rgb`` (h, w, 3) uint8, ``depth_m`` (h, w) float32 (every pixel > 0),
+        ``surface`` (h, w) int32 surface id (0-5 room faces with :data:`FLOOR` = 4, then one per box), and
+        the :class:`RoomScene` as ``scene``.
+
+        ``window`` (x0, y0, x1, y1) px: only those pixels (h = y1 - y0, w = x1 - x0; default the whole frame).
+        Every pixel is the same number whichever window it is made in: the ray-cast and the shading are
+        per-pixel arithmetic, and the per-pixel noise comes in row blocks (:meth:`_row_blocks`).
+        """
         scene = self.scene(i)
+        window = self._window(window)
+        ray = self._cast(scene, window)
+        rgb = self._shade(scene, i, ray, window)
+        h, w = window[3] - window[1], window[2] - window[0]
+        return {"rgb": rgb.reshape(h, w, 3), "depth_m": ray["depth"].reshape(h, w).astype(np.float32),
+                "surface": ray["surface"].reshape(h, w), "scene": scene}
+
+    def _window(self, window) -> tuple[int, int, int, int]:
+        if window is None:
+            return 0, 0, self.width, self.height
+        x0, y0, x1, y1 = (int(v) for v in window)
+        if not (0 <= x0 < x1 <= self.width and 0 <= y0 < y1 <= self.height):
+            raise BackgroundError(f"{self.name}: window {[x0, y0, x1, y1]} is not inside the "
+                                  f"{self.width}x{self.height} frame")
+        return x0, y0, x1, y1
+
+    def _cast(self, scene: RoomScene, window: tuple[int, int, int, int]) -> dict:
+        """Nearest hits of the window's pixel rays (row-major, N = its pixel count): ``depth`` (N,) float32 planar m,
+        ``surface`` (N,) int32, ``axis`` (N,) int32 of the face normal, ``d`` (3, N) float32 world directions."""
+        x0, y0, x1, y1 = window
         R = scene.world_from_camera[:3, :3].astype(np.float32)
         eye = scene.world_from_camera[:3, 3].astype(np.float32)
+        rays = self._rays_t.reshape(3, self.height, self.width)[:, y0:y1, x0:x1].reshape(3, -1)
         # Structure of arrays, float32: per-axis (N,) rows vectorise well, and the depth error stays below
-        # a micrometre at 5 m. d has unit camera-z, so the ray length t is the planar depth.
-        d = R @ self._rays_t  # (3, N) world directions
+        # a micrometre at 5 m. d has unit camera-z, so the ray length t is the planar depth. Written out rather
+        # than R @ rays: a matrix product may round a column differently with the batch it is in.
+        d = np.stack([R[k, 0] * rays[0] + R[k, 1] * rays[1] + R[k, 2] * rays[2] for k in range(3)])
         with np.errstate(divide="ignore"):
             inv = np.float32(1.0) / d  # +-inf where parallel to an axis, which the slab tests handle
         # Inside the room every ray leaves through one face: the nearest exit.
@@ -212,7 +242,7 @@ class ProceduralBackgrounds:
         d_axis = np.where(axis == 0, d[0], np.where(axis == 1, d[1], d[2]))
         surface = (2 * axis + (d_axis > 0)).astype(np.int32)
         for b, (lo, hi) in enumerate(scene.boxes.astype(np.float32)):
-            idx = self._candidates(scene, lo, hi)
+            idx = self._candidates(scene, lo, hi, window)
             if idx is None:
                 continue
             t_near, t_far, ax = None, None, None
@@ -231,22 +261,11 @@ class ProceduralBackgrounds:
             depth[hit_idx] = t_near[hit]
             axis[hit_idx] = ax[hit]
             surface[hit_idx] = FIRST_BOX + b
-        n = d.shape[1]
-        d_axis = np.where(axis == 0, d[0], np.where(axis == 1, d[1], d[2]))
-        points = eye[:, None] + d * depth[None]  # (3, N)
-        facing = np.where(d_axis > 0, np.float32(-1), np.float32(1))  # normal = facing * e_axis
-        rgb = self._shade(scene, i, points, surface, axis, facing)
-        H, W = self.height, self.width
-        assert n == H * W
-        return {
-            "rgb": rgb.reshape(H, W, 3),
-            "depth_m": depth.reshape(H, W).astype(np.float32),
-            "surface": surface.reshape(H, W),
-            "scene": scene,
-        }
+        return {"depth": depth, "surface": surface, "axis": axis, "d": d, "eye": eye}
 
-    def _candidates(self, scene: RoomScene, lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-        """Flat pixel indices inside the box's projected bounding rectangle (all pixels if it straddles the camera)."""
+    def _candidates(self, scene: RoomScene, lo: np.ndarray, hi: np.ndarray, window) -> np.ndarray | None:
+        """Flat indices into ``window``'s pixels (row-major) inside the box's projected bounding rectangle (all
+        pixels if it straddles the camera); None if none."""
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         cam = transform_points(invert_rigid(scene.world_from_camera, "RoomScene.world_from_camera"), corners)
         if np.all(cam[:, 2] <= 0):
@@ -255,15 +274,23 @@ class ProceduralBackgrounds:
         box = projected_box(self.K, cam, self.width, self.height, pad=1, near=1e-3)
         if box is None:
             return None
-        x0, y0, x1, y1 = box
-        rows = np.arange(y0, y1)[:, None] * self.width
-        return (rows + np.arange(x0, x1)[None]).reshape(-1)
+        wx0, wy0, wx1, wy1 = window
+        x0, y0, x1, y1 = max(box[0], wx0), max(box[1], wy0), min(box[2], wx1), min(box[3], wy1)
+        if x0 >= x1 or y0 >= y1:
+            return None
+        rows = np.arange(y0 - wy0, y1 - wy0)[:, None] * (wx1 - wx0)
+        return (rows + np.arange(x0 - wx0, x1 - wx0)[None]).reshape(-1)
 
     # ---- appearance
 
-    def _shade(self, scene: RoomScene, i: int, points, surface, axis, facing) -> np.ndarray:
-        """(N, 3) uint8 RGB from (3, N) world points: procedural albedo x (ambient + Lambert) + sensor noise."""
+    def _shade(self, scene: RoomScene, i: int, ray: dict, window) -> np.ndarray:
+        """(N, 3) uint8 RGB of the ray-cast ``ray`` (:meth:`_cast`) of ``window``: procedural albedo x (ambient +
+        Lambert) + sensor noise."""
         rng = self._rng(i, 1)
+        surface, axis, d = ray["surface"], ray["axis"], ray["d"]
+        d_axis = np.where(axis == 0, d[0], np.where(axis == 1, d[1], d[2]))
+        points = ray["eye"][:, None] + d * ray["depth"][None]  # (3, N)
+        facing = np.where(d_axis > 0, np.float32(-1), np.float32(1))  # normal = facing * e_axis
         # Texture coordinates: the two world axes spanning each pixel's face.
         u = np.where(axis == 0, points[1], points[0])
         v = np.where(axis == 2, points[1], points[2])
@@ -279,14 +306,22 @@ class ProceduralBackgrounds:
         tone *= (0.35 + 0.65 * lambert) * (0.55 + 0.6 * falloff) * np.float32(rng.uniform(0.85, 1.15))
         colours = np.array([m["colour"] for m in scene.materials], np.float32)
         rgb = colours[surface] * tone[:, None]
-        rgb += (rng.standard_normal(len(axis), dtype=np.float32) * np.float32(2.0) + np.float32(0.5))[:, None]
+        noise = self._row_blocks(i, SENSOR_NOISE_STREAM, window, "normal").reshape(-1)
+        rgb += (noise * np.float32(2.0) + np.float32(0.5))[:, None]
         return np.clip(rgb, 0, 255).astype(np.uint8)
 
     # ---- holes
 
-    def hole_mask(self, i: int, depth: np.ndarray) -> np.ndarray:
-        """(H, W) bool, True where a structured-light sensor would report no depth for ``depth`` (H, W)."""
+    def hole_mask(self, i: int, depth: np.ndarray, window: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """(h, w) bool, True where a structured-light sensor would report no depth for ``depth`` (h, w), the
+        ``window`` (x0, y0, x1, y1) px of frame ``i`` (default the whole frame).
+
+        A pixel's hole depends on the depth to its right (the projector's shadow) and within 2 px (edges): it is
+        the whole frame's where the window reaches the frame's right edge and 2 px past the pixel elsewhere
+        (:meth:`get` makes its depth so).
+        """
         rng = self._rng(i, 3)
+        window = self._window(window)
         H, W = depth.shape
         mask = (depth < self.MIN_RANGE_M) | (depth > self.MAX_RANGE_M)
         # Projector shadow: background pixels just left of a nearer surface see the camera but not the
@@ -308,23 +343,65 @@ class ProceduralBackgrounds:
         jump[1:, :] |= dz_y
         jump[:-1, :] |= dz_y
         jump = cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        mask |= jump & (rng.random((H, W)) < 0.6)
-        # A few blobs (dark, shiny or grazing surfaces).
-        blobs = np.zeros((H, W), np.uint8)
-        scale = max(H, W) / 640.0
+        mask |= jump & (self._row_blocks(i, DROPOUT_STREAM, window, "uniform") < 0.6)
+        # A few blobs (dark, shiny or grazing surfaces), drawn on the whole frame (well under a millisecond).
+        blobs = np.zeros((self.height, self.width), np.uint8)
+        scale = max(self.height, self.width) / 640.0
         for _ in range(rng.integers(1, 5)):
-            centre = (int(rng.integers(0, W)), int(rng.integers(0, H)))
+            centre = (int(rng.integers(0, self.width)), int(rng.integers(0, self.height)))
             axes = (max(1, int(rng.uniform(4, 30) * scale)), max(1, int(rng.uniform(3, 20) * scale)))
             cv2.ellipse(blobs, centre, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
-        return mask | blobs.astype(bool)
+        x0, y0, x1, y1 = window
+        return mask | blobs[y0:y1, x0:x1].astype(bool)
 
-    def get(self, i: int) -> Background:
-        """Frame ``i``, with holes in its depth when the source was made with ``holes``."""
-        out = self.render(i)
-        depth = out["depth_m"]
+    def _row_blocks(self, i: int, stream: int, window, kind: str) -> np.ndarray:
+        """(h, w) float32 standard normal (``kind`` "normal") or uniform [0, 1) numbers of ``window``'s pixels.
+
+        Drawn in blocks of :data:`NOISE_ROW_BLOCK` whole rows, each block from a generator of its own, so a
+        window draws only the blocks it meets and each pixel gets the same number as in the whole frame.
+        """
+        x0, y0, x1, y1 = window
+        first, last = y0 // NOISE_ROW_BLOCK, (y1 - 1) // NOISE_ROW_BLOCK
+        blocks = []
+        for b in range(first, last + 1):
+            g = np.random.default_rng([self.seed, i, stream, b])
+            shape = (NOISE_ROW_BLOCK, self.width)
+            blocks.append(g.standard_normal(shape, dtype=np.float32) if kind == "normal"
+                          else g.random(shape, dtype=np.float32))
+        rows = np.concatenate(blocks)
+        return rows[y0 - first * NOISE_ROW_BLOCK:y1 - first * NOISE_ROW_BLOCK, x0:x1]
+
+    #: Windows are supported: ``get(i, window)`` makes only a window's pixels, each the whole frame's exactly.
+    supports_window = True
+
+    def get(self, i: int, window: tuple[int, int, int, int] | None = None) -> Background:
+        """Frame ``i``, with holes in its depth when the source was made with ``holes``.
+
+        ``window`` (x0, y0, x1, y1) px: only those pixels are made (what a crop needs costs a fraction of a
+        frame); the (H, W) arrays are 0 outside it, and every pixel inside is the whole frame's exactly.
+        """
+        x0, y0, x1, y1 = window = self._window(window)
+        rgb = np.zeros((self.height, self.width, 3), np.uint8)
+        depth = np.zeros((self.height, self.width), np.float32)
+        scene = self.scene(i)
+        # Holes look 2 px around a pixel and along its row to the frame's right edge: cast that, shade the window.
+        cast = (max(0, x0 - 2), max(0, y0 - 2), self.width, min(self.height, y1 + 2)) if self.holes else window
+        ray = self._cast(scene, cast)
+        ch, cw = cast[3] - cast[1], cast[2] - cast[0]
+        inner = (slice(y0 - cast[1], y1 - cast[1]), slice(x0 - cast[0], x1 - cast[0]))
+
+        def in_window(a: np.ndarray) -> np.ndarray:  # (..., cast pixels) -> (..., window pixels)
+            return a.reshape(*a.shape[:-1], ch, cw)[(..., *inner)].reshape(*a.shape[:-1], -1)
+
+        shaded = self._shade(scene, i, {**{k: in_window(v) for k, v in ray.items() if k != "eye"}, "eye": ray["eye"]},
+                             window)
+        rgb[y0:y1, x0:x1] = shaded.reshape(y1 - y0, x1 - x0, 3)
+        cast_depth = ray["depth"].reshape(ch, cw)
+        win_depth = cast_depth[inner]
         if self.holes:
-            depth = np.where(self.hole_mask(i, depth), np.float32(0), depth).astype(np.float32)
-        return Background(out["rgb"], depth, self.K.copy(), f"procedural/{self.seed}/{i:06d}")
+            win_depth = np.where(self.hole_mask(i, cast_depth, cast)[inner], np.float32(0), win_depth)
+        depth[y0:y1, x0:x1] = win_depth
+        return Background(rgb, depth, self.K.copy(), f"procedural/{self.seed}/{i:06d}")
 
 
 def _value_noise(uv: np.ndarray, rng: np.random.Generator, scale: float) -> np.ndarray:

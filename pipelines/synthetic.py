@@ -57,6 +57,10 @@ def _hashed_config(config: dict) -> dict:
         out.get("render", {}).pop("sampling_pattern", None)
     if out.get("render", {}).get("rgb_grid", "frame") == "frame":
         out.get("render", {}).pop("rgb_grid", None)
+    if out.get("background", {}).get("type") == "procedural":
+        # Rooms made since their per-pixel noise was re-keyed in row blocks (so that a crop's window can be made
+        # alone) differ pixel by pixel from older ones: older output folders are not resumed with them.
+        out["background"]["pixel_noise"] = "row_blocks"
     return out
 
 
@@ -102,7 +106,11 @@ class SyntheticDataset:
         # Backgrounds of coming samples, fitted on one thread while Cycles renders (numpy and cv2 release the GIL).
         self._prefetcher: ThreadPoolExecutor | None = None
         self._pending_backgrounds: dict[int, Future] = {}
-        if self.backgrounds is not None and len(self.backgrounds):
+        # A source that makes a window of a frame at the camera's size (the procedural rooms) is asked for the
+        # crop's window only: a fraction of a frame's cost, so neither cached nor prefetched.
+        self.windowed_backgrounds = (getattr(self.backgrounds, "supports_window", False)
+                                     and (self.backgrounds.width, self.backgrounds.height) == (self.width, self.height))
+        if self.backgrounds is not None and len(self.backgrounds) and not self.windowed_backgrounds:
             self.background(0)  # a frame that does not fit the camera fails here, before any render
 
     def _init_clutter(self, config, load_object_source, check_models, repair_default) -> None:
@@ -162,11 +170,17 @@ class SyntheticDataset:
                 break
         return best
 
-    def background(self, background_id: int) -> tuple[np.ndarray, np.ndarray, str]:
+    def background(self, background_id: int, window: tuple[int, int, int, int] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, str]:
         """(rgb (H, W, 3) uint8, depth (H, W) float32 m, id) of a background fitted to the render size.
 
-        Kept in a small cache: procedural frames cost tens of ms to ray-cast and NYU frames a file read.
+        ``window`` (x0, y0, x1, y1) px: only that part is needed. With :attr:`windowed_backgrounds` only it is
+        made (the arrays are 0 elsewhere; each pixel in it is the whole frame's); otherwise the whole frame,
+        kept in a small cache: procedural frames cost about 0.1 s to ray-cast and NYU frames a file read.
         """
+        if window is not None and self.windowed_backgrounds:
+            bg = self.backgrounds.get(background_id, window)
+            return bg.rgb, bg.depth_m, bg.id
         if background_id not in self._fitted_backgrounds:
             pending = self._pending_backgrounds.pop(background_id, None)
             fitted = pending.result() if pending is not None else self._fit_background(background_id)
@@ -291,7 +305,7 @@ class SyntheticDataset:
 
     def render_item(self, renderer, index: int, stats: dict) -> list[dict]:
         """The one shard record of sample ``index`` (see :func:`render_sample`)."""
-        if index + 1 < self.num_samples:
+        if index + 1 < self.num_samples and not self.windowed_backgrounds:
             self.prefetch_background(self.plan(index + 1).background_id)
         return [render_sample(self, renderer, index, stats)]
 
@@ -459,8 +473,10 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
     if on_crop_grid and result.rgb is None:
         rgb_on_grid = render_rgb(ds, renderer, scene, result.crop, box, full, timings)
     t = time.perf_counter()
+    # Only the crop box and its bilinear taps of the background reach the crop.
+    window = crop.render_region(box, ds.width, ds.height, pad=2)
     if ds.backgrounds is not None:
-        bg_rgb, bg_depth, bg_id = ds.background(p.background_id)
+        bg_rgb, bg_depth, bg_id = ds.background(p.background_id, window)
     else:
         bg_rgb = np.zeros((ds.height, ds.width, 3), np.uint8)
         bg_depth = np.zeros((ds.height, ds.width), np.float32)
@@ -482,8 +498,15 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         depth, shift = compose.composite_depth(full["depth"], rendered, bg_depth, region=box, min_gap_m=c["min_gap_m"])
         rgb, rgb_crop = None, compose.composite_rgb_crop(*rgb_on_grid, bg_rgb, box, size)
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:
-        depth = compose.corrupt_depth(depth, silhouette, np.random.default_rng(p.seed), c["depth_noise_m"],
-                                      c["hole_fraction"])
+        rng = np.random.default_rng(p.seed)
+        if ds.windowed_backgrounds and window is not None:
+            # Over the window only, where the background was made: the same numbers whatever lies outside it.
+            x0, y0, x1, y1 = window
+            depth = depth.copy()
+            depth[y0:y1, x0:x1] = compose.corrupt_depth(depth[y0:y1, x0:x1], silhouette[y0:y1, x0:x1], rng,
+                                                        c["depth_noise_m"], c["hole_fraction"])
+        else:
+            depth = compose.corrupt_depth(depth, silhouette, rng, c["depth_noise_m"], c["hole_fraction"])
     timings["compose"] += time.perf_counter() - t
     t = time.perf_counter()
     params = {**p.params(), "attempt": attempt, "background_shift_m": shift, "background": bg_id,

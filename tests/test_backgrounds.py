@@ -248,6 +248,40 @@ def test_procedural_shapes_and_determinism():
         a.get(4)
 
 
+def test_a_procedural_window_is_the_whole_frames_pixels():
+    """``get(i, window)`` makes only the window, each pixel exactly the whole frame's: the ray-cast, the shading,
+    the row-block sensor noise and every kind of depth hole (projector shadows from far to the right, edges,
+    dropout, blobs), at windows anywhere, on the frame's edges too."""
+    src = ProceduralBackgrounds(4, seed=5, holes=True)
+    rng = np.random.default_rng(11)
+    for i in range(4):
+        full = src.get(i)
+        shadows = (full.depth_m == 0).sum()
+        assert shadows > 1000
+        windows = [(0, 0, 640, 480), (0, 0, 1, 1), (639, 479, 640, 480), (600, 0, 640, 37)]
+        # Windows that end just inside the widest runs of missing depth: a projector shadow there comes from an
+        # edge far to the window's right.
+        holes = np.pad(full.depth_m == 0, ((0, 0), (1, 1)))
+        starts = np.argwhere(holes[:, 1:-1] & ~holes[:, :-2])
+        ends = np.argwhere(holes[:, 1:-1] & ~holes[:, 2:])
+        widest = np.argsort(ends[:, 1] - starts[:, 1])[-8:]
+        assert (ends[widest, 1] - starts[widest, 1]).max() > 20
+        windows += [(max(0, x - 4), max(0, y - 2), x + 2, min(480, y + 3)) for y, x in starts[widest]]
+        for _ in range(10):
+            x0, y0 = int(rng.integers(0, 620)), int(rng.integers(0, 460))
+            windows.append((x0, y0, int(min(640, x0 + rng.integers(1, 260))), int(min(480, y0 + rng.integers(1, 200)))))
+        for x0, y0, x1, y1 in windows:
+            got = src.get(i, (x0, y0, x1, y1))
+            where = f"frame {i}, window {(x0, y0, x1, y1)}"
+            np.testing.assert_array_equal(got.rgb[y0:y1, x0:x1], full.rgb[y0:y1, x0:x1], err_msg=where)
+            np.testing.assert_array_equal(got.depth_m[y0:y1, x0:x1], full.depth_m[y0:y1, x0:x1], err_msg=where)
+            outside = np.ones((480, 640), bool)
+            outside[y0:y1, x0:x1] = False
+            assert not got.rgb[outside].any() and not got.depth_m[outside].any(), where
+    with pytest.raises(BackgroundError, match=r"window \[10, 10, 700, 20\] is not inside the 640x480 frame"):
+        src.get(0, (10, 10, 700, 20))
+
+
 def test_procedural_depth_range_and_holes():
     clean, holey = ProceduralBackgrounds(3, seed=1, holes=False), ProceduralBackgrounds(3, seed=1, holes=True)
     for i in range(3):

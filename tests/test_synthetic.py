@@ -160,11 +160,39 @@ def test_rgb_on_the_crop_grid_agrees_with_the_frame_route(small_dataset, rendere
     assert spec.config_hash(synthetic._hashed_config(sharp)) != spec.config_hash(synthetic._hashed_config(framed))
 
 
+def test_a_crop_over_a_background_window_is_the_crop_over_the_whole_frame(renderer):
+    """Procedural rooms at the camera's size are made only over the crop's window: every field of every sample
+    must be what compositing over the whole frame gives, with depth holes, on both RGB grids."""
+    config = load_config(None, {**SMALL, "views_per_object": 2, "render": {"samples": 2, "denoise": False},
+                                "background": {"type": "procedural", "count": 6, "holes": True}})
+    windowed, whole = synthetic.SyntheticDataset(config), synthetic.SyntheticDataset(config)
+    assert windowed.windowed_backgrounds
+    whole.windowed_backgrounds = False
+    on_crop_grid = set()
+    for i in range(4):
+        a, b = synthetic.render_sample(windowed, renderer, i), synthetic.render_sample(whole, renderer, i)
+        on_crop_grid.add(a["params"].get("rgb_grid", "frame"))
+        for f in spec.FIELDS:
+            if f.name in a and f.name != "params":
+                np.testing.assert_array_equal(a[f.name], b[f.name], err_msg=f"sample {i}: field {f.name}")
+        assert a["params"] == b["params"]
+        assert (a["depth"][a["mask"] == 0] > 0).any()  # the background's depth is there, not zeros
+    assert on_crop_grid == {"crop", "frame"}
+    x0, y0, x1, y1 = 100, 60, 180, 130
+    rgb, depth, _ = windowed.background(1, (x0, y0, x1, y1))
+    full_rgb, full_depth, _ = whole.background(1, (x0, y0, x1, y1))
+    np.testing.assert_array_equal(rgb[y0:y1, x0:x1], full_rgb[y0:y1, x0:x1])
+    np.testing.assert_array_equal(depth[y0:y1, x0:x1], full_depth[y0:y1, x0:x1])
+    assert not rgb[:y0].any() and full_rgb[:y0].any()  # only the window was made
+
+
 def test_each_item_starts_the_next_samples_background(small_dataset, renderer):
+    """Backgrounds that are fitted whole (here rooms larger than the camera image, resized) are prefetched."""
     from collections import defaultdict
 
     _, config, _ = small_dataset
-    ds = synthetic.SyntheticDataset(config)
+    ds = synthetic.SyntheticDataset({**config, "background": {**config["background"], "width": 640, "height": 480}})
+    assert not ds.windowed_backgrounds
     ds.render_item(renderer, 0, defaultdict(float))
     nxt = ds.plan(1).background_id
     assert nxt in ds._pending_backgrounds or nxt in ds._fitted_backgrounds
