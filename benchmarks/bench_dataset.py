@@ -35,8 +35,8 @@ def interleaved(views: int) -> dict:
     region (the default), the crop region with Cycles' denoiser instead of the in-process one, and the full frame
     (over the in-process size limit, so Cycles denoises it either way).
 
-    Each route has its own dataset object, so it fits every background it meets once, as a run of its own would:
-    the first 16 samples of the default config meet 13 of its 32 rooms, all 110 meet 30."""
+    Each route has its own dataset object, as a run of its own would; the default's procedural rooms are made over
+    each crop's window (``ProceduralBackgrounds.get(i, window)``), the same for every route."""
     import time
     from collections import defaultdict
 

@@ -5,7 +5,7 @@ The region is cut small so that 1,000 views take minutes; everything that is bui
 view (pooled objects and lights, cached meshes and materials, Cycles' persistent scene) is exercised as in a
 dataset run. ``--route pipeline`` renders whole samples through ``SyntheticDataset.render_item`` instead
 (RGB 1 spp without denoising, so also the crop-grid RGB camera of ``render.rgb_grid: crop``, the composite and
-the background cache and its prefetch thread); ``--denoise`` adds the denoiser (on the CPU the in-process OIDN
+the procedural rooms' window of each crop); ``--denoise`` adds the denoiser (on the CPU the in-process OIDN
 device of ``blender_addon/oidn.py``). RSS is read from /proc every ``--every`` views.
 """
 

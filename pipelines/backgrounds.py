@@ -71,7 +71,12 @@ class Background:
 
 @runtime_checkable
 class BackgroundSource(Protocol):
-    """Indexed RGB-D frames: ``len(src)``, ``src.name`` and ``src.get(i)`` for ``0 <= i < len(src)``."""
+    """Indexed RGB-D frames: ``len(src)``, ``src.name`` and ``src.get(i)`` for ``0 <= i < len(src)``.
+
+    A source that can make part of a frame alone sets ``supports_window = True`` and takes
+    ``get(i, window=(x0, y0, x1, y1))``: the arrays keep the frame's size, 0 outside the window, and every pixel
+    inside it is the whole frame's (as :class:`~xsection_toolkit.pipelines.rooms.ProceduralBackgrounds`).
+    """
 
     name: str
 

@@ -241,33 +241,40 @@ class ProceduralBackgrounds:
         axis = np.where(t_exit[0] == depth, 0, np.where(t_exit[1] == depth, 1, 2)).astype(np.int32)
         d_axis = np.where(axis == 0, d[0], np.where(axis == 1, d[1], d[2]))
         surface = (2 * axis + (d_axis > 0)).astype(np.int32)
+        h, w = window[3] - window[1], window[2] - window[0]
+        # Each box is tested on the pixels of its projected rectangle, as 2-D views: no gathers, and the writes
+        # below land in depth, axis and surface themselves.
+        depth_2d, axis_2d, surface_2d, inv_2d = depth.reshape(h, w), axis.reshape(h, w), surface.reshape(h, w), \
+            inv.reshape(3, h, w)
+        camera_from_world = invert_rigid(scene.world_from_camera, "RoomScene.world_from_camera")
         for b, (lo, hi) in enumerate(scene.boxes.astype(np.float32)):
-            idx = self._candidates(scene, lo, hi, window)
-            if idx is None:
+            rect = self._candidates(camera_from_world, lo, hi, window)
+            if rect is None:
                 continue
             t_near, t_far, ax = None, None, None
             for k in range(3):
-                ik = inv[k, idx]
+                ik = inv_2d[k][rect]
                 with np.errstate(invalid="ignore"):  # 0 * inf on a slab plane: NaN, which never hits
                     t1, t2 = (lo[k] - eye[k]) * ik, (hi[k] - eye[k]) * ik
                 tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
                 if t_near is None:
-                    t_near, t_far, ax = tn, tf, np.zeros(len(idx), np.int32)
+                    t_near, t_far, ax = tn, tf, np.zeros(tn.shape, np.int32)
                 else:
                     ax = np.where(tn > t_near, k, ax)
                     t_near, t_far = np.maximum(t_near, tn), np.minimum(t_far, tf)
-            hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < depth[idx])
-            hit_idx = idx[hit]
-            depth[hit_idx] = t_near[hit]
-            axis[hit_idx] = ax[hit]
-            surface[hit_idx] = FIRST_BOX + b
+            box_depth = depth_2d[rect]
+            hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < box_depth)
+            box_depth[hit] = t_near[hit]
+            axis_2d[rect][hit] = ax[hit]
+            surface_2d[rect][hit] = FIRST_BOX + b
         return {"depth": depth, "surface": surface, "axis": axis, "d": d, "eye": eye}
 
-    def _candidates(self, scene: RoomScene, lo: np.ndarray, hi: np.ndarray, window) -> np.ndarray | None:
-        """Flat indices into ``window``'s pixels (row-major) inside the box's projected bounding rectangle (all
-        pixels if it straddles the camera); None if none."""
+    def _candidates(self, camera_from_world: np.ndarray, lo: np.ndarray, hi: np.ndarray, window
+                    ) -> tuple[slice, slice] | None:
+        """(rows, columns) of ``window``'s pixels inside the box's projected bounding rectangle (all pixels if it
+        straddles the camera); None if none."""
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-        cam = transform_points(invert_rigid(scene.world_from_camera, "RoomScene.world_from_camera"), corners)
+        cam = transform_points(camera_from_world, corners)
         if np.all(cam[:, 2] <= 0):
             return None
         # A corner this close to the camera plane projects far outside the frame: test every pixel.
@@ -278,8 +285,7 @@ class ProceduralBackgrounds:
         x0, y0, x1, y1 = max(box[0], wx0), max(box[1], wy0), min(box[2], wx1), min(box[3], wy1)
         if x0 >= x1 or y0 >= y1:
             return None
-        rows = np.arange(y0 - wy0, y1 - wy0)[:, None] * (wx1 - wx0)
-        return (rows + np.arange(x0 - wx0, x1 - wx0)[None]).reshape(-1)
+        return slice(y0 - wy0, y1 - wy0), slice(x0 - wx0, x1 - wx0)
 
     # ---- appearance
 
