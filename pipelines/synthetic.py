@@ -189,6 +189,15 @@ class SyntheticDataset:
             self._fitted_backgrounds[background_id] = fitted
         return self._fitted_backgrounds[background_id]
 
+    def background_window_async(self, background_id: int, window: tuple[int, int, int, int]) -> Future:
+        """Start making ``window`` of background ``background_id`` on the helper thread (a source with
+        :attr:`windowed_backgrounds` only); the Future's result is what :meth:`background` returns for it."""
+        if not self.windowed_backgrounds:
+            raise ValueError(f"{self.backgrounds.name if self.backgrounds else 'no background'}: makes no windows")
+        if self._prefetcher is None:
+            self._prefetcher = ThreadPoolExecutor(1, thread_name_prefix="xsection-background")
+        return self._prefetcher.submit(self.background, background_id, window)
+
     def prefetch_background(self, background_id: int) -> None:
         """Start fitting background ``background_id`` on a helper thread; :meth:`background` then waits for it
         (and raises what it raised). Procedural rooms cost about 0.1 s each, which then overlaps the render."""
@@ -469,14 +478,17 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
             region = (min(need[0], x0), min(need[1], y0), max(need[2], x1), max(need[3], y1))
             scene, result, full = _render_view(ds, renderer, p, placement, timings, region)
             silhouette, amodal = full["instance"] == 1, full["amodal"][0] > 0
-    rgb_on_grid = None
-    if on_crop_grid and result.rgb is None:
-        rgb_on_grid = render_rgb(ds, renderer, scene, result.crop, box, full, timings)
-    t = time.perf_counter()
     # Only the crop box and its bilinear taps of the background reach the crop.
     window = crop.render_region(box, ds.width, ds.height, pad=2)
+    rgb_on_grid, window_made = None, None
+    if on_crop_grid and result.rgb is None:
+        if ds.windowed_backgrounds and window is not None:  # made on the helper thread while Cycles renders
+            window_made = ds.background_window_async(p.background_id, window)
+        rgb_on_grid = render_rgb(ds, renderer, scene, result.crop, box, full, timings)
+    t = time.perf_counter()
     if ds.backgrounds is not None:
-        bg_rgb, bg_depth, bg_id = ds.background(p.background_id, window)
+        bg_rgb, bg_depth, bg_id = (window_made.result() if window_made is not None
+                                   else ds.background(p.background_id, window))
     else:
         bg_rgb = np.zeros((ds.height, ds.width, 3), np.uint8)
         bg_depth = np.zeros((ds.height, ds.width), np.float32)
