@@ -186,6 +186,24 @@ def test_a_crop_over_a_background_window_is_the_crop_over_the_whole_frame(render
     assert not rgb[:y0].any() and full_rgb[:y0].any()  # only the window was made
 
 
+def test_depth_corruption_over_a_background_window_is_reproducible(renderer):
+    """With compose noise and holes on, the window's depth is corrupted, the same numbers each time: noise of the
+    configured size on every valid crop pixel, holes only on the silhouette's edge."""
+    noisy = {**SMALL, "views_per_object": 1, "compose": {"depth_noise_m": 0.01, "hole_fraction": 0.5}}
+    clean = synthetic.render_sample(synthetic.SyntheticDataset(load_config(None, {**noisy, "compose": {}})),
+                                    renderer, 1)
+    ds = synthetic.SyntheticDataset(load_config(None, noisy))
+    assert ds.windowed_backgrounds
+    a, b = synthetic.render_sample(ds, renderer, 1), synthetic.render_sample(ds, renderer, 1)
+    np.testing.assert_array_equal(a["depth"], b["depth"])
+    both = (a["depth"] > 0) & (clean["depth"] > 0)
+    z = clean["depth"][both]
+    err = np.abs(a["depth"][both] - z)
+    assert 0.2 < np.median(err / (0.01 * z ** 2)) < 1.5  # |N(0, 1)| has median 0.67
+    holes = (a["depth"] == 0) & (clean["depth"] > 0)
+    assert holes.any() and (a["mask"][holes] == 1).all()
+
+
 def test_each_item_starts_the_next_samples_background(small_dataset, renderer):
     """Backgrounds that are fitted whole (here rooms larger than the camera image, resized) are prefetched."""
     from collections import defaultdict
