@@ -193,22 +193,17 @@ class ProceduralBackgrounds:
 
     # ---- ray casting
 
-    def render(self, i: int, window: tuple[int, int, int, int] | None = None) -> dict:
-        """Frame ``i`` before holes: ``rgb`` (h, w, 3) uint8, ``depth_m`` (h, w) float32 (every pixel > 0),
-        ``surface`` (h, w) int32 surface id (0-5 room faces with :data:`FLOOR` = 4, then one per box), and
-        the :class:`RoomScene` as ``scene``.
-
-        ``window`` (x0, y0, x1, y1) px: only those pixels (h = y1 - y0, w = x1 - x0; default the whole frame).
-        Every pixel is the same number whichever window it is made in: the ray-cast and the shading are
-        per-pixel arithmetic, and the per-pixel noise comes in row blocks (:meth:`_row_blocks`).
-        """
+    def render(self, i: int) -> dict:
+        """Frame ``i`` before holes: ``rgb`` (H, W, 3) uint8, ``depth_m`` (H, W) float32 (every pixel > 0),
+        ``surface`` (H, W) int32 surface id (0-5 room faces with :data:`FLOOR` = 4, then one per box), and
+        the :class:`RoomScene` as ``scene``. (:meth:`get` makes a window of it alone.)"""
         scene = self.scene(i)
-        window = self._window(window)
+        window = self._window(None)
         ray = self._cast(scene, window)
         rgb = self._shade(scene, i, ray, window)
-        h, w = window[3] - window[1], window[2] - window[0]
-        return {"rgb": rgb.reshape(h, w, 3), "depth_m": ray["depth"].reshape(h, w).astype(np.float32),
-                "surface": ray["surface"].reshape(h, w), "scene": scene}
+        H, W = self.height, self.width
+        return {"rgb": rgb.reshape(H, W, 3), "depth_m": ray["depth"].reshape(H, W).astype(np.float32),
+                "surface": ray["surface"].reshape(H, W), "scene": scene}
 
     def _window(self, window) -> tuple[int, int, int, int]:
         if window is None:

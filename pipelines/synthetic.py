@@ -480,9 +480,10 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
             silhouette, amodal = full["instance"] == 1, full["amodal"][0] > 0
     # Only the crop box and its bilinear taps of the background reach the crop.
     window = crop.render_region(box, ds.width, ds.height, pad=2)
+    windowed = ds.windowed_backgrounds and window is not None
     rgb_on_grid, window_made = None, None
     if on_crop_grid and result.rgb is None:
-        if ds.windowed_backgrounds and window is not None:  # made on the helper thread while Cycles renders
+        if windowed:  # made on the helper thread while Cycles renders
             window_made = ds.background_window_async(p.background_id, window)
         rgb_on_grid = render_rgb(ds, renderer, scene, result.crop, box, full, timings)
     t = time.perf_counter()
@@ -511,7 +512,7 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         rgb, rgb_crop = None, compose.composite_rgb_crop(*rgb_on_grid, bg_rgb, box, size)
     if c["depth_noise_m"] > 0 or c["hole_fraction"] > 0:
         rng = np.random.default_rng(p.seed)
-        if ds.windowed_backgrounds and window is not None:
+        if windowed:
             # Over the window only, where the background was made: the same numbers whatever lies outside it.
             x0, y0, x1, y1 = window
             depth = depth.copy()
