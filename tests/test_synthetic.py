@@ -211,6 +211,8 @@ def test_each_item_starts_the_next_samples_background(small_dataset, renderer):
     _, config, _ = small_dataset
     ds = synthetic.SyntheticDataset({**config, "background": {**config["background"], "width": 640, "height": 480}})
     assert not ds.windowed_backgrounds
+    with pytest.raises(ValueError, match=r"procedural:seed=0:640x480: makes no windows"):
+        ds.background_window_async(0, (0, 0, 10, 10))
     ds.render_item(renderer, 0, defaultdict(float))
     nxt = ds.plan(1).background_id
     assert nxt in ds._pending_backgrounds or nxt in ds._fitted_backgrounds
