@@ -262,7 +262,7 @@ class ProceduralBackgrounds:
             box_depth[hit] = t_near[hit]
             axis_2d[rect][hit] = ax[hit]
             surface_2d[rect][hit] = FIRST_BOX + b
-        return {"depth": depth, "surface": surface, "axis": axis, "d": d, "eye": eye}
+        return {"depth": depth, "surface": surface, "axis": axis, "d": d}
 
     def _candidates(self, camera_from_world: np.ndarray, lo: np.ndarray, hi: np.ndarray, window
                     ) -> tuple[slice, slice] | None:
@@ -290,7 +290,8 @@ class ProceduralBackgrounds:
         rng = self._rng(i, 1)
         surface, axis, d = ray["surface"], ray["axis"], ray["d"]
         d_axis = np.where(axis == 0, d[0], np.where(axis == 1, d[1], d[2]))
-        points = ray["eye"][:, None] + d * ray["depth"][None]  # (3, N)
+        eye = scene.world_from_camera[:3, 3].astype(np.float32)
+        points = eye[:, None] + d * ray["depth"][None]  # (3, N)
         facing = np.where(d_axis > 0, np.float32(-1), np.float32(1))  # normal = facing * e_axis
         # Texture coordinates: the two world axes spanning each pixel's face.
         u = np.where(axis == 0, points[1], points[0])
@@ -394,8 +395,7 @@ class ProceduralBackgrounds:
         def in_window(a: np.ndarray) -> np.ndarray:  # (..., cast pixels) -> (..., window pixels)
             return a.reshape(*a.shape[:-1], ch, cw)[(..., *inner)].reshape(*a.shape[:-1], -1)
 
-        shaded = self._shade(scene, i, {**{k: in_window(v) for k, v in ray.items() if k != "eye"}, "eye": ray["eye"]},
-                             window)
+        shaded = self._shade(scene, i, {k: in_window(v) for k, v in ray.items()}, window)
         rgb[y0:y1, x0:x1] = shaded.reshape(y1 - y0, x1 - x0, 3)
         cast_depth = ray["depth"].reshape(ch, cw)
         win_depth = cast_depth[inner]

@@ -515,7 +515,6 @@ def render_sample(ds: SyntheticDataset, renderer, index: int, timings: dict | No
         if windowed:
             # Over the window only, where the background was made: the same numbers whatever lies outside it.
             x0, y0, x1, y1 = window
-            depth = depth.copy()
             depth[y0:y1, x0:x1] = compose.corrupt_depth(depth[y0:y1, x0:x1], silhouette[y0:y1, x0:x1], rng,
                                                         c["depth_noise_m"], c["hole_fraction"])
         else:
