@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from . import compat
+from xsection_toolkit.blender_addon import compat
 
 
 def load_graph(graph_path: Path, repeats: dict[str, int] | None = None) -> dict:

@@ -34,13 +34,12 @@ import numpy as np
 import OpenEXR
 import trimesh
 
+from xsection_toolkit.blender_addon import compat, oidn
+from xsection_toolkit.blender_addon.nodegraph import build_material, graph_aovs, load_graph
 from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, PinholeCamera, blender_camera_params
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
 from xsection_toolkit.shaders import HITS_GRAPH, ID_STRIDE, THICKNESS_GRAPH
-
-from . import compat, oidn
-from .nodegraph import build_material, graph_aovs, load_graph
 
 DATA_FILTER_WIDTH_PX = 0.01
 MAX_CACHED_MESHES = 64

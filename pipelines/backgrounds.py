@@ -363,7 +363,7 @@ def load_background_source(spec: dict | str) -> BackgroundSource:
     if isinstance(spec, (str, os.PathLike)):
         s = str(spec)
         if s == "procedural":
-            from .rooms import ProceduralBackgrounds
+            from xsection_toolkit.pipelines.rooms import ProceduralBackgrounds
 
             return ProceduralBackgrounds(1000)
         p = Path(s).expanduser()
@@ -378,7 +378,7 @@ def load_background_source(spec: dict | str) -> BackgroundSource:
         raise BackgroundError(f"backgrounds: unknown field(s) {sorted(extra)} for type {kind!r}")
     args = {k: v for k, v in spec.items() if k != "type"}
     if kind == "procedural":
-        from .rooms import ProceduralBackgrounds  # rooms builds on this module's Background
+        from xsection_toolkit.pipelines.rooms import ProceduralBackgrounds  # rooms builds on this module's Background
 
         args.setdefault("count", 1000)
         return ProceduralBackgrounds(**args)

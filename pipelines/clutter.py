@@ -24,8 +24,7 @@ import cv2
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import invert_rigid, transform_points
-
-from .plan import ClutterDraw
+from xsection_toolkit.pipelines.plan import ClutterDraw
 
 #: Nearest distance in metres between the camera and a distractor's bounding sphere.
 MIN_CAMERA_CLEARANCE_M = 0.05
@@ -230,7 +229,7 @@ def plane_mesh_path(cache_dir: Path) -> Path:
     """A PLY box ``PLANE_SIZE_M`` square, ``PLANE_THICKNESS_M`` thick, top face at z = 0 (written once)."""
     import trimesh
 
-    from .objects import _atomic_write
+    from xsection_toolkit.pipelines.objects import _atomic_write
 
     path = Path(cache_dir) / f"support_plane_{PLANE_SIZE_M:g}x{PLANE_THICKNESS_M:g}.ply"
     if not path.exists():

@@ -25,9 +25,8 @@ from typing import Any, Callable, Protocol, Sequence
 
 from xsection_toolkit import __version__
 from xsection_toolkit.dataset_spec import shards as spec
-
-from . import progress as progress_files
-from .progress import TaskProgress
+from xsection_toolkit.pipelines import progress as progress_files
+from xsection_toolkit.pipelines.progress import TaskProgress
 
 #: The shard attribute that counts the items a shard was rendered from (samples or frames).
 COUNT_ATTR = "num_items"
@@ -541,7 +540,7 @@ def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=No
 
 def print_preview(out: Path) -> None:
     """Write the dataset's contact sheet and statistics and print their paths."""
-    from .dataset_preview import write_preview
+    from xsection_toolkit.pipelines.dataset_preview import write_preview
 
     for path in write_preview(Path(out)):
         print(f"wrote {path}")

@@ -22,8 +22,7 @@ from xsection_toolkit.dataset_spec.camera import (
     scale_intrinsics,
     transform_points,
 )
-
-from .backgrounds import NYU_HEIGHT, NYU_WIDTH, Background, BackgroundError, _as_K, _index
+from xsection_toolkit.pipelines.backgrounds import NYU_HEIGHT, NYU_WIDTH, Background, BackgroundError, _as_K, _index
 
 # Room faces are surfaces 0-5: 2 * axis + (0 for the low side, 1 for the high side); boxes follow from 6.
 FLOOR, CEILING = 4, 5

@@ -31,9 +31,8 @@ from xsection_toolkit.dataset_spec.scene import (
     RenderSettings,
     Scene,
 )
-
-from . import clutter as clutter_geometry
-from . import compose, engine, plan
+from xsection_toolkit.pipelines import clutter as clutter_geometry
+from xsection_toolkit.pipelines import compose, engine, plan
 
 MAX_VIEW_ATTEMPTS = 8
 SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
@@ -68,8 +67,8 @@ class SyntheticDataset:
     """The dataset a config describes: its objects, backgrounds, plan and shard layout (no Blender needed)."""
 
     def __init__(self, config: dict):
-        from .backgrounds import load_background_source
-        from .objects import REPAIR_DEFAULT, check_models, load_object_source
+        from xsection_toolkit.pipelines.backgrounds import load_background_source
+        from xsection_toolkit.pipelines.objects import REPAIR_DEFAULT, check_models, load_object_source
 
         self.config = config
         objects = load_object_source(config["objects"])
@@ -128,7 +127,7 @@ class SyntheticDataset:
             self.warnings = list(self.warnings) + [f"clutter.source: {w}" for w in warnings]
         if cl["distractors"][1] > 0 and not self.distractor_objects:
             raise ConfigError("field 'clutter.source': no usable distractor objects")
-        from .objects import default_cache_dir
+        from xsection_toolkit.pipelines.objects import default_cache_dir
 
         self.plane_mesh = clutter_geometry.plane_mesh_path(default_cache_dir()) if cl["support_plane"] else None
 

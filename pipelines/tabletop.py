@@ -20,8 +20,7 @@ from xsection_toolkit.dataset_spec import sequence
 from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
 from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
 from xsection_toolkit.dataset_spec.shards import write_json_atomic
-
-from .compose import corrupt_depth
+from xsection_toolkit.pipelines.compose import corrupt_depth
 
 SLOTS = ((-0.12, -0.06), (0.10, -0.08), (0.0, 0.10), (-0.16, 0.12), (0.17, 0.08), (0.02, -0.18))
 
@@ -102,7 +101,7 @@ def _check_footprints(models, slots) -> None:
 
 def sequence_scenes(config: TabletopConfig, folder: Path) -> tuple[list[Scene], dict]:
     """The per-frame scenes and the sequence description (objects, poses, table id)."""
-    from .objects import embedded_objects
+    from xsection_toolkit.pipelines.objects import embedded_objects
 
     models = {m.name: m for m in embedded_objects()}
     missing = [n for n in config.objects if n not in models]

@@ -31,9 +31,8 @@ from xsection_toolkit.dataset_spec import crop
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.camera import PinholeCamera
 from xsection_toolkit.dataset_spec.scene import ObjectSpec, RenderSettings, Scene
-
-from . import engine
-from .ycbv import YCBVideo, YCBVideoError, is_validation_video
+from xsection_toolkit.pipelines import engine
+from xsection_toolkit.pipelines.ycbv import YCBVideo, YCBVideoError, is_validation_video
 
 #: ``sample_index`` of a crop = frame number in the dataset * this + the crop's position in its frame.
 MAX_OBJECTS_PER_FRAME = 100
@@ -301,8 +300,7 @@ def cli_run(args) -> int:
     root = args.root
     if args.fixture:
         from xsection_toolkit.blender_addon.renderer import BlenderRenderer
-
-        from .ycbv_fixture import write_fixture
+        from xsection_toolkit.pipelines.ycbv_fixture import write_fixture
 
         with BlenderRenderer() as renderer:
             info = write_fixture(args.fixture, depth_fn=blender_depth_fn(renderer), frames_per_video=4,

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .model import XSectionNet
+from xsection_toolkit.trainer.model import XSectionNet
 
 FORMAT = "xsection-trainer/1"
 
@@ -65,7 +65,7 @@ def load(path: str | os.PathLike, map_location="cpu") -> dict:
 
 def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> tuple[XSectionNet, dict]:
     """Rebuild the network of a checkpoint with its weights, in eval mode; returns (model, checkpoint dict)."""
-    from .preprocess import DEPTH_SCALE, SCALE_UNIT_PX
+    from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, SCALE_UNIT_PX
 
     ckpt = load(path)
     if ckpt.get("depth_scale", DEPTH_SCALE) != DEPTH_SCALE:

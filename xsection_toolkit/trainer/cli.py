@@ -16,7 +16,7 @@ from pathlib import Path
 # -- train ----------------------------------------------------------------------------------------------------
 def train_add_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``xsection train``; every flag left out keeps the config file's value, else the paper default."""
-    from .train import TrainConfig
+    from xsection_toolkit.trainer.train import TrainConfig
 
     d = TrainConfig()
     p.description = ("Train the X-Section thickness network on shard datasets (train split; validation on the val "
@@ -69,7 +69,7 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
     """Flags beyond the paper's setting: preset, decoder, uncertainty head, schedule, early stopping, augmentation."""
-    from .train import LR_SCHEDULES, PRESETS
+    from xsection_toolkit.trainer.train import LR_SCHEDULES, PRESETS
 
     p.add_argument("--preset", choices=sorted(PRESETS), help="named starting point below --config and flags: 'paper' "
                    "(the defaults: ResNet-50, plain decoder, lr 1e-5, 40 epochs) or 'small-data' (ResNet-18 U-Net, "
@@ -88,7 +88,7 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
 
 def train_config_from_args(args: argparse.Namespace):
     """Merge dataclass defaults < ``--preset`` < ``--config`` file < explicit flags into a :class:`TrainConfig`."""
-    from .train import PRESETS, TrainConfig, load_config_file
+    from xsection_toolkit.trainer.train import PRESETS, TrainConfig, load_config_file
 
     values = load_config_file(args.config) if getattr(args, "config", None) else {}
     preset = getattr(args, "preset", None) or values.pop("preset", None)
@@ -106,7 +106,7 @@ def train_config_from_args(args: argparse.Namespace):
 
 def train_run(args: argparse.Namespace) -> int:
     """``xsection train``."""
-    from .train import train
+    from xsection_toolkit.trainer.train import train
 
     config = train_config_from_args(args)
     if not config.data and not args.resume:
@@ -144,7 +144,7 @@ def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
 
 def evaluate_run(args: argparse.Namespace) -> int:
     """``xsection eval``."""
-    from .evaluate import evaluate_checkpoint, present_splits
+    from xsection_toolkit.trainer.evaluate import evaluate_checkpoint, present_splits
 
     base = Path(args.checkpoint).parent
     splits = present_splits(args.data) if args.split == "held-out" else [args.split]
@@ -218,10 +218,15 @@ def predict_run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from xsection_toolkit.dataset_spec.preview import write_png
-
-    from .checkpoint import load_model
-    from .predict import amodal_masks_from_frame, load_frame, masks_from_instance, predict_frame, save_prediction
-    from .train import pick_device
+    from xsection_toolkit.trainer.checkpoint import load_model
+    from xsection_toolkit.trainer.predict import (
+        amodal_masks_from_frame,
+        load_frame,
+        masks_from_instance,
+        predict_frame,
+        save_prediction,
+    )
+    from xsection_toolkit.trainer.train import pick_device
 
     device = pick_device(args.device)
     model, ckpt = load_model(args.checkpoint, device)

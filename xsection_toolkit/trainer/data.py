@@ -19,8 +19,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from xsection_toolkit.dataset_spec import shards as spec
-
-from .preprocess import base_inputs, is_scaled, num_channels, pixel_size_m, preprocess
+from xsection_toolkit.trainer.preprocess import base_inputs, is_scaled, num_channels, pixel_size_m, preprocess
 
 #: The silhouettes the network can be given (ShardDataset ``mask_input``).
 MASK_INPUTS = ("visible", "amodal")
@@ -206,7 +205,7 @@ class ShardDataset(Dataset):
         key = "amodal_mask" if self.mask_input == "amodal" else "mask"
         mask_in = raw[key]
         if self.augment is not None:
-            from .augment import augment_batch
+            from xsection_toolkit.trainer.augment import augment_batch
 
             rng = np.random.default_rng([self.augment_seed, self.epoch, *(int(i) for i in indices)])
             mask_in = augment_batch(raw, rng, self.augment, key)["mask_in"]

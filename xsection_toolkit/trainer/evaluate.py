@@ -15,11 +15,11 @@ from typing import Sequence
 
 import numpy as np
 
-from . import checkpoint as ckpt_io
-from .data import ShardDataset, make_loader
-from .metrics import ThicknessMetrics, format_table
-from .plots import reliability_plot, sample_grid, write_png
-from .train import pick_device, validate
+from xsection_toolkit.trainer import checkpoint as ckpt_io
+from xsection_toolkit.trainer.data import ShardDataset, make_loader
+from xsection_toolkit.trainer.metrics import ThicknessMetrics, format_table
+from xsection_toolkit.trainer.plots import reliability_plot, sample_grid, write_png
+from xsection_toolkit.trainer.train import pick_device, validate
 
 
 def baseline_metrics(dataset: ShardDataset, mean_thickness: float) -> dict:

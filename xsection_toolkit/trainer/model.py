@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .preprocess import SCALE_UNIT_PX, base_inputs, is_scaled, num_channels
+from xsection_toolkit.trainer.preprocess import SCALE_UNIT_PX, base_inputs, is_scaled, num_channels
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
 _WEIGHTS = {"resnet18": "ResNet18_Weights", "resnet34": "ResNet34_Weights",

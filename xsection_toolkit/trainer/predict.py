@@ -23,8 +23,7 @@ import torch
 
 # The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
 from xsection_toolkit.dataset_spec.crop import crop_box_4x3, crop_object, paste_back
-
-from .preprocess import base_inputs, inpaint_depth, is_scaled, pixel_size_m, preprocess
+from xsection_toolkit.trainer.preprocess import base_inputs, inpaint_depth, is_scaled, pixel_size_m, preprocess
 
 CROP_SIZE = (128, 96)  # (width, height)
 

@@ -39,13 +39,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import checkpoint as ckpt_io
-from .augment import AugmentConfig
-from .data import EpochBatchSampler, ShardDataset, make_loader
-from .metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
-from .model import XSectionNet
-from .plots import training_curves
-from .preprocess import DEPTH_SCALE, SCALE_UNIT_PX
+from xsection_toolkit.trainer import checkpoint as ckpt_io
+from xsection_toolkit.trainer.augment import AugmentConfig
+from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader
+from xsection_toolkit.trainer.metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
+from xsection_toolkit.trainer.model import XSectionNet
+from xsection_toolkit.trainer.plots import training_curves
+from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, SCALE_UNIT_PX
 
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_rel", "val_rmse", "val_rmse_log",
               "lr", "seconds")
@@ -184,7 +184,7 @@ def validate(model: XSectionNet, loader, device: torch.device, amp: bool = False
     """
     from tqdm import tqdm
 
-    from .model import sigma_from_log_scale
+    from xsection_toolkit.trainer.model import sigma_from_log_scale
 
     model.eval()
     family = getattr(model, "uncertainty", None)
