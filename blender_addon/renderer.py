@@ -12,6 +12,9 @@ Per view it renders up to two images:
   every object the ray meets, which yields the same depth, instance and thickness plus amodal masks and the
   first L solid intervals, still in one render call.
 
+Which render each pass needs and how its arrays are decoded from that render's output is the table of
+``passes.py`` (``PASS_TABLE``, NumPy only); this module makes the render calls and reads their files.
+
 Only the crop region is rendered when ``render.crop`` is set (Cycles render border, cropped to it). Meshes
 are loaded once per session (reloaded when their file changes) and reused, each with its own Blender objects,
 so an object never changes its mesh between views: Cycles' persistent data keys geometry by datablock address,
@@ -31,15 +34,27 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-import OpenEXR
 import trimesh
 
 from xsection_toolkit.blender_addon import compat, oidn
 from xsection_toolkit.blender_addon.nodegraph import build_material, graph_aovs, load_graph
+from xsection_toolkit.blender_addon.passes import (
+    BY_ARRAY,
+    RENDERS,
+    FirstExit,
+    Rendered,
+    hits_from_channels,
+    hits_to_data,
+    object_stats,
+    read_exr_layers,
+    read_exr_rgba,
+    renders_for,
+    select,
+    source,
+)
 from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, PinholeCamera, blender_camera_params
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
-from xsection_toolkit.shaders import HITS_GRAPH, ID_STRIDE, THICKNESS_GRAPH
 
 DATA_FILTER_WIDTH_PX = 0.01
 MAX_CACHED_MESHES = 64
@@ -93,18 +108,17 @@ class RenderResult:
 
     def arrays(self) -> dict:
         """The rendered (h, w) arrays of the region by name, leaving out passes that were not rendered."""
-        return {k: getattr(self, k) for k in ("rgb", "alpha", "depth", "instance", "thickness", "amodal", "layers")
-                if getattr(self, k) is not None}
+        return {k: getattr(self, k) for k in BY_ARRAY if getattr(self, k) is not None}
 
     def full_frame(self) -> dict:
         """The arrays pasted into zero-filled full-frame arrays: (H, W, ...), and (N_objects, H, W) for amodal;
         ``rgb`` and ``alpha`` into the frame of the RGB camera (``rgb_size``) when they were rendered on its grid."""
         out = {}
         for key, a in self.arrays().items():
-            on_rgb_grid = key in ("rgb", "alpha") and self.rgb_size is not None
+            on_rgb_grid = BY_ARRAY[key].render == "rgb" and self.rgb_size is not None
             w, h = self.rgb_size if on_rgb_grid else self.full_size
             x0, y0, x1, y1 = self.rgb_crop if on_rgb_grid else self.crop
-            if key == "amodal":
+            if BY_ARRAY[key].per_object:
                 full = np.zeros((a.shape[0], h, w), a.dtype)
                 full[:, y0:y1, x0:x1] = a
             else:
@@ -233,7 +247,7 @@ class BlenderRenderer:
         # Data passes and AOVs are written at every surface whose alpha is below this, so the all-hits shader
         # (alpha 0 everywhere) gets AOVs from every hit; any opaque surface ends them.
         self.view_layer.pass_alpha_threshold = 0.5
-        self.data_material = build_material(THICKNESS_GRAPH, "xsection_data")
+        self.data_material = build_material(RENDERS["data"].graph, "xsection_data")
         self.data_material.use_fake_user = True
 
         cam_data = bpy.data.cameras.new("xsection_camera")
@@ -477,7 +491,8 @@ class BlenderRenderer:
 
         ``"layers"`` is also rendered when ``scene.render.layers`` > 1. ``"amodal"`` and ``"layers"`` switch the
         data render to the all-hits shader (one render call either way); without them the data render is the
-        first-exit thickness shader, as fast as before.
+        first-exit thickness shader, as fast as before. Each pass is decoded by its entry of
+        ``passes.PASS_TABLE`` from the output of the render that entry names (or of one that covers it).
         """
         t0 = time.perf_counter()
         passes = tuple(passes or scene.render.passes)
@@ -489,9 +504,11 @@ class BlenderRenderer:
             raise SceneError(f"{scene.source}: field 'render.layers': {n_layers!r} is not an integer >= 1")
         if n_layers > 1 and "layers" not in passes:
             passes += ("layers",)
+        entries = select(passes)
+        kinds = renders_for(entries)
         meshes = self.build(scene)
         self._check_camera_outside(scene, meshes)
-        if "rgb" in passes:
+        if "rgb" in kinds:
             if self._rgb_samples not in (None, scene.render.samples):
                 # Cycles' persistent scene keeps the blue-noise sequence of an earlier RGB sample count (measured
                 # on 5.0.1: 2-spp views after one 4-spp view differ from a fresh session's in 40-60% of pixels);
@@ -508,54 +525,57 @@ class BlenderRenderer:
         result = RenderResult(crop=crop, full_size=(cam.width, cam.height))
         result.stats["build_s"] = time.perf_counter() - t0
         size = (crop[3] - crop[1], crop[2] - crop[0])
-        if "rgb" in passes:
+        rendered = Rendered(n_layers=int(n_layers))
+        calls = {"rgb": self._rgb_call, "data": self._data_call, "hits": self._hits_call}
+        for kind in kinds:
             t = time.perf_counter()
-            rgb_cam = scene.render.rgb_camera
-            if rgb_cam is not None:
-                rgb_crop = tuple(int(v) for v in (scene.render.rgb_crop or (0, 0, rgb_cam.width, rgb_cam.height)))
-                if not (0 <= rgb_crop[0] < rgb_crop[2] <= rgb_cam.width and
-                        0 <= rgb_crop[1] < rgb_crop[3] <= rgb_cam.height):
-                    raise SceneError(f"{scene.source}: field 'render.rgb_crop': {list(rgb_crop)} is not inside "
-                                     f"the {rgb_cam.width}x{rgb_cam.height} frame of render.rgb_camera")
-                result.rgb_crop, result.rgb_size = rgb_crop, (rgb_cam.width, rgb_cam.height)
-                self._set_camera(scene, rgb_cam, rgb_crop)
-                rgba = self._render_rgb(scene, (rgb_crop[3] - rgb_crop[1], rgb_crop[2] - rgb_crop[0]), result)
-                self._set_camera(scene)
-            else:
-                rgba = self._render_rgb(scene, size, result)
-            result.rgb, result.alpha = _rgba_to_srgb8(rgba)
-            result.stats["rgb_s"] = time.perf_counter() - t
-        all_hits = bool({"amodal", "layers"} & set(passes))
-        if all_hits:
-            t = time.perf_counter()
-            hits, counts, amodal = self._render_hits(scene, size, 2 * int(n_layers) + HITS_SPARE)
-            data = _hits_to_data(hits)
-            self._decode_data(data, scene, meshes, passes, result)
-            if "amodal" in passes:
-                result.amodal = amodal
-            if "layers" in passes:
-                result.layers, unclosed = _intervals(hits, int(n_layers))
-                # Pixels whose ray met more surfaces than were recorded and whose L-th interval is still open.
-                truncated = unclosed & (counts > hits.shape[2])
-                result.stats["layers_truncated_px"] = int(truncated.sum())
-                if truncated.any():
-                    result.warnings.append(f"{int(truncated.sum())} pixels met more than {hits.shape[2]} surfaces "
-                                           f"before their interval {int(n_layers)} closed; its later intervals "
-                                           f"are 0 there")
-            result.stats["data_s"] = time.perf_counter() - t
-        elif {"depth", "instance", "thickness"} & set(passes):
-            t = time.perf_counter()
-            data = self._render_pass("data", scene, size)
-            self._decode_data(data, scene, meshes, passes, result)
-            result.stats["data_s"] = time.perf_counter() - t
+            calls[kind](scene, size, rendered, result)
+            if RENDERS[kind].gives_first_exit:
+                self._report_objects(rendered.first_exit, scene, meshes, passes, result)
+            for entry in entries:
+                if source(entry, kinds) == kind:
+                    decoded = entry.decode(rendered)
+                    for name, array in decoded.arrays.items():
+                        setattr(result, name, array)
+                    result.stats.update(decoded.stats)
+                    result.warnings.extend(decoded.warnings)
+            result.stats[RENDERS[kind].stat] = time.perf_counter() - t
         result.stats["total_s"] = time.perf_counter() - t0
         self.views_rendered += 1
         return result
 
+    def _rgb_call(self, scene: Scene, size: tuple, rendered: Rendered, result: RenderResult) -> None:
+        """The RGB render into ``rendered.rgba``: on the scene camera's region of ``size`` (h, w), or on
+        ``render.rgb_camera``'s grid (its region recorded in ``result``)."""
+        rgb_cam = scene.render.rgb_camera
+        if rgb_cam is None:
+            rendered.rgba = self._render_rgb(scene, size, result)
+            return
+        rgb_crop = tuple(int(v) for v in (scene.render.rgb_crop or (0, 0, rgb_cam.width, rgb_cam.height)))
+        if not (0 <= rgb_crop[0] < rgb_crop[2] <= rgb_cam.width and
+                0 <= rgb_crop[1] < rgb_crop[3] <= rgb_cam.height):
+            raise SceneError(f"{scene.source}: field 'render.rgb_crop': {list(rgb_crop)} is not inside "
+                             f"the {rgb_cam.width}x{rgb_cam.height} frame of render.rgb_camera")
+        result.rgb_crop, result.rgb_size = rgb_crop, (rgb_cam.width, rgb_cam.height)
+        self._set_camera(scene, rgb_cam, rgb_crop)
+        rendered.rgba = self._render_rgb(scene, (rgb_crop[3] - rgb_crop[1], rgb_crop[2] - rgb_crop[0]), result)
+        self._set_camera(scene)
+
+    def _data_call(self, scene: Scene, size: tuple, rendered: Rendered, result: RenderResult) -> None:
+        """The first-exit data render (``shaders/thickness_nodes.json``) into ``rendered.data``."""
+        rendered.data = self._render_pass("data", scene, size)
+
+    def _hits_call(self, scene: Scene, size: tuple, rendered: Rendered, result: RenderResult) -> None:
+        """The all-hits data render (``shaders/hits_nodes.json``) into ``rendered``'s hits, hit counts, amodal
+        masks, and the first-exit encoding derived from the hits."""
+        rendered.hits, rendered.hit_counts, rendered.amodal = self._render_hits(
+            scene, size, 2 * rendered.n_layers + HITS_SPARE)
+        rendered.data = hits_to_data(rendered.hits)
+
     def _hits_material(self, hits: int, objects: int) -> tuple:
         key = (hits, objects)
         if key not in self._hits_materials:
-            graph = load_graph(HITS_GRAPH, {"hits": hits, "objects": objects})
+            graph = load_graph(RENDERS["hits"].graph, {"hits": hits, "objects": objects})
             mat = build_material(graph, f"xsection_hits_{hits}_{objects}")
             mat.use_fake_user = True
             self._hits_materials[key] = (mat, graph_aovs(graph))
@@ -583,11 +603,7 @@ class BlenderRenderer:
             for aov in list(vl.aovs):
                 vl.aovs.remove(aov)
             cyc.transparent_max_bounces = bounces
-        hits = np.stack([np.stack([channels[f"xs_hit_{k}.{c}"] for c in "RGB"], -1) for k in range(n_hits)], 2)
-        counts = np.rint(channels["xs_hits.X"]).astype(np.int32)
-        amodal = np.stack([channels[f"xs_amodal_{j + 1}.X"] > 0.5 for j in range(len(scene.objects))]) \
-            if scene.objects else np.zeros((0, *size), bool)
-        return hits, counts, amodal.astype(np.uint8)
+        return hits_from_channels(channels, n_hits, len(scene.objects), size)
 
     def _render_pass(self, kind: str, scene: Scene, size: tuple, material=None, multilayer: bool = False,
                      own_denoise: bool = False):
@@ -635,10 +651,10 @@ class BlenderRenderer:
                               f"{sorted(status)} and {'wrote' if path.is_file() else 'did not write'} {path}; "
                               f"nothing of it is used")
         if multilayer:
-            pixels = _read_exr_layers(path)
+            pixels = read_exr_layers(path)
             got = next(iter(pixels.values())).shape
         else:
-            pixels = _read_exr_rgba(path)
+            pixels = read_exr_rgba(path)
             got = pixels.shape
         if got[:2] != size:
             raise RuntimeError(f"Blender rendered {got[1]}x{got[0]} px for a "
@@ -660,7 +676,7 @@ class BlenderRenderer:
     def _denoised_rgba(self, channels: dict, rs) -> np.ndarray:
         """(h, w, 4) float32 premultiplied RGBA of the RGB pass, denoised as Cycles' denoiser would.
 
-        ``channels``: the multilayer file's passes (``_read_exr_layers``); ``rs``: the scene's RenderSettings.
+        ``channels``: the multilayer file's passes (``passes.read_exr_layers``); ``rs``: the scene's RenderSettings.
         Cycles hands OIDN the Combined pass as the sum of its samples unless adaptive sampling gives pixels
         different counts (then the mean), and keeps the noisy alpha.
         """
@@ -689,27 +705,12 @@ class BlenderRenderer:
             compat.set_float_exr(settings)
             settings.use_exr_interleave = interleave
 
-    def _decode_data(self, data: np.ndarray, scene: Scene, meshes, passes, result: RenderResult) -> None:
-        z_entry, z_exit, ids = data[..., 0], data[..., 1], np.rint(data[..., 2]).astype(np.int64)
-        entry_id = (ids % ID_STRIDE).astype(np.int32)
-        exit_id = (ids // ID_STRIDE).astype(np.int32)
-        hit = (z_entry > 0) & (entry_id > 0)
-        has_exit = hit & (z_exit > z_entry)
-        backface_first = (z_entry == 0) & (z_exit > 0)
-        if "depth" in passes:
-            result.depth = np.where(hit, z_entry, 0.0).astype(np.float32)
-        if "instance" in passes:
-            result.instance = np.where(hit, entry_id, 0).astype(np.int32)
-        if "thickness" in passes:
-            result.thickness = np.where(has_exit, z_exit - z_entry, 0.0).astype(np.float32)
+    def _report_objects(self, f: FirstExit, scene: Scene, meshes, passes, result: RenderResult) -> None:
+        """Per-object pixel counts of the first-exit encoding ``f`` in ``result.stats``, and warnings for what
+        the cached ``meshes`` say is wrong with an object (fixed on load, not watertight, seen from behind)."""
         per_object = []
-        for i, (spec, cached) in enumerate(zip(scene.objects, meshes)):
-            own = hit & (entry_id == i + 1)
-            info = {"name": spec.name, "watertight": cached.watertight, "pixels": int(own.sum()),
-                    "pixels_without_exit": int((own & ~has_exit).sum()),
-                    "pixels_exit_other_object": int((own & has_exit & (exit_id != i + 1)).sum())}
-            backface = backface_first & (exit_id == i + 1)
-            info["backface_first_px"] = int(backface.sum())
+        for i, (spec, cached, counts) in enumerate(zip(scene.objects, meshes, object_stats(f, len(scene.objects)))):
+            info = {"name": spec.name, "watertight": cached.watertight, **counts}
             per_object.append(info)
             result.warnings.extend(f"objects[{i}] ({spec.mesh}): {note}" for note in cached.notes)
             if not cached.watertight and "thickness" in passes:
@@ -721,7 +722,7 @@ class BlenderRenderer:
                                        f"face first (open or inside-out mesh, or the camera inside it); depth, "
                                        f"instance and thickness are 0 there")
         result.stats["objects"] = per_object
-        result.stats["backface_first_px"] = int(backface_first.sum())
+        result.stats["backface_first_px"] = int(f.backface_first.sum())
 
 
 # -- helpers -----------------------------------------------------------------------------------------
@@ -810,81 +811,3 @@ def _blender_mesh(tm: trimesh.Trimesh, name: str):
     mesh.validate(verbose=False)
     compat.smooth_by_angle(mesh, math.radians(35.0))
     return mesh
-
-
-def _read_exr_rgba(path: Path) -> np.ndarray:
-    """(h, w, 4) float32 RGBA of the Combined pass, row 0 at the top."""
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        channels = f.parts[0].channels
-        return np.stack([channels[c].pixels for c in "RGBA"], axis=-1).astype(np.float32)
-
-
-def _read_exr_layers(path: Path) -> dict:
-    """{"<pass>.<channel>": (h, w) float32} of a multilayer EXR, without the view layer's name, row 0 at the top."""
-    with OpenEXR.File(str(path), separate_channels=True) as f:
-        return {name.split(".", 1)[1]: np.asarray(c.pixels, np.float32)
-                for part in f.parts for name, c in part.channels.items()}
-
-
-def _hits_to_data(hits: np.ndarray) -> np.ndarray:
-    """The thickness shader's (h, w, 4) data encoding (``shaders/README.md``) derived from recorded hits.
-
-    ``hits``: (h, w, M, 3) float32 (planar z m, backfacing, object index) per surface in ray order. Channel 0 is
-    the first hit's z if it is a front face, channel 1 the first back face's z after it (or the first hit's z
-    when that is a back face), channel 2 front id + ID_STRIDE * exit id, as :meth:`_decode_data` reads them.
-    """
-    z, back, obj = hits[..., 0], hits[..., 1] > 0.5, np.rint(hits[..., 2]).astype(np.int64)
-    valid = z > 0
-    front0 = valid[..., 0] & ~back[..., 0]
-    exits = valid & back
-    first_exit = np.argmax(exits, axis=-1)
-    has_exit = np.take_along_axis(exits, first_exit[..., None], -1)[..., 0]
-    z_exit = np.where(has_exit, np.take_along_axis(z, first_exit[..., None], -1)[..., 0], 0.0)
-    exit_id = np.where(has_exit, np.take_along_axis(obj, first_exit[..., None], -1)[..., 0], 0)
-    front_id = np.where(front0, obj[..., 0], 0)
-    out = np.zeros((*z.shape[:2], 4), np.float32)
-    out[..., 0] = np.where(front0, z[..., 0], 0.0)
-    out[..., 1] = z_exit
-    out[..., 2] = front_id + ID_STRIDE * exit_id
-    return out
-
-
-def _intervals(hits: np.ndarray, n_layers: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first ``n_layers`` intervals inside the union of all objects from recorded hits.
-
-    ``hits``: (h, w, M, 3) as :func:`_hits_to_data` reads them. A front face raises the ray's inside count, a back
-    face lowers it; an interval runs from the hit that raises it from 0 to the hit that lowers it back to 0. A
-    back face met outside all matter (open or inside-out mesh) is skipped. Returns ``layers`` (h, w, L, 2)
-    float32 metres and ``unclosed`` (h, w) bool: fewer than L intervals were closed and the ray was still inside
-    matter after the last recorded hit.
-    """
-    h, w, m, _ = hits.shape
-    layers = np.zeros((h, w, n_layers, 2), np.float32)
-    inside = np.zeros((h, w), np.int32)
-    found = np.zeros((h, w), np.int64)
-    entry = np.zeros((h, w), np.float32)
-    rows, cols = np.indices((h, w))
-    for k in range(m):
-        z, back = hits[..., k, 0], hits[..., k, 1] > 0.5
-        valid = z > 0
-        opens = valid & ~back & (inside == 0)
-        entry = np.where(opens, z, entry)
-        closes = valid & back & (inside == 1)
-        inside = inside + (valid & ~back) - (valid & back & (inside > 0))
-        put = closes & (found < n_layers)
-        layers[rows[put], cols[put], found[put], 0] = entry[put]
-        layers[rows[put], cols[put], found[put], 1] = z[put]
-        found = found + closes
-    return layers, (found < n_layers) & (inside > 0)
-
-
-def _rgba_to_srgb8(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Premultiplied linear RGBA -> (straight-alpha sRGB uint8 (h, w, 3), alpha float32 (h, w)).
-
-    The encoding is the Standard view transform's sRGB curve, applied here because EXR stays linear.
-    """
-    alpha = np.clip(rgba[..., 3], 0.0, 1.0)
-    straight = np.where(alpha[..., None] > 1e-6, rgba[..., :3] / np.maximum(alpha[..., None], 1e-6), 0.0)
-    lin = np.clip(straight, 0.0, 1.0)
-    srgb = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * np.power(lin, 1 / 2.4) - 0.055)
-    return np.round(srgb * 255.0).astype(np.uint8), alpha.astype(np.float32)
