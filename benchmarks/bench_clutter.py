@@ -1,7 +1,7 @@
 """Crops per second of the default config with and without clutter, side by side in one Blender session.
 
 Renders samples of ``--config`` (default configs/default.yaml) with its clutter section off and on (or, with
-``--clutter-config``, that config as the cluttered variant) through ``pipelines.synthetic.render_sample``
+``--clutter-config``, that config as the cluttered variant) through ``pipelines.sample.render_sample``
 (plan, clutter placement, render, composite, crop: what ``make dataset`` does per crop), alternating the two
 sample by sample (ABAB, then BABA) so the load of other processes falls on both alike. Reports crops/s of each,
 the throughput cost of clutter (the 30 % rule for turning it on in configs/default.yaml, issue 15), the time per
@@ -51,7 +51,8 @@ def main(argv=None) -> int:
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
     from xsection_toolkit.dataset_spec.config import load_config
-    from xsection_toolkit.pipelines.synthetic import SyntheticDataset, render_sample
+    from xsection_toolkit.pipelines.sample import render_sample
+    from xsection_toolkit.pipelines.synthetic import SyntheticDataset
 
     configs = {"without": load_config(args.config, {"clutter": {"enabled": False}}),
                "with": load_config(args.clutter_config or args.config,

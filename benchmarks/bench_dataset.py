@@ -12,6 +12,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import write_result  # noqa: E402
 
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE  # noqa: E402
 from xsection_toolkit.pipelines import synthetic  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def interleaved(views: int) -> dict:
                 renderer.in_process_denoise = routes[name][1]
                 t = time.perf_counter()
                 ds.render_item(renderer, i, stats)  # what the shard engine calls, background prefetch included
-                ds.wait_for_prefetch()  # started by this item: its cost, not the other route's
+                ds.feed.wait()  # started by this item: its cost, not the other route's
                 seconds[name].append(time.perf_counter() - t)
                 seconds[name + "_render"].append(stats["render_rgb"] + stats["render_data"] + stats["render_build"])
     return seconds
@@ -95,7 +96,7 @@ def main() -> None:
             f"| crop region (default) | {crop['samples_rendered']} | {crop['wall_s']:.1f} | {crop['crops_per_s']:.2f} | {shares(crop)} |",
             f"| full frame, then crop | {full['samples_rendered']} | {full['wall_s']:.1f} | {full['crops_per_s']:.2f} | {shares(full)} |",
             "", f"Crop-region rendering: **{crop['crops_per_s'] / full['crops_per_s']:.1f}x** the throughput of the "
-                f"full-frame way (640x480, NYU intrinsics, 16 spp RGB + OIDN denoise, 1-spp data pass, 128x96 crops; "
+                f"full-frame way (640x480, NYU intrinsics, 16 spp RGB + OIDN denoise, 1-spp data pass, {CROP_SIZE[0]}x{CROP_SIZE[1]} crops; "
                 f"wall time includes Blender start-up and writing shards)."]
     write_result("dataset", "Synthetic pipeline (configs/default.yaml)", rows)
 

@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from xsection_toolkit.dataset_spec.camera import NYU_K, YCBV_K_0000_0059  # noqa: E402
+from xsection_toolkit.dataset_spec.files import write_text_atomic  # noqa: E402
 from xsection_toolkit.fusion import OutOfBoundsWarning, TSDFVolume  # noqa: E402
 from xsection_toolkit.fusion import synthetic as syn  # noqa: E402
 from xsection_toolkit.fusion.groundtruth import YCBV_BOUNDS_MAX, YCBV_BOUNDS_MIN  # noqa: E402
@@ -269,9 +270,7 @@ def main(argv=None):
     text = "\n".join(out) + "\n"
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
     print(text)
 
 

@@ -31,7 +31,8 @@ from common import write_result  # noqa: E402
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
 from xsection_toolkit.dataset_spec import crop  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
-from xsection_toolkit.pipelines.synthetic import SyntheticDataset, crop_grid_scene  # noqa: E402
+from xsection_toolkit.pipelines.sample import crop_grid_scene  # noqa: E402
+from xsection_toolkit.pipelines.synthetic import SyntheticDataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,10 +4,10 @@ The test set is the first ``--crops`` samples of the default config (configs/def
 ``pipelines.synthetic.SyntheticDataset`` plans them. The reference of each is rendered once at 512 spp without
 denoising under the settings of commit a60285b (4 bounces) and cached under ``out/render_quality_ref/``.
 
-``--space crop`` (the default) judges what a shard stores: the RGB crop (128x96) composited over the sample's
+``--space crop`` (the default) judges what a shard stores: the RGB crop (``CROP_SIZE``) composited over the sample's
 background, on the object's crop mask. A variant with ``rgb_grid: frame`` renders the object's region on the
 frame's pixels and resamples it into the crop (bilinear), as commit a60285b did; one with ``rgb_grid: crop``
-renders crops whose box is larger than the crop on the crop's own pixels (``pipelines.synthetic.render_rgb``).
+renders crops whose box is larger than the crop on the crop's own pixels (``pipelines.sample.render_rgb``).
 Each is scored against three references: the a60285b route at 512 spp ("frame ref"), the route of
 ``rgb_grid: crop`` at 512 spp ("crop ref", the same as the frame ref for crops not larger than the crop), and,
 for the larger-box crops where the routes differ, a route-free one: a grid 3x finer than the crop's at 128 spp,
@@ -41,13 +41,10 @@ from common import write_result  # noqa: E402
 from xsection_toolkit.blender_addon.renderer import BlenderRenderer  # noqa: E402
 from xsection_toolkit.dataset_spec import crop  # noqa: E402
 from xsection_toolkit.dataset_spec.config import load_config  # noqa: E402
+from xsection_toolkit.dataset_spec.files import atomic_write  # noqa: E402
 from xsection_toolkit.pipelines import compose  # noqa: E402
-from xsection_toolkit.pipelines.synthetic import (  # noqa: E402
-    CROP_GRID_FILTER,
-    SyntheticDataset,
-    crop_grid_scene,
-    render_rgb,
-)
+from xsection_toolkit.pipelines.sample import CROP_GRID_FILTER, crop_grid_scene, render_rgb  # noqa: E402
+from xsection_toolkit.pipelines.synthetic import SyntheticDataset  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 REF_DIR = ROOT / "out" / "render_quality_ref"
@@ -151,9 +148,8 @@ def _cached(path: Path, make) -> dict:
             return dict(f)
     arrays = make()
     REF_DIR.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.rename(path)
+    with atomic_write(path, keep_suffix=True) as tmp:  # savez appends ".npz" to a name without it
+        np.savez_compressed(tmp, **arrays)
     return arrays
 
 
@@ -181,7 +177,7 @@ class CropView:
         self.silhouette = self.full["instance"] == 1
         self.box = crop.crop_box_4x3(self.silhouette, ds.config["crop"]["margin"])
         self.mask = crop.crop_mask_of(self.silhouette, self.box, ds.crop_size)
-        self.bg_rgb, self.bg_depth, _ = ds.background(ds.plan(index).background_id)
+        self.bg_rgb, self.bg_depth, _ = ds.feed.get(ds.plan(index).background_id)
         self.on_grid = self.box[2] - self.box[0] > ds.crop_size[0]
 
     def composite_frame(self, rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:

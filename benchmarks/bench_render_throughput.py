@@ -46,7 +46,9 @@ for line in sys.stdin:
     t = time.perf_counter()
     ds.render_item(renderer, index, defaultdict(float))  # what the shard engine calls per sample
     # Work started for the next sample is this one's: it must not overlap another variant (a60285b has none).
-    getattr(ds, "wait_for_prefetch", lambda: None)()
+    # Trees of every age are compared: the feed of today's, the dataset's own prefetch of older ones.
+    feed = getattr(ds, "feed", None)
+    (feed.wait if feed is not None else getattr(ds, "wait_for_prefetch", lambda: None))()
     print(json.dumps({"index": index, "s": time.perf_counter() - t}), flush=True)
 """
 

@@ -8,7 +8,7 @@ sampler, lazily opened h5py files per worker), after one warm-up pass so the fil
 wall-clock crops/s it reports CPU seconds per 1000 crops (parent + workers), which does not depend on what else
 runs on the machine: with ``P`` idle cores the ceiling is about ``P * 1000 / cpu_s_per_1000``.
 
-Training: forward + masked L2 + backward + Adam on random batches of 50 DS crops (96x128), median of the timed
+Training: forward + masked L2 + backward + Adam on random batches of 50 DS crops (``CROP_SIZE``), median of the timed
 steps after a warm-up step; on CUDA with mixed precision as in ``train.py``.
 """
 
@@ -30,6 +30,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE  # noqa: E402
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader  # noqa: E402
 from xsection_toolkit.trainer.metrics import masked_l2  # noqa: E402
 from xsection_toolkit.trainer.model import XSectionNet  # noqa: E402
@@ -100,9 +101,10 @@ def bench_step(backbone: str, device: str, steps: int, threads: int | None = Non
     opt = torch.optim.Adam(model.parameters(), lr=1e-5)
     amp = dev.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    x = torch.randn(50, 2, 96, 128, device=dev)
-    t = torch.rand(50, 1, 96, 128, device=dev) * 0.1
-    m = (torch.rand(50, 1, 96, 128, device=dev) > 0.5).to(torch.uint8)
+    w, h = CROP_SIZE
+    x = torch.randn(50, 2, h, w, device=dev)
+    t = torch.rand(50, 1, h, w, device=dev) * 0.1
+    m = (torch.rand(50, 1, h, w, device=dev) > 0.5).to(torch.uint8)
     times = []
     for i in range(steps + 1):
         if amp:
@@ -197,7 +199,7 @@ def main() -> int:
         f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads"
         + (f"; GPU {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else "; no GPU"),
         f"- command: `{' '.join([os.path.relpath(sys.executable), *sys.argv])}`",
-        f"- data: {'toy ellipsoid crops (8 shards x 500, 96x128, LZF)' if tmp else args.data}, "
+        f"- data: {f'toy ellipsoid crops (8 shards x 500, {CROP_SIZE[1]}x{CROP_SIZE[0]}, LZF)' if tmp else args.data}, "
         f"{load_rows[0]['crops']} train crops, {size / 2**20:.0f} MiB of shards",
         "- the machine was shared with other jobs while this ran: the load average column says how busy it was; "
         "CPU-s per 1000 crops depends on it much less",
@@ -209,7 +211,7 @@ def main() -> int:
         *[f"| {r['inputs']} | {r['workers']} | {r['block']} | {r['crops_per_s']:.0f} | {r['cpu_s_per_1000']:.3f} | "
           f"{r['load']:.2f} |" for r in load_rows],
         "",
-        "## Training step (batch 50, DS input 2x96x128, forward + loss + backward + Adam)",
+        f"## Training step (batch 50, DS input 2x{CROP_SIZE[1]}x{CROP_SIZE[0]}, forward + loss + backward + Adam)",
         "",
         "| backbone | device | threads | AMP | s / step | crops/s | load avg |",
         "|---|---|---|---|---|---|---|",

@@ -53,6 +53,7 @@ from xsection_toolkit.blender_addon.passes import (
     source,
 )
 from xsection_toolkit.dataset_spec.camera import BLENDER_FROM_OPENCV, PinholeCamera, blender_camera_params
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, flip_inside_out, read_mesh
 from xsection_toolkit.dataset_spec.scene import KNOWN_PASSES, Scene, SceneError
 
@@ -62,9 +63,10 @@ MAX_CACHED_MESHES = 64
 HITS_MAX_TRANSPARENT_BOUNCES = 1024
 # Hits recorded beyond 2 per layer, so that an object overlapping another along the ray still closes its interval.
 HITS_SPARE = 2
-# Largest RGB image denoised in process: above it the guide passes' file round trip costs more than the OIDN
-# device start it saves (BENCHMARKS.md: 1-10 % off a crop's render calls; a 640x480 frame about 5 % slower).
-IN_PROCESS_DENOISE_MAX_PX = 128 * 96 * 4
+# Largest RGB image denoised in process, four default crops: above it the guide passes' file round trip costs
+# more than the OIDN device start it saves (BENCHMARKS.md: 1-10 % off a crop's render calls; a 640x480 frame
+# about 5 % slower).
+IN_PROCESS_DENOISE_MAX_PX = 4 * CROP_SIZE[0] * CROP_SIZE[1]
 
 
 class RenderError(RuntimeError):

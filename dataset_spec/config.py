@@ -16,6 +16,7 @@ from xsection_toolkit.dataset_spec.camera import (
     check_intrinsics,
     scale_intrinsics,
 )
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
 
 SCHEMA_PATH = Path(__file__).with_name("config.schema.json")
@@ -35,7 +36,7 @@ DEFAULTS: dict[str, Any] = {
     "material": {"hue_shift": [-0.5, 0.5], "value_scale": [0.5, 1.5], "roughness": [0.2, 1.0], "metallic": [0.0, 0.3]},
     "background": {"type": "procedural", "count": 64, "holes": True},  # + "resize": False (a smaller frame is an error)
     "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
-    "crop": {"width": 128, "height": 96, "margin": 1.0},
+    "crop": {"width": CROP_SIZE[0], "height": CROP_SIZE[1], "margin": 1.0},
     # RGB path tracing and denoising: the cheapest settings that keep object-region PSNR against a 512-spp
     # reference (BENCHMARKS.md, render quality); device "auto" takes a GPU when Cycles sees one.
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None, "device": "auto",

@@ -19,6 +19,9 @@ import cv2
 import numpy as np
 
 ASPECT = 4.0 / 3.0
+#: The crop every dataset stores and the network reads by default: (width, height) in pixels, 4:3 like the box.
+#: Sizes are (width, height) everywhere in the toolkit, as OpenCV takes them; arrays are (height, width).
+CROP_SIZE = (128, 96)
 
 
 def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:

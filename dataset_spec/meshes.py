@@ -18,6 +18,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+#: The mesh files :func:`read_mesh` reads (lower case): scene files may name them, mesh-folder sources list them.
+#: A ``.gltf`` file may refer to ``.bin`` buffers and textures beside it; trimesh resolves them from its folder.
+MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
+
 
 class MeshError(ValueError):
     """A mesh file that cannot be used; the message names the file and what is wrong."""

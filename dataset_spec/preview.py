@@ -7,6 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from xsection_toolkit.dataset_spec.files import atomic_write
+
 
 def colorize(values: np.ndarray, vmin: float | None = None, vmax: float | None = None,
              colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
@@ -82,10 +84,9 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
     """Write an RGB uint8 image atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[..., ::-1])):
-        raise OSError(f"{path}: could not write PNG")
-    tmp.replace(path)
+    with atomic_write(path, keep_suffix=True) as tmp:  # cv2 picks the encoder from the suffix
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(rgb[..., ::-1])):
+            raise OSError(f"{path}: could not write PNG")
 
 
 def render_previews(arrays: dict, out_stem: Path) -> list[Path]:

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import CameraError, PinholeCamera, check_intrinsics, check_pose, check_rigid
+from xsection_toolkit.dataset_spec.meshes import MESH_SUFFIXES
 from xsection_toolkit.dataset_spec.schema import first_error, first_non_finite
 
 SCHEMA_PATH = Path(__file__).with_name("scene.schema.json")
@@ -24,7 +25,6 @@ PASSES = ("rgb", "depth", "instance", "thickness")
 #: data render that follows each ray through every surface (shaders/README.md).
 EXTRA_PASSES = ("amodal", "layers")
 KNOWN_PASSES = PASSES + EXTRA_PASSES
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 
 
 class SceneError(ValueError):

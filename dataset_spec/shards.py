@@ -18,12 +18,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 import numpy as np
+
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
+from xsection_toolkit.dataset_spec.files import atomic_write, write_text_atomic
 
 SPEC_VERSION = 1
 SHARD_DIR = "shards"
@@ -31,6 +33,8 @@ MANIFEST = "manifest.json"
 # "test_objects": every view of an object held out of training and validation (config ``holdout_objects``),
 # so a model can be measured on shapes it never saw, beside the held-out views of the objects it did see.
 SPLITS = ("train", "val", "test_objects")
+#: The integer a shard's ``split`` field stores for each split name (its position in :data:`SPLITS`).
+SPLIT_CODE = {name: code for code, name in enumerate(SPLITS)}
 
 
 @dataclass(frozen=True)
@@ -234,10 +238,9 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
             raise SpecError(f"{path.name}: sample {i}: field 'layers' has {np.shape(s['layers'])[0]} layers, "
                             f"sample 0 has {np.shape(samples[0]['layers'])[0]}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
     n = len(samples)
     digests: dict[str, str] = {}
-    try:
+    with atomic_write(path) as tmp:
         with h5py.File(tmp, "w") as h5:
             for key, value in attrs.items():
                 h5.attrs[key] = value
@@ -258,13 +261,7 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
                 describe_dataset(h5.create_dataset(f.name, data=data, **kwargs), f)
             h5.attrs["field_sha256"] = json.dumps(digests, sort_keys=True)
             h5.attrs["content_sha256"] = content_digest(digests)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
         digest = sha256_file(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return digest
 
 
@@ -321,10 +318,7 @@ def split_counts(splits: np.ndarray) -> dict:
 
 def write_json_atomic(path: Path, obj: Any) -> None:
     """Write ``obj`` as indented, key-sorted JSON to ``path`` through a temporary name and a rename."""
-    path = Path(path)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True))
 
 
 def read_manifest(root: Path) -> dict:
@@ -410,7 +404,8 @@ def markdown() -> str:
              "distinct `render_device` of the shards), `warnings` (mesh repairs and renderer warnings of the run, also",
              "kept per shard in its `warnings` attribute).", "",
              "## Datasets (leading axis N = samples in the shard)", "",
-             "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size (default 96, 128).", "",
+             "Images are chunked one sample per chunk and LZF-compressed. `H`, `W` are the crop size "
+             f"(default {CROP_SIZE[1]}, {CROP_SIZE[0]}).", "",
              "| name | dtype | per-sample shape | unit | range | meaning |", "|---|---|---|---|---|---|"]
     lines += [_markdown_row(f) for f in FIELDS]
     lines += ["", "Optional datasets (a shard holds each for all of its samples or for none; `L` = layers, >= 2):", "",
@@ -440,7 +435,7 @@ def markdown() -> str:
               "- Synthetic samples with clutter list their distractors in `params[\"distractors\"]`: `object` (name), `object_id`",
               "  (in the clutter source), `world_from_object` (4x4), `material`, `instance` (id in the render); also",
               "  `support_plane_z` (m or null), `occlusion_estimate` (projected, before the render) and `clutter_attempt`",
-              "  (the placement search that was kept; `SyntheticDataset.clutter(plan, clutter_attempt)` re-makes it).",
+              "  (the placement search that was kept; `ClutterPlanner.place(plan, clutter_attempt)` re-makes it).",
               "- Synthetic depth is composited: the background is shifted back so the object sits in front of it.",
               "- Real (YCB-Video) crops keep the sensor's holes (0) for test-time inpainting; `align_*` give the agreement",
               "  of the rendered model depth with the real depth for that object.", ""]

@@ -1,7 +1,7 @@
 """RGB-D background sources: NYU Depth v2 (labeled .mat), folders of image pairs, procedural rooms.
 
-The procedural rooms live in :mod:`xsection_toolkit.pipelines.rooms`; :func:`load_background_source` makes any of
-the three from a spec.
+The procedural rooms live in :mod:`xsection_toolkit.pipelines.rooms`, which builds on this module;
+:func:`xsection_toolkit.pipelines.sources.load_background_source` makes any of the three from a spec.
 
 Every source is a :class:`BackgroundSource`: ``len(source)`` frames, ``source.get(i)`` returns a
 :class:`Background`. Cameras follow :mod:`xsection_toolkit.dataset_spec.camera` (OpenCV axes, pixel centres at integer
@@ -87,7 +87,8 @@ class BackgroundSource(Protocol):
         ...
 
 
-def _index(i: int, n: int, name: str) -> int:
+def frame_index(i: int, n: int, name: str) -> int:
+    """``i`` as an int, or IndexError naming source ``name`` if it is not a frame index in ``[0, n)``."""
     if not isinstance(i, (int, np.integer)) or not 0 <= i < n:
         raise IndexError(f"{name}: frame index {i!r} out of range [0, {n})")
     return int(i)
@@ -99,7 +100,9 @@ def _clean_depth(depth: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d) & (d > 0), d, np.float32(0)).astype(np.float32)
 
 
-def _as_K(K, width: int, height: int, where: str) -> np.ndarray:
+def checked_K(K, width: int, height: int, where: str) -> np.ndarray:
+    """(3, 3) float64 intrinsics ``K`` for a ``width`` x ``height`` frame, or :class:`BackgroundError` naming
+    ``where`` (:func:`~xsection_toolkit.dataset_spec.camera.check_intrinsics`)."""
     K = np.asarray(K, dtype=np.float64)
     try:
         check_intrinsics(K, width, height, where)
@@ -144,7 +147,7 @@ class NYUBackgrounds:
             raise BackgroundError(
                 f"{self.path}: frames are {self.width}x{self.height}, NYU_K fits 640x480 only; pass K explicitly"
             )
-        self.K = _as_K(NYU_K if K is None else K, self.width, self.height, f"{self.path}: K")
+        self.K = checked_K(NYU_K if K is None else K, self.width, self.height, f"{self.path}: K")
 
     def _open(self) -> h5py.File:
         if not self.path.is_file():
@@ -196,7 +199,7 @@ class NYUBackgrounds:
 
     def get(self, i: int) -> Background:
         """Frame ``i``: ``images[i]`` and the chosen depth field, read from the file."""
-        i = _index(i, self._n, self.name)
+        i = frame_index(i, self._n, self.name)
         f = self._handle()
         try:
             rgb = np.ascontiguousarray(f["images"][i].transpose(2, 1, 0))
@@ -328,7 +331,7 @@ class FolderBackgrounds:
 
     def get(self, i: int) -> Background:
         """Frame ``i`` in name order, with the folder's intrinsics."""
-        name, rgb_path, depth_path = self.pairs[_index(i, len(self.pairs), self.name)]
+        name, rgb_path, depth_path = self.pairs[frame_index(i, len(self.pairs), self.name)]
         bgr = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise BackgroundError(f"{rgb_path}: cannot read colour image")
@@ -338,53 +341,8 @@ class FolderBackgrounds:
                 f"{depth_path}: depth is {depth.shape[1]}x{depth.shape[0]} but {rgb_path.name} is "
                 f"{bgr.shape[1]}x{bgr.shape[0]} (W x H)"
             )
-        K = _as_K(self.K, bgr.shape[1], bgr.shape[0], f"{self.root}: K")
+        K = checked_K(self.K, bgr.shape[1], bgr.shape[0], f"{self.root}: K")
         return Background(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth, K.copy(), name)
 
 
-# --------------------------------------------------------------------------------------- dispatch
-
-
-_SPEC_FIELDS = {
-    "procedural": {"count", "width", "height", "K", "seed", "holes"},
-    "nyu": {"path", "depth_key", "K"},
-    "folder": {"root", "depth_scale", "K"},
-}
-
-
-def load_background_source(spec: dict | str) -> BackgroundSource:
-    """A background source from a spec.
-
-    ``{"type": "procedural", "count": 1000, "width": 640, "height": 480, "K": None, "seed": 0, "holes": True}``,
-    ``{"type": "nyu", "path": ".../nyu_depth_v2_labeled.mat", "depth_key": "depths"}`` or
-    ``{"type": "folder", "root": ..., "depth_scale": 1000.0, "K": None}`` (only ``type`` and the path are
-    required). A string is ``"procedural"`` (1000 frames), a ``.mat`` file or a folder.
-    """
-    if isinstance(spec, (str, os.PathLike)):
-        s = str(spec)
-        if s == "procedural":
-            from xsection_toolkit.pipelines.rooms import ProceduralBackgrounds
-
-            return ProceduralBackgrounds(1000)
-        p = Path(s).expanduser()
-        return NYUBackgrounds(p) if p.suffix.lower() == ".mat" else FolderBackgrounds(p)
-    if not isinstance(spec, dict):
-        raise BackgroundError(f"backgrounds: expected a mapping or a string, got {type(spec).__name__}")
-    kind = spec.get("type")
-    if kind not in _SPEC_FIELDS:
-        raise BackgroundError(f"backgrounds.type: expected one of {sorted(_SPEC_FIELDS)}, got {kind!r}")
-    extra = set(spec) - _SPEC_FIELDS[kind] - {"type"}
-    if extra:
-        raise BackgroundError(f"backgrounds: unknown field(s) {sorted(extra)} for type {kind!r}")
-    args = {k: v for k, v in spec.items() if k != "type"}
-    if kind == "procedural":
-        from xsection_toolkit.pipelines.rooms import ProceduralBackgrounds  # rooms builds on this module's Background
-
-        args.setdefault("count", 1000)
-        return ProceduralBackgrounds(**args)
-    required = "path" if kind == "nyu" else "root"
-    if required not in args:
-        raise BackgroundError(f"backgrounds.{required}: required for type {kind!r}")
-    if kind == "nyu":
-        return NYUBackgrounds(Path(args.pop("path")), **args)
-    return FolderBackgrounds(Path(args.pop("root")), **args)
+# ------------------------------------------------------------------------------------ old location

@@ -24,7 +24,11 @@ import cv2
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import invert_rigid, transform_points
-from xsection_toolkit.pipelines.plan import ClutterDraw
+from xsection_toolkit.dataset_spec.config import ConfigError
+from xsection_toolkit.dataset_spec.files import write_bytes_atomic
+from xsection_toolkit.pipelines.objects import REPAIR_DEFAULT, check_models, default_cache_dir
+from xsection_toolkit.pipelines.plan import ClutterDraw, plan_clutter
+from xsection_toolkit.pipelines.sources import load_object_source
 
 #: Nearest distance in metres between the camera and a distractor's bounding sphere.
 MIN_CAMERA_CLEARANCE_M = 0.05
@@ -229,12 +233,79 @@ def plane_mesh_path(cache_dir: Path) -> Path:
     """A PLY box ``PLANE_SIZE_M`` square, ``PLANE_THICKNESS_M`` thick, top face at z = 0 (written once)."""
     import trimesh
 
-    from xsection_toolkit.pipelines.objects import _atomic_write
-
     path = Path(cache_dir) / f"support_plane_{PLANE_SIZE_M:g}x{PLANE_THICKNESS_M:g}.ply"
     if not path.exists():
         box = trimesh.creation.box(extents=(PLANE_SIZE_M, PLANE_SIZE_M, PLANE_THICKNESS_M))
         box.apply_translation((0, 0, -PLANE_THICKNESS_M / 2))
         path.parent.mkdir(parents=True, exist_ok=True)
-        _atomic_write(path, box.export(file_type="ply"))
+        # Jobs filling one cache at once each write their own temporary file; 0644: other users' jobs read it.
+        write_bytes_atomic(path, box.export(file_type="ply"), per_thread=True, mode=0o644)
     return path
+
+
+class ClutterPlanner:
+    """The distractors of a config's samples: their objects, the support plane, and each sample's placement.
+
+    config : the validated dataset config (its ``clutter`` section enabled); targets : the target
+    ``ObjectModel`` list the distractors may share (``clutter.source: same``); K : (3, 3) float64 intrinsics of
+    the camera the occlusion estimate projects into. Loading a source of its own checks its meshes once; what
+    that repaired is in :attr:`warnings`.
+    """
+
+    def __init__(self, config: dict, targets: list, K: np.ndarray):
+        self.config = config
+        self.settings = cl = config["clutter"]
+        self.K = K
+        self.targets = targets
+        self.warnings: list[str] = []
+        if cl["support_plane"] and config["camera"]["elevation_deg"][0] <= 0:
+            raise ConfigError(f"field 'clutter.support_plane': the camera must look from above the plane, but "
+                              f"'camera.elevation_deg' starts at {config['camera']['elevation_deg'][0]} (make it > 0)")
+        if cl["source"] == "same":
+            self.distractor_objects = targets
+        else:
+            found = load_object_source(cl["source"])
+            if not found:
+                raise ConfigError("field 'clutter.source': the source holds no objects")
+            self.distractor_objects, warnings = check_models(found, cl["source"].get("repair", REPAIR_DEFAULT))
+            self.warnings = [f"clutter.source: {w}" for w in warnings]
+        if cl["distractors"][1] > 0 and not self.distractor_objects:
+            raise ConfigError("field 'clutter.source': no usable distractor objects")
+        self.plane_mesh = plane_mesh_path(default_cache_dir()) if cl["support_plane"] else None
+        self._info: dict[Path, MeshInfo] = {}
+
+    def info(self, kind: str, object_id: int) -> MeshInfo:
+        """Bounding sphere and resting poses of a target (``kind`` "target") or distractor ("distractor") object."""
+        model = (self.targets if kind == "target" else self.distractor_objects)[object_id]
+        if model.mesh_path not in self._info:  # by mesh: "same" distractors share the targets' entries
+            from xsection_toolkit.dataset_spec.meshes import read_mesh
+
+            self._info[model.mesh_path] = mesh_info(read_mesh(model.mesh_path),
+                                                    rest_poses=self.settings["support_plane"])
+        return self._info[model.mesh_path]
+
+    def place(self, p, render_attempt: int = 0) -> Placement:
+        """The placement of sample plan ``p``'s distractors whose projected occlusion is nearest the drawn goal.
+
+        Candidates are drawn in order (``clutter.placement_attempts`` at most); the first whose projected
+        estimate lies within 0.05 of the goal and inside ``clutter.occlusion`` ends the search, otherwise the
+        nearest in-range (then nearest overall) candidate is kept. Deterministic: a function of the config, the
+        plan and ``render_attempt``.
+        """
+        cl = self.settings
+        lo, hi = cl["occlusion"]
+        target = self.info("target", p.object_id)
+        sources = [self.info("distractor", i) for i in range(len(self.distractor_objects))]
+        best, best_score = None, None
+        for candidate in range(cl["placement_attempts"]):
+            draw = plan_clutter(self.config, p.index, p.attempt, render_attempt, candidate)
+            placement = place(draw, p.world_from_object, target, sources, p.world_from_camera, cl["support_plane"])
+            placement.estimate = projected_occlusion(placement, target, sources, self.K, p.world_from_camera)
+            # Too few distractors (spheres that met) or an estimate outside the range rank behind any that fit.
+            score = (len(placement.distractors) < cl["distractors"][0], not lo <= placement.estimate <= hi,
+                     abs(placement.estimate - draw.goal))
+            if best_score is None or score < best_score:
+                best, best_score = placement, score
+            if score[:2] == (False, False) and score[2] <= 0.05:
+                break
+        return best

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
 from xsection_toolkit import __version__
+from xsection_toolkit.dataset_spec import files
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.pipelines import progress as progress_files
 from xsection_toolkit.pipelines.progress import TaskProgress
@@ -221,31 +222,16 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def sweep_stale_temporaries(out: Path) -> list[Path]:
-    """Remove ``*.tmp-<pid>`` files under ``out`` and ``out/shards`` whose writing process is gone.
-
-    Only this machine's processes can be checked, so a live pid (or one reused by another process) keeps its
-    file; returns the removed paths.
-    """
-    import os
-    import re
-
+    """Remove the temporary files (``*.tmp-<pid>...``) under ``out`` and ``out/shards`` whose writing process is
+    gone (:func:`xsection_toolkit.dataset_spec.files.is_stale_temporary`); returns the removed paths."""
     removed = []
     for folder in (Path(out), Path(out) / spec.SHARD_DIR):
         if not folder.is_dir():
             continue
-        for path in folder.glob("*.tmp-*"):
-            m = re.fullmatch(r".+\.tmp-(\d+)", path.name)
-            if not m:
-                continue
-            try:
-                os.kill(int(m.group(1)), 0)
-                continue  # alive (or someone else's)
-            except ProcessLookupError:
-                pass
-            except PermissionError:
-                continue
-            path.unlink(missing_ok=True)
-            removed.append(path)
+        for path in folder.glob(f"*{files.TMP_MARKER}*"):
+            if files.is_stale_temporary(path):
+                path.unlink(missing_ok=True)
+                removed.append(path)
     return removed
 
 

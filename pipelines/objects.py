@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import os
 import re
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +27,17 @@ import cv2
 import numpy as np
 import trimesh
 
-from xsection_toolkit.dataset_spec.meshes import MeshError, check_solid, fill_open, is_closed_solid, read_mesh  # noqa: F401
+from xsection_toolkit.dataset_spec.files import write_bytes_atomic
+from xsection_toolkit.dataset_spec.meshes import (  # noqa: F401
+    MESH_SUFFIXES,
+    MeshError,
+    check_solid,
+    fill_open,
+    is_closed_solid,
+    read_mesh,
+)
 from xsection_toolkit.pipelines import procedural
 
-MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 EMBEDDED_VERSION = "objects-v1"
 # ``002_master_chef_can``, and the lettered variants of the full set such as ``072-a_toy_airplane``.
@@ -52,7 +58,7 @@ class ObjectModel:
     name : str
         Unique within its source (YCB: the folder name, e.g. ``002_master_chef_can``).
     mesh_path : Path
-        OBJ, PLY, STL or GLB, metres.
+        OBJ, PLY, STL, GLB or glTF (:data:`MESH_SUFFIXES`), metres.
     texture_path : Path or None
         Diffuse texture image, if one was found (an OBJ's MTL ``map_Kd``, or the YCB texture file).
     watertight : bool
@@ -180,7 +186,8 @@ def _filter(models: list[ObjectModel], names: Iterable[str] | None, where: str) 
     return [by_name[n] for n in sorted(set(names))]
 
 
-def _require_dir(root: Path, what: str) -> Path:
+def require_folder(root: Path, what: str) -> Path:
+    """``root`` (``~`` expanded) if it is a folder, else :class:`ObjectSourceError` naming it as ``what``'s."""
     root = Path(root).expanduser()
     if not root.exists():
         raise ObjectSourceError(f"{root}: {what} folder does not exist")
@@ -199,16 +206,9 @@ def default_cache_dir() -> Path:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    """Write via a unique temporary name in the same folder, then rename (concurrent writers are safe)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a shared cache must be readable by other jobs
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write a cache file atomically; jobs filling the same cache at once each write their own temporary file."""
+    # 0644 whatever the umask: a shared cache must be readable by other users' jobs.
+    write_bytes_atomic(path, data, per_thread=True, mode=0o644)
 
 
 def _png_bytes(rgb: np.ndarray) -> bytes:
@@ -273,7 +273,7 @@ def ycb_objects(root: Path, names: Iterable[str] | None = None) -> list[ObjectMo
     with neither are skipped with a warning; a root with no usable object is an error. Every mesh is read
     (to check it loads and to report watertightness), so this takes a moment on the full set.
     """
-    root = _require_dir(root, "YCB")
+    root = require_folder(root, "YCB")
     wanted = None if names is None else set(names)
     models, skipped = [], []
     for d in sorted(p for p in root.iterdir() if p.is_dir() and YCB_DIR_RE.match(p.name)):
@@ -301,13 +301,13 @@ def ycb_objects(root: Path, names: Iterable[str] | None = None) -> list[ObjectMo
 
 
 def mesh_folder_objects(root: Path, names: Iterable[str] | None = None) -> list[ObjectModel]:
-    """Every OBJ/PLY/STL/GLB file under ``root`` (recursively), one object each.
+    """Every mesh file (:data:`MESH_SUFFIXES`: OBJ, PLY, STL, GLB, glTF) under ``root`` (recursively), one object each.
 
     The name is the path relative to ``root`` without its suffix (``mug`` for ``root/mug.obj``,
     ``kitchen/mug`` for ``root/kitchen/mug.ply``). The texture is the OBJ's MTL ``map_Kd``, else an image
     with the mesh's stem next to it (``mug.png``/``.jpg``), else none. Hidden files and folders are ignored.
     """
-    root = _require_dir(root, "mesh")
+    root = require_folder(root, "mesh")
     paths = sorted(
         p for p in root.rglob("*")
         if p.is_file() and p.suffix.lower() in MESH_SUFFIXES
@@ -328,43 +328,12 @@ def mesh_folder_objects(root: Path, names: Iterable[str] | None = None) -> list[
     return _filter(models, names, str(root))
 
 
-# --------------------------------------------------------------------------------------- dispatch
+# --------------------------------------------------------------------------------------- layouts
 
 
-def _looks_like_ycb(root: Path) -> bool:
+def looks_like_ycb(root: Path) -> bool:
+    """True if some folder in ``root`` is a YCB object folder with a mesh (:data:`YCB_LAYOUTS`)."""
     return any(
         d.is_dir() and YCB_DIR_RE.match(d.name) and any((d / sub / m).is_file() for sub, m, _ in YCB_LAYOUTS)
         for d in root.iterdir()
     )
-
-
-def load_object_source(spec: dict | str) -> list[ObjectModel]:
-    """Objects from a spec.
-
-    ``spec`` is a dict ``{"type": "embedded", "cache_dir": ...}``, ``{"type": "ycb", "root": ...}`` or
-    ``{"type": "folder", "root": ...}``, each with an optional ``"names"`` list; or a string: ``"embedded"``,
-    or a folder path (YCB layout detected, else any mesh folder).
-    """
-    if isinstance(spec, (str, os.PathLike)):
-        if str(spec) == "embedded":
-            return embedded_objects()
-        root = _require_dir(Path(spec), "object")
-        return ycb_objects(root) if _looks_like_ycb(root) else mesh_folder_objects(root)
-    if not isinstance(spec, dict):
-        raise ObjectSourceError(f"objects: expected a mapping or a string, got {type(spec).__name__}")
-    # ``repair`` is the dataset's mesh policy (check_models), not part of where the objects come from.
-    known = {"embedded": {"cache_dir", "repair"}, "ycb": {"root", "repair"}, "folder": {"root", "repair"}}
-    kind = spec.get("type")
-    if kind not in known:
-        raise ObjectSourceError(f"objects.type: expected one of {sorted(known)}, got {kind!r}")
-    extra = set(spec) - known[kind] - {"type", "names"}
-    if extra:
-        raise ObjectSourceError(f"objects: unknown field(s) {sorted(extra)} for type {kind!r}")
-    names = spec.get("names")
-    if names is not None and (isinstance(names, str) or not all(isinstance(n, str) for n in names)):
-        raise ObjectSourceError(f"objects.names: expected a list of names, got {names!r}")
-    if kind == "embedded":
-        return embedded_objects(spec.get("cache_dir"), names)
-    if "root" not in spec:
-        raise ObjectSourceError(f"objects.root: required for type {kind!r}")
-    return (ycb_objects if kind == "ycb" else mesh_folder_objects)(Path(spec["root"]), names)

@@ -193,7 +193,8 @@ def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int
 
 @dataclass
 class DistractorDraw:
-    """The random numbers of one distractor; :meth:`SyntheticDataset.clutter` turns them into a pose.
+    """The random numbers of one distractor; ``ClutterPlanner.place`` (``pipelines/clutter.py``) turns them into a
+    pose.
 
     Attributes
     ----------

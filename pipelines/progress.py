@@ -25,6 +25,8 @@ import threading
 import time
 from pathlib import Path
 
+from xsection_toolkit.dataset_spec.files import write_text_atomic
+
 PROGRESS_DIR = "progress"
 TOTAL_FILE = "total.json"
 
@@ -35,9 +37,8 @@ def progress_dir(out: Path) -> Path:
 
 
 def _write_json_atomic(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    tmp.write_text(json.dumps(obj, sort_keys=True))
-    os.replace(tmp, path)
+    # Rewritten every few seconds by several threads: a lost update is rewritten, so no fsync.
+    write_text_atomic(path, json.dumps(obj, sort_keys=True), per_thread=True, fsync=False)
 
 
 class TaskProgress:

@@ -22,7 +22,15 @@ from xsection_toolkit.dataset_spec.camera import (
     scale_intrinsics,
     transform_points,
 )
-from xsection_toolkit.pipelines.backgrounds import NYU_HEIGHT, NYU_WIDTH, Background, BackgroundError, _as_K, _index
+from xsection_toolkit.dataset_spec.intersections import ray_box_interval
+from xsection_toolkit.pipelines.backgrounds import (
+    NYU_HEIGHT,
+    NYU_WIDTH,
+    Background,
+    BackgroundError,
+    checked_K,
+    frame_index,
+)
 
 # Room faces are surfaces 0-5: 2 * axis + (0 for the low side, 1 for the high side); boxes follow from 6.
 FLOOR, CEILING = 4, 5
@@ -97,7 +105,7 @@ class ProceduralBackgrounds:
                 raise BackgroundError(f"backgrounds.{key}: must be an integer >= 8, got {v!r}")
         self.count, self.width, self.height = int(count), int(width), int(height)
         self.seed, self.holes = int(seed), bool(holes)
-        self.K = _as_K(_nyu_like_K(width, height) if K is None else K, width, height, "backgrounds.K")
+        self.K = checked_K(_nyu_like_K(width, height) if K is None else K, width, height, "backgrounds.K")
         self.name = f"procedural:seed={seed}:{width}x{height}"
         self._rays_t = np.ascontiguousarray(pixel_rays(self.K, self.width, self.height).reshape(-1, 3).T, np.float32)
 
@@ -112,7 +120,7 @@ class ProceduralBackgrounds:
 
     def scene(self, i: int) -> RoomScene:
         """The analytic scene of frame ``i``."""
-        i = _index(i, self.count, self.name)
+        i = frame_index(i, self.count, self.name)
         rng = self._rng(i, 0)
         room = np.array([rng.uniform(3.5, 6.0), rng.uniform(3.0, 5.0), rng.uniform(2.5, 3.0)])
         boxes, kinds = [], []
@@ -245,17 +253,8 @@ class ProceduralBackgrounds:
             rect = self._candidates(camera_from_world, lo, hi, window)
             if rect is None:
                 continue
-            t_near, t_far, ax = None, None, None
-            for k in range(3):
-                ik = inv_2d[k][rect]
-                with np.errstate(invalid="ignore"):  # 0 * inf on a slab plane: NaN, which never hits
-                    t1, t2 = (lo[k] - eye[k]) * ik, (hi[k] - eye[k]) * ik
-                tn, tf = np.minimum(t1, t2), np.maximum(t1, t2)
-                if t_near is None:
-                    t_near, t_far, ax = tn, tf, np.zeros(tn.shape, np.int32)
-                else:
-                    ax = np.where(tn > t_near, k, ax)
-                    t_near, t_far = np.maximum(t_near, tn), np.minimum(t_far, tf)
+            # 0 * inf on a slab plane gives NaN, which never hits (nan="miss").
+            t_near, t_far, ax = ray_box_interval(eye, lo, hi, inv_direction=inv_2d[(slice(None), *rect)])
             box_depth = depth_2d[rect]
             hit = (t_near <= t_far) & (t_near > 1e-6) & (t_near < box_depth)
             box_depth[hit] = t_near[hit]

@@ -18,6 +18,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec import sequence
 from xsection_toolkit.dataset_spec.camera import YCBV_K_0000_0059, PinholeCamera, look_at, scale_intrinsics
+from xsection_toolkit.dataset_spec.files import atomic_write
 from xsection_toolkit.dataset_spec.scene import LightSpec, ObjectSpec, RenderSettings, Scene
 from xsection_toolkit.dataset_spec.shards import write_json_atomic
 from xsection_toolkit.pipelines.compose import corrupt_depth
@@ -181,9 +182,8 @@ def _render_frames(config: TabletopConfig, out: Path, progress: bool, renderer) 
             arrays["rgb"] = r.rgb
         if config.layers > 1:
             arrays["layers"] = r.layers
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)
+        with atomic_write(path, keep_suffix=True) as tmp:  # savez appends ".npz" to a name without it
+            np.savez_compressed(tmp, **arrays)
     write_json_atomic(out / sequence.DESCRIPTION, description)
     return out
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec import files
 from xsection_toolkit.dataset_spec import shards as spec
 
 #: A sample whose mask has more than this fraction of pixels with thickness 0 is reported: thickness is
@@ -101,7 +102,7 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
     extra = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.h5") if p.name not in listed)
     if extra:
         report.warnings.append(f"{root / spec.SHARD_DIR}: shards not in the manifest (rerun to finish): {extra}")
-    stale = sorted(p.name for p in (root / spec.SHARD_DIR).glob("*.tmp-*"))
+    stale = sorted(p.name for p in (root / spec.SHARD_DIR).glob(f"*{files.TMP_MARKER}*"))
     if stale:
         report.warnings.append(f"{root / spec.SHARD_DIR}: temporary files of an interrupted run: {stale}")
     if not manifest.get("complete", True):

@@ -10,7 +10,6 @@ World frame: z up, the table top is the plane z = 0 and the objects stand on it 
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
@@ -24,6 +23,7 @@ from xsection_toolkit.dataset_spec.camera import (
     projected_box,
     transform_points,
 )
+from xsection_toolkit.dataset_spec.files import atomic_write, write_bytes_atomic
 from xsection_toolkit.dataset_spec.raycast import raycast
 from xsection_toolkit.pipelines.ycbv import (
     IMAGE_HEIGHT,
@@ -285,10 +285,8 @@ def vertmap(depth_m: np.ndarray, label: np.ndarray, K: np.ndarray, cls: Sequence
 
 
 def _write_bytes(path: Path, data: bytes) -> None:
-    # Write under a temporary name and rename, so a crash never leaves a half-written file behind.
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    # A crash never leaves a half-written frame behind; no fsync: a fixture is made again, not recovered.
+    write_bytes_atomic(path, data, fsync=False)
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -305,11 +303,9 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 def _write_mat(path: Path, fields: dict) -> None:
     import scipy.io
 
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_write(path, fsync=False) as tmp, open(tmp, "wb") as f:
         # MATLAB v5, compressed: the (mostly zero) vertmap would otherwise be 3.7 MB per frame.
         scipy.io.savemat(f, fields, format="5", do_compression=True, oned_as="column")
-    os.replace(tmp, path)
 
 
 def meta_fields(

@@ -36,7 +36,6 @@ from xsection_toolkit.pipelines.ycbv import YCBVideo, YCBVideoError, is_validati
 
 #: ``sample_index`` of a crop = frame number in the dataset * this + the crop's position in its frame.
 MAX_OBJECTS_PER_FRAME = 100
-SPLIT_CODE = {name: i for i, name in enumerate(spec.SPLITS)}
 
 
 @dataclass
@@ -54,8 +53,8 @@ class YCBVConfig:
     max_align_bad_fraction: float | None = 0.2  # drop crops with more of the union off the real depth (None: off)
     align_tolerance_m: float = 0.02  # a union pixel is off when |rendered - real depth| exceeds this
     align_neighbour_px: int = 3  # objects within this many pixels of a rejected one are rejected with it
-    crop_width: int = 128
-    crop_height: int = 96
+    crop_width: int = crop.CROP_SIZE[0]
+    crop_height: int = crop.CROP_SIZE[1]
     crop_margin: float = 1.0
 
 
@@ -217,7 +216,7 @@ class YCBVPipeline:
                 "object_id": obj.class_index - 1, "crop_box": np.array(box), "K": frame.K,
                 "image_size": np.array([w, h]), "world_from_camera": frame.world_from_camera,
                 "world_from_object": frame.world_from_object(i), "background_id": -1, "seed": 0,
-                "sample_index": -1, "split": SPLIT_CODE["val" if is_validation_video(seq) else "train"],
+                "sample_index": -1, "split": spec.SPLIT_CODE["val" if is_validation_video(seq) else "train"],
                 "visible_px": int(silhouette.sum()), "sequence": seq, "frame": frame_id,
                 "align_median_m": np.float32(a["median_m"]), "align_p90_m": np.float32(a["p90_m"]),
                 "params": {"class_name": obj.class_name, "align_pixels": a["pixels"], "align_iou": a["iou"],

@@ -2,6 +2,8 @@
 
 The crash is injected where it matters: after the temporary file is open and some fields are written, before the
 rename. Once in process (an exception from h5py), once as a real crash (the writing process is killed there).
+Then the helper every writer uses (``dataset_spec/files.py``): complete content or the old file, the temporary
+removed on error, names that carry the process id, and which temporaries a sweep may remove.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import h5py
 import numpy as np
 import pytest
 
+from xsection_toolkit.dataset_spec import files
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.pipelines.validate import validate_dataset
 from xsection_toolkit.trainer.toydata import write_toy_dataset
@@ -105,3 +108,104 @@ def test_killed_writer_leaves_no_final_file_and_rerun_heals(source, tmp_path):
     assert not [p for p in report.problems if "num_items" not in p], report.problems
     assert report.samples == N
     assert report.warnings == [f"{root / spec.SHARD_DIR}: temporary files of an interrupted run: {left}"]
+
+
+# --- the helper every writer goes through (xsection_toolkit.dataset_spec.files) ------------------------------------
+
+
+def _dead_pid() -> int:
+    """The id of a process that has exited (and been reaped)."""
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_atomic_write_replaces_the_target_with_the_complete_content(tmp_path):
+    target = tmp_path / "data.bin"
+    target.write_bytes(b"old")
+    payload = bytes(range(256)) * 4096
+    with files.atomic_write(target) as tmp:
+        assert tmp.parent == target.parent and tmp != target
+        with open(tmp, "wb") as fh:
+            fh.write(payload[:1000])
+            assert target.read_bytes() == b"old"  # readers see the old file until the rename
+            fh.write(payload[1000:])
+    assert target.read_bytes() == payload
+    assert [p.name for p in tmp_path.iterdir()] == ["data.bin"]
+
+
+@pytest.mark.parametrize("existing", [b"old", None])
+def test_atomic_write_error_removes_the_temporary_and_leaves_the_target(tmp_path, existing):
+    target = tmp_path / "data.json"
+    if existing is not None:
+        target.write_bytes(existing)
+    with pytest.raises(Crash):
+        with files.atomic_write(target) as tmp:
+            tmp.write_bytes(b'{"half": ')
+            raise Crash("disk full")
+    assert not tmp.exists()
+    if existing is None:
+        assert list(tmp_path.iterdir()) == []
+    else:
+        assert target.read_bytes() == existing and [p.name for p in tmp_path.iterdir()] == ["data.json"]
+
+
+def test_atomic_write_error_before_the_file_exists_leaves_nothing(tmp_path):
+    target = tmp_path / "a.png"
+    with pytest.raises(OSError):
+        with files.atomic_write(target, keep_suffix=True):
+            raise OSError("encoder failed before writing anything")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_temporary_names_carry_the_process_and_keep_the_suffix_when_asked(tmp_path):
+    target = tmp_path / "frame_0001.npz"
+    pid = os.getpid()
+    assert files.temporary_path(target) == tmp_path / f"frame_0001.npz.tmp-{pid}"
+    assert files.temporary_path(target, keep_suffix=True) == tmp_path / f"frame_0001.tmp-{pid}.npz"
+    assert files.temporary_path(target, keep_suffix=True).suffix == ".npz"  # savez and imwrite see the format
+    # Shards keep the spec's documented temporary name.
+    assert files.temporary_path(tmp_path / spec.shard_name(3)).name == spec.shard_name(3) + f".tmp-{pid}"
+    for kw in ({}, {"keep_suffix": True}, {"per_thread": True}, {"keep_suffix": True, "per_thread": True}):
+        assert files.temporary_pid(files.temporary_path(target, **kw)) == pid, kw
+    assert files.temporary_pid(target) is None
+    assert files.temporary_pid(tmp_path / "notes.tmp") is None
+
+
+def test_per_thread_temporaries_differ_so_concurrent_writers_never_share_one(tmp_path):
+    import threading
+
+    target = tmp_path / "cache.bin"
+    names, barrier = {}, threading.Barrier(4)
+
+    def write(k: int) -> None:
+        names[k] = files.temporary_path(target, per_thread=True)
+        barrier.wait()  # all four temporaries exist at once
+        files.write_bytes_atomic(target, bytes([k]) * 100_000, per_thread=True)
+
+    threads = [threading.Thread(target=write, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(names.values())) == 4 and all(str(os.getpid()) in n.name for n in names.values())
+    data = target.read_bytes()
+    assert len(data) == 100_000 and len(set(data)) == 1  # one writer's complete content, never a mix
+    assert [p.name for p in tmp_path.iterdir()] == ["cache.bin"]
+
+
+def test_stale_temporaries_are_those_of_dead_processes(tmp_path):
+    from xsection_toolkit.pipelines.engine import sweep_stale_temporaries
+
+    dead, live = _dead_pid(), os.getpid()
+    (tmp_path / spec.SHARD_DIR).mkdir()
+    stale = [tmp_path / spec.SHARD_DIR / f"{spec.shard_name(1)}.tmp-{dead}", tmp_path / f"manifest.json.tmp-{dead}",
+             tmp_path / f"preview.tmp-{dead}.png", tmp_path / f"cache.bin.tmp-{dead}-140230"]
+    kept = [tmp_path / spec.SHARD_DIR / f"{spec.shard_name(2)}.tmp-{live}", tmp_path / "notes.tmp",
+            tmp_path / spec.SHARD_DIR / spec.shard_name(0)]
+    for p in stale + kept:
+        p.write_bytes(b"x")
+    assert all(files.is_stale_temporary(p) for p in stale)
+    assert not any(files.is_stale_temporary(p) for p in kept)
+    assert sorted(sweep_stale_temporaries(tmp_path)) == sorted(stale)
+    assert all(p.exists() for p in kept) and not any(p.exists() for p in stale)

@@ -19,9 +19,9 @@ from xsection_toolkit.pipelines.backgrounds import (
     BackgroundSource,
     FolderBackgrounds,
     NYUBackgrounds,
-    load_background_source,
 )
 from xsection_toolkit.pipelines.rooms import FLOOR, ProceduralBackgrounds
+from xsection_toolkit.pipelines.sources import load_background_source
 
 H, W = 480, 640
 
@@ -386,22 +386,22 @@ def _small_dataset(tmp_path, background):
 
 
 def test_a_prefetched_background_is_the_one_fitted_in_place(tmp_path):
-    """The helper thread fits exactly what :meth:`background` would, and only once."""
+    """The helper thread fits exactly what :meth:`BackgroundFeed.get` would, and only once."""
     ds = _small_dataset(tmp_path, {"type": "procedural", "count": 4})
-    direct = [ds._fit_background(i) for i in range(4)]
-    ds.prefetch_background(2)
-    ds.prefetch_background(2)  # already pending: not fitted twice
-    assert list(ds._pending_backgrounds) == [2]
-    got = ds.background(2)
-    assert not ds._pending_backgrounds and 2 in ds._fitted_backgrounds
+    direct = [ds.feed._fit(i) for i in range(4)]
+    ds.feed.prefetch(2)
+    ds.feed.prefetch(2)  # already pending: not fitted twice
+    assert list(ds.feed._pending) == [2]
+    got = ds.feed.get(2)
+    assert not ds.feed._pending and 2 in ds.feed._fitted
     for a, b in zip(got, direct[2]):
         np.testing.assert_array_equal(a, b)
-    ds.prefetch_background(2)  # fitted already: nothing to do
-    assert not ds._pending_backgrounds
+    ds.feed.prefetch(2)  # fitted already: nothing to do
+    assert not ds.feed._pending
     for i in (0, 1, 3):  # at most two wait at a time; the oldest unasked one is dropped
-        ds.prefetch_background(i)
-    assert list(ds._pending_backgrounds) == [1, 3]
-    np.testing.assert_array_equal(ds.background(0)[0], direct[0][0])  # dropped: fitted when asked for
+        ds.feed.prefetch(i)
+    assert list(ds.feed._pending) == [1, 3]
+    np.testing.assert_array_equal(ds.feed.get(0)[0], direct[0][0])  # dropped: fitted when asked for
 
 
 def test_a_failed_prefetch_raises_where_the_background_is_asked_for(tmp_path):
@@ -413,7 +413,7 @@ def test_a_failed_prefetch_raises_where_the_background_is_asked_for(tmp_path):
     np.savetxt(folder / "K.txt", [[130.0, 0, 79.5], [0, 130.0, 59.5], [0, 0, 1]])
     ds = _small_dataset(tmp_path, {"type": "folder", "root": str(folder)})
     (folder / "000001-color.png").write_bytes(b"not a png")
-    ds.prefetch_background(1)
-    ds.wait_for_prefetch()  # waits without raising: the error belongs to whoever asks for the background
+    ds.feed.prefetch(1)
+    ds.feed.wait()  # waits without raising: the error belongs to whoever asks for the background
     with pytest.raises(BackgroundError, match="000001-color.png"):
-        ds.background(1)
+        ds.feed.get(1)

@@ -93,10 +93,10 @@ def test_placements_do_not_interpenetrate_rest_on_the_plane_and_stay_in_front_of
     estimates = []
     for i in range(ds.num_samples):
         p = ds.plan(i)
-        pl = ds.clutter(p)
+        pl = ds.placer.place(p)
         estimates.append(pl.estimate)
-        target = ds.placement_info("target", p.object_id)
-        objs = [(pl.target_pose, target)] + [(pose, ds.placement_info("distractor", sid))
+        target = ds.placer.info("target", p.object_id)
+        objs = [(pl.target_pose, target)] + [(pose, ds.placer.info("distractor", sid))
                                               for sid, pose, _ in pl.distractors]
         world = [transform_points(T, info.vertices) for T, info in objs]
         cam = invert_rigid(p.world_from_camera)
@@ -185,7 +185,7 @@ def test_cluttered_sample_is_deterministic_and_its_distractors_really_occlude(cl
     assert a["params"]["distractors"] == b["params"]["distractors"]
     # Rendered again without its distractors, the target's visible silhouette is its amodal one.
     p = ds.plan(3, a["params"]["attempt"])
-    placement = ds.clutter(p, a["params"]["clutter_attempt"])
+    placement = ds.placer.place(p, a["params"]["clutter_attempt"])
     placement.distractors = []
     alone = renderer.render(ds.scene(p, placement)).full_frame()
     from xsection_toolkit.dataset_spec.crop import crop_mask_of
@@ -243,8 +243,8 @@ def test_a_camera_under_the_support_plane_is_a_view_to_draw_again(tmp_path):
     ds = synthetic.SyntheticDataset(cfg)
     p = ds.plan(0)
     draw = plan.plan_clutter(cfg, 0, 0, 0, 0)
-    target = ds.placement_info("target", p.object_id)
-    sources = [ds.placement_info("distractor", i) for i in range(len(ds.distractor_objects))]
+    target = ds.placer.info("target", p.object_id)
+    sources = [ds.placer.info("distractor", i) for i in range(len(ds.placer.distractor_objects))]
     above = clutter.place(draw, p.world_from_object, target, sources, look_at(np.array([0.5, 0, 0.3]), np.zeros(3)), True)
     below = clutter.place(draw, p.world_from_object, target, sources, look_at(np.array([0.5, 0, -0.3]), np.zeros(3)), True)
     assert above.camera_above and not below.camera_above

@@ -81,7 +81,7 @@ def test_the_denoiser_changes_the_image(renderer, scenes):
 def test_on_a_crop_grid_too(renderer):
     """The RGB pass on a crop's own pixel grid (render.rgb_camera, the box filter) is denoised alike."""
     from xsection_toolkit.dataset_spec import crop
-    from xsection_toolkit.pipelines.synthetic import crop_grid_scene
+    from xsection_toolkit.pipelines.sample import crop_grid_scene
 
     config = load_config(None, {"objects": {"type": "embedded", "names": ["mustard_bottle"]}, "views_per_object": 1,
                                 "camera": {"distance_m": [0.35, 0.4]}, "background": {"type": "none"},

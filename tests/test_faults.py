@@ -312,8 +312,9 @@ def test_open_mesh_skipped_or_filled_on_request_with_warnings_in_the_manifest(tm
     fill = load_config(write_config(tmp_path, objects={"type": "folder", "root": str(folder), "repair": "fill"},
                                     views_per_object=1, samples_per_shard=3))
     from xsection_toolkit.pipelines import objects as objects_mod
+    from xsection_toolkit.pipelines.sources import load_object_source
 
-    models, notes = objects_mod.check_models(objects_mod.load_object_source(fill["objects"]), "fill")
+    models, notes = objects_mod.check_models(load_object_source(fill["objects"]), "fill")
     filled = {m.name: m for m in models}["lidless"]
     assert filled.watertight and filled.mesh_path.parent == tmp_path / "cache" / "xsection" / "repaired"
     assert any(n.startswith(f"{lidless}: object 'lidless' was open: 4 boundary edges in 1 hole(s); holes filled")
@@ -395,7 +396,7 @@ def test_background_smaller_than_the_camera_is_an_error_unless_resizing_is_asked
                               f"160x120, smaller than the 320x240 camera image; use backgrounds of at least the "
                               f"image size, or set background.resize: true to enlarge it")
     config = load_config(write_config(tmp_path, background={"type": "folder", "root": str(folder), "resize": True}))
-    rgb, depth, _ = synthetic.SyntheticDataset(config).background(0)
+    rgb, depth, _ = synthetic.SyntheticDataset(config).feed.get(0)
     assert rgb.shape == (240, 320, 3) and depth.shape == (240, 320) and np.all(depth == 2.0)
 
 

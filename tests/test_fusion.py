@@ -469,7 +469,7 @@ def test_save_load_round_trip(tmp_path, suffix):
     for v in (vol, back):
         v.integrate(fr.depth, K_MID, pose, thickness_m=fr.thickness)
     np.testing.assert_array_equal(back.tsdf, vol.tsdf)
-    assert not list(tmp_path.glob(".*.tmp")), "temporary file left behind"
+    assert not list(tmp_path.glob("*.tmp*")), "temporary file left behind"
 
 
 def test_load_rejects_foreign_files(tmp_path):

@@ -16,11 +16,11 @@ from xsection_toolkit.pipelines.objects import (
     embedded_names,
     embedded_objects,
     is_closed_solid,
-    load_object_source,
     mesh_folder_objects,
     read_mesh,
     ycb_objects,
 )
+from xsection_toolkit.pipelines.sources import load_object_source
 
 # YCB object-set sizes (Calli et al.), metres, as (x, y, z) of our z-up meshes.
 EXPECTED_EXTENT = {
@@ -55,7 +55,7 @@ def test_embedded_set_is_complete(embedded):
         assert m.source == "embedded" and m.watertight
         assert m.mesh_path == folder / f"{m.name}.obj" and m.mesh_path.is_file()
         assert m.texture_path == folder / f"{m.name}.png" and m.texture_path.is_file()
-    assert not list(folder.glob(".*.tmp")), "temporary files left behind"
+    assert not list(folder.glob("*.tmp*")), "temporary files left behind"
 
 
 def test_embedded_meshes_are_closed_outward_and_small(embedded):

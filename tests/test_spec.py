@@ -95,3 +95,68 @@ def test_depth_resize_never_invents_near_depths_at_holes():
     d[:, 20:] = 0  # half the frame missing
     c = crop.crop_and_resize(d, (0.0, 0.0, 40.0, 40.0), (13, 13), "depth")
     assert set(np.unique(c)) <= {0.0, 2.0}
+
+
+# --- conventions with one home each -----------------------------------------------------------------------------
+
+
+def test_the_config_and_the_schema_take_the_crop_size_from_crop():
+    import json
+
+    from xsection_toolkit.dataset_spec.config import DEFAULTS, SCHEMA_PATH
+
+    assert crop.CROP_SIZE == (128, 96) and crop.CROP_SIZE[0] / crop.CROP_SIZE[1] == crop.ASPECT
+    assert (DEFAULTS["crop"]["width"], DEFAULTS["crop"]["height"]) == crop.CROP_SIZE
+    # The schema holds no crop default of its own that could disagree (config.py's DEFAULTS are the defaults).
+    schema_crop = json.loads(SCHEMA_PATH.read_text())["properties"]["crop"]["properties"]
+    assert all("default" not in schema_crop[k] for k in ("width", "height"))
+
+
+def test_split_codes_are_the_positions_in_splits():
+    assert spec.SPLIT_CODE == {"train": 0, "val": 1, "test_objects": 2}
+    assert list(spec.SPLIT_CODE) == list(spec.SPLITS)
+
+
+def test_read_mesh_reads_every_listed_suffix(tmp_path):
+    import trimesh
+
+    from xsection_toolkit.dataset_spec import meshes, scene
+
+    assert scene.MESH_SUFFIXES is meshes.MESH_SUFFIXES
+    box = trimesh.creation.box((0.1, 0.2, 0.3))
+    for suffix in meshes.MESH_SUFFIXES:
+        path = tmp_path / suffix[1:] / f"box{suffix}"
+        path.parent.mkdir()
+        box.export(path)
+        m = meshes.read_mesh(path)
+        assert len(m.faces) == 12, suffix
+        np.testing.assert_allclose(np.ptp(m.vertices, axis=0), (0.1, 0.2, 0.3), atol=1e-6, err_msg=suffix)
+
+
+def test_ray_box_interval_entry_exit_and_face():
+    from xsection_toolkit.dataset_spec.intersections import ray_box_interval
+
+    lo, hi = np.array([1.0, -1.0, -1.0]), np.array([3.0, 2.0, 1.0])
+    o = np.zeros(3)
+    # Along +x: enters the x = 1 face at 1, leaves at 3. Diagonal (1, 2, 0): enters at x = 1 (t = 1), leaves
+    # through y = 2 (t = 1). Along +y: parallel to x outside the x slab, a miss.
+    d = np.array([[1.0, 0.0, 0.0], [0.5, 1.0, 0.0], [0.0, 1.0, 0.0]]).T
+    with np.errstate(divide="ignore"):
+        inv = 1.0 / d
+    near, far, axis = ray_box_interval(o, lo, hi, inv_direction=inv)
+    np.testing.assert_allclose(near[:2], [1.0, 2.0])
+    np.testing.assert_allclose(far[:2], [3.0, 2.0])
+    assert list(axis[:2]) == [0, 0] and not near[2] <= far[2]
+    by_division = ray_box_interval(o, lo, hi, direction=d)
+    np.testing.assert_array_equal(by_division[0][:2], near[:2])
+    np.testing.assert_array_equal(by_division[1][:2], far[:2])
+    # 0 * inf on a slab plane: a miss by default, that axis left out with nan="skip".
+    o_plane, d_plane = np.array([0.0, 2.0, 0.0]), np.array([[1.0], [0.0], [0.0]])  # in the y = 2 face plane
+    with np.errstate(divide="ignore"):
+        inv_plane = 1.0 / d_plane
+    n, f, _ = ray_box_interval(o_plane, lo, hi, inv_direction=inv_plane)
+    assert not (n <= f).any()
+    n, f, _ = ray_box_interval(o_plane, lo, hi, inv_direction=inv_plane, nan="skip")
+    np.testing.assert_allclose((n[0], f[0]), (1.0, 3.0))
+    with pytest.raises(ValueError, match="exactly one"):
+        ray_box_interval(o, lo, hi)

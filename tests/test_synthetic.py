@@ -166,8 +166,8 @@ def test_a_crop_over_a_background_window_is_the_crop_over_the_whole_frame(render
     config = load_config(None, {**SMALL, "views_per_object": 2, "render": {"samples": 2, "denoise": False},
                                 "background": {"type": "procedural", "count": 6, "holes": True}})
     windowed, whole = synthetic.SyntheticDataset(config), synthetic.SyntheticDataset(config)
-    assert windowed.windowed_backgrounds
-    whole.windowed_backgrounds = False
+    assert windowed.feed.windowed
+    whole.feed.windowed = False
     on_crop_grid = set()
     for i in range(4):
         a, b = synthetic.render_sample(windowed, renderer, i), synthetic.render_sample(whole, renderer, i)
@@ -179,8 +179,8 @@ def test_a_crop_over_a_background_window_is_the_crop_over_the_whole_frame(render
         assert (a["depth"][a["mask"] == 0] > 0).any()  # the background's depth is there, not zeros
     assert on_crop_grid == {"crop", "frame"}
     x0, y0, x1, y1 = 100, 60, 180, 130
-    rgb, depth, _ = windowed.background(1, (x0, y0, x1, y1))
-    full_rgb, full_depth, _ = whole.background(1, (x0, y0, x1, y1))
+    rgb, depth, _ = windowed.feed.get(1, (x0, y0, x1, y1))
+    full_rgb, full_depth, _ = whole.feed.get(1, (x0, y0, x1, y1))
     np.testing.assert_array_equal(rgb[y0:y1, x0:x1], full_rgb[y0:y1, x0:x1])
     np.testing.assert_array_equal(depth[y0:y1, x0:x1], full_depth[y0:y1, x0:x1])
     assert not rgb[:y0].any() and full_rgb[:y0].any()  # only the window was made
@@ -193,7 +193,7 @@ def test_depth_corruption_over_a_background_window_is_reproducible(renderer):
     clean = synthetic.render_sample(synthetic.SyntheticDataset(load_config(None, {**noisy, "compose": {}})),
                                     renderer, 1)
     ds = synthetic.SyntheticDataset(load_config(None, noisy))
-    assert ds.windowed_backgrounds
+    assert ds.feed.windowed
     a, b = synthetic.render_sample(ds, renderer, 1), synthetic.render_sample(ds, renderer, 1)
     np.testing.assert_array_equal(a["depth"], b["depth"])
     both = (a["depth"] > 0) & (clean["depth"] > 0)
@@ -210,14 +210,14 @@ def test_each_item_starts_the_next_samples_background(small_dataset, renderer):
 
     _, config, _ = small_dataset
     ds = synthetic.SyntheticDataset({**config, "background": {**config["background"], "width": 640, "height": 480}})
-    assert not ds.windowed_backgrounds
+    assert not ds.feed.windowed
     with pytest.raises(ValueError, match=r"procedural:seed=0:640x480: makes no windows"):
-        ds.background_window_async(0, (0, 0, 10, 10))
+        ds.feed.window_async(0, (0, 0, 10, 10))
     ds.render_item(renderer, 0, defaultdict(float))
     nxt = ds.plan(1).background_id
-    assert nxt in ds._pending_backgrounds or nxt in ds._fitted_backgrounds
+    assert nxt in ds.feed._pending or nxt in ds.feed._fitted
     [sample] = ds.render_item(renderer, 1, defaultdict(float))
-    assert sample["params"]["background"] == ds.background(nxt)[2]
+    assert sample["params"]["background"] == ds.feed.get(nxt)[2]
 
 
 def test_plan_is_a_pure_function_of_config_and_index(small_dataset):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
@@ -12,6 +11,7 @@ def _render_scene(args) -> int:
     import numpy as np
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
+    from xsection_toolkit.dataset_spec.files import atomic_write
     from xsection_toolkit.dataset_spec.preview import render_previews
     from xsection_toolkit.dataset_spec.scene import SceneError, load_scene
 
@@ -33,8 +33,7 @@ def _render_scene(args) -> int:
     extra = {"K": scene.camera.K, "world_from_camera": np.asarray(scene.world_from_camera),
              "crop": np.array(result.crop if not args.full_frame else (0, 0, *result.full_size))}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp" + out.suffix)
-    try:
+    with atomic_write(out, keep_suffix=True) as tmp:  # savez appends ".npz" to a name without it
         if out.suffix == ".npz":
             np.savez_compressed(tmp, **arrays, **extra)
         else:
@@ -43,9 +42,6 @@ def _render_scene(args) -> int:
             with h5py.File(tmp, "w") as h5:
                 for k, v in {**arrays, **extra}.items():
                     h5.create_dataset(k, data=v, compression="lzf" if v.ndim >= 2 and v.size > 64 else None)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {out} ({', '.join(sorted(arrays))}) in {result.stats['total_s']:.2f} s")

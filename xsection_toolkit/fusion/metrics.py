@@ -20,13 +20,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec.files import write_bytes_atomic
 from xsection_toolkit.fusion.grid import VoxelGrid
 from xsection_toolkit.fusion.volume import OCCUPANCY_RULES, TSDFVolume
 
@@ -88,15 +87,7 @@ def occupancy_metrics(pred, gt, region=None) -> OccupancyMetrics:
 def _atomic_write(path, data: bytes) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_bytes_atomic(path, data, per_thread=True)
 
 
 class FusionEvaluator:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import check_intrinsics, check_pose, invert_rigid, look_at, pixel_rays
+from xsection_toolkit.dataset_spec.intersections import ray_box_interval
 
 
 @dataclass(frozen=True)
@@ -81,11 +82,8 @@ def _box_hits(o, d, box):
     ob = Ti[:3, :3] @ o + Ti[:3, 3]
     db = d @ Ti[:3, :3].T
     h = np.asarray(box.half_extents, dtype=np.float64)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t0 = (-h - ob) / db
-        t1 = (h - ob) / db
-    lo = np.nanmax(np.minimum(t0, t1), axis=1)
-    hi = np.nanmin(np.maximum(t0, t1), axis=1)
+    # A ray in a face's plane (0 / 0) leaves that axis out rather than missing (nan="skip").
+    lo, hi, _ = ray_box_interval(ob, -h, h, direction=db.T, nan="skip")
     miss = ~(hi > lo)
     lo[miss] = np.nan
     hi[miss] = np.nan

@@ -89,8 +89,6 @@ Speed
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -99,6 +97,7 @@ from pathlib import Path
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import check_intrinsics, invert_rigid, transform_points, unproject
+from xsection_toolkit.dataset_spec.files import atomic_write
 from xsection_toolkit.fusion.engine import make_engine
 from xsection_toolkit.fusion.grid import VoxelGrid
 
@@ -473,25 +472,19 @@ class TSDFVolume:
             frames_integrated=self.frames_integrated,
         )
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                if kind == "npz":
-                    tsdf, weight = np.ascontiguousarray(self.tsdf), np.ascontiguousarray(self.weight)
-                    np.savez_compressed(fh, tsdf=tsdf, weight=weight, **meta)
-                else:
-                    import h5py
+        # A file object: savez and h5py take the format from the call, not from the temporary name.
+        with atomic_write(path, per_thread=True) as tmp, open(tmp, "wb") as fh:
+            if kind == "npz":
+                tsdf, weight = np.ascontiguousarray(self.tsdf), np.ascontiguousarray(self.weight)
+                np.savez_compressed(fh, tsdf=tsdf, weight=weight, **meta)
+            else:
+                import h5py
 
-                    with h5py.File(fh, "w") as h:
-                        h.create_dataset("tsdf", data=self.tsdf, compression="lzf", chunks=True)
-                        h.create_dataset("weight", data=self.weight, compression="lzf", chunks=True)
-                        for k, val in meta.items():
-                            h.attrs[k] = val
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+                with h5py.File(fh, "w") as h:
+                    h.create_dataset("tsdf", data=self.tsdf, compression="lzf", chunks=True)
+                    h.create_dataset("weight", data=self.weight, compression="lzf", chunks=True)
+                    for k, val in meta.items():
+                        h.attrs[k] = val
 
     @classmethod
     def load(cls, path, device="auto") -> "TSDFVolume":

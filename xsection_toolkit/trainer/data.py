@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 from xsection_toolkit.trainer.preprocess import base_inputs, is_scaled, num_channels, pixel_size_m, preprocess
 
 #: The silhouettes the network can be given (ShardDataset ``mask_input``).
@@ -92,7 +93,7 @@ class ShardDataset(Dataset):
         sizes, margins = set(), []
         for r in self.roots:
             manifest = spec.read_manifest(r)
-            sizes.add((int(manifest["crop_height"]), int(manifest["crop_width"])))
+            sizes.add((int(manifest["crop_width"]), int(manifest["crop_height"])))
             margins.append(_crop_margin(manifest))
             for path, row in spec.sample_locations(r, split):
                 if not self.paths or self.paths[-1] != path:
@@ -101,7 +102,7 @@ class ShardDataset(Dataset):
                 rows.append(row)
         if len(sizes) > 1:
             raise spec.SpecError(f"{[str(r) for r in self.roots]}: datasets have different crop sizes {sorted(sizes)}")
-        self.crop_size = sizes.pop() if sizes else (96, 128)  # (H, W)
+        self.crop_size = sizes.pop() if sizes else CROP_SIZE  # (width, height) px
         # Box growth factor the crops were made with (xsection_toolkit.dataset_spec.crop.crop_box_4x3); prediction must use the same.
         self.crop_margin = margins[0] if margins else 1.0
         if len(set(margins)) > 1:
@@ -162,7 +163,7 @@ class ShardDataset(Dataset):
         """
         fields = tuple(fields or self._fields())
         idx = np.asarray(indices, dtype=np.int64)
-        h, w = self.crop_size
+        w, h = self.crop_size
         out = {}
         for name in fields:
             f = spec.FIELD_BY_NAME[name]
@@ -210,11 +211,11 @@ class ShardDataset(Dataset):
             rng = np.random.default_rng([self.augment_seed, self.epoch, *(int(i) for i in indices)])
             mask_in = augment_batch(raw, rng, self.augment, key)["mask_in"]
         # After augmentation: a jittered box changes the pixel size with the crop.
-        px = (pixel_size_m(raw["depth"], mask_in, raw["crop_box"], raw["K"], self.crop_size[::-1])
+        px = (pixel_size_m(raw["depth"], mask_in, raw["crop_box"], raw["K"], self.crop_size)
               if is_scaled(self.inputs) else None)
         x = preprocess(raw["depth"], mask_in, raw.get("rgb"), inputs=self.inputs, inpaint=self.inpaint,
                        imagenet_norm=self.imagenet_norm, pixel_size=px,
-                       out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size), np.float32))
+                       out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size[::-1]), np.float32))
         t, m = (tensors[k] if k in tensors else torch.from_numpy(raw[k]) for k in ("thickness", "mask"))
         return torch.from_numpy(x) if "x" not in tensors else tensors["x"], t[:, None], m[:, None]
 

@@ -15,6 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
+from xsection_toolkit.dataset_spec.files import write_text_atomic
 from xsection_toolkit.trainer import checkpoint as ckpt_io
 from xsection_toolkit.trainer.data import ShardDataset, make_loader
 from xsection_toolkit.trainer.metrics import ThicknessMetrics, format_table
@@ -76,10 +77,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, data: Sequence[str | os.P
                             f"{100 * cal['within_2sigma']:.1f} % within 2 sigma "
                             f"({100 * cal['expected_2sigma']:.1f} %); mean sigma {cal['mean_sigma_m'] * 1000:.1f} mm")
     if out_json:
-        out_json = Path(out_json)
-        tmp = out_json.with_name(out_json.name + f".tmp-{os.getpid()}")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, out_json)
+        write_text_atomic(out_json, json.dumps(result, indent=2))
     if out_png and "samples" in res:
         s = res["samples"]
         k = len(s["pred"])

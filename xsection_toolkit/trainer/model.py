@@ -2,8 +2,8 @@
 
 Paper, "Thickness Network Architecture": a first convolution blends the stacked input (depth + silhouette, or RGB +
 depth) into the 3-channel image an ImageNet ResNet expects; the ResNet without its pooling and classifier reduces a
-96x128 crop 32x to a 3x4 code (2048 channels for ResNet-50/101, 512 for ResNet-18/34); five blocks of
-``bilinear upsample x2 -> conv3x3 -> conv3x3`` with ReLU bring it back to 96x128; the very last convolution is
+crop (``dataset_spec.crop.CROP_SIZE``, 4:3) 32x to a 3x4 code (2048 channels for ResNet-50/101, 512 for ResNet-18/34); five blocks of
+``bilinear upsample x2 -> conv3x3 -> conv3x3`` with ReLU bring it back to the crop size; the very last convolution is
 linear. There are no skip connections between encoder and decoder.
 
 Two options beside the paper's network (defaults keep it exactly):
@@ -33,6 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 from xsection_toolkit.trainer.preprocess import SCALE_UNIT_PX, base_inputs, is_scaled, num_channels
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
@@ -127,7 +128,7 @@ class XSectionNet(nn.Module):
     uncertainty : None, ``"laplace"`` or ``"gaussian"``: add the per-pixel log-scale output channel
 
     ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, H and W multiples of 32
-    (96 x 128 by default; the code is (N, width, H/32, W/32)). ``forward_all`` also returns the log scale
+    (the crop size ``CROP_SIZE`` by default; the code is (N, width, H/32, W/32)). ``forward_all`` also returns the log scale
     (N, 1, H, W) (None without an uncertainty head); ``predict`` the thickness and its std in metres.
     """
 
@@ -185,7 +186,7 @@ class XSectionNet(nn.Module):
     def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(thickness (N, 1, H, W) m, log scale (N, 1, H, W) or None without an uncertainty head)."""
         if x.shape[-2] % 32 or x.shape[-1] % 32:
-            raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. 96x128)")
+            raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. {CROP_SIZE[1]}x{CROP_SIZE[0]})")
         if self.scaled:
             metres_per_unit = x[:, -1:, :1, :1] * (SCALE_UNIT_PX / 1000.0)  # (N, 1, 1, 1), from mm per pixel
             t, log_scale = self._forward_image(x[:, :-1])

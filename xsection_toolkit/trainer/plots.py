@@ -8,6 +8,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from xsection_toolkit.dataset_spec.files import write_bytes_atomic
+
 _COLOURS = [(200, 90, 30), (40, 120, 230), (60, 170, 60), (150, 60, 160)]  # BGR
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -129,15 +131,11 @@ def sample_grid(depth: np.ndarray, mask: np.ndarray, gt: np.ndarray, pred: np.nd
 
 def write_png(path: str | Path, image: np.ndarray) -> None:
     """Write a PNG atomically (temporary name, then rename)."""
-    import os
-
     path = Path(path)
     ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise RuntimeError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, buf.tobytes())
 
 
 def reliability_plot(calibration: dict, path: str | Path, title: str = "calibration") -> None:

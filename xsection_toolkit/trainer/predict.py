@@ -2,7 +2,7 @@
 
 For each object: its mask's bounding box is expanded to 4:3 with the dataset pipeline's own crop functions
 (``xsection_toolkit.dataset_spec.crop``, the same margin as the training data: stored in the checkpoint), RGB, depth and mask are
-cropped and resized to 128x96 exactly as the shards were made (``crop_object``: RGB bilinear, depth per region and
+cropped and resized to the crop size (``CROP_SIZE``) exactly as the shards were made (``crop_object``: RGB bilinear, depth per region and
 hole-aware, mask by coverage), preprocessed with the training code path, and the predicted crop is mapped back
 with the crop's inverse (``paste_back``, interpolating over the crop's mask only), restricted to the object's mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
 the full frame before cropping (``inpaint=True``): inpainting after a bilinear resize would start from values
@@ -22,10 +22,9 @@ import numpy as np
 import torch
 
 # The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
-from xsection_toolkit.dataset_spec.crop import crop_box_4x3, crop_object, paste_back
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE, crop_box_4x3, crop_object, paste_back
+from xsection_toolkit.dataset_spec.files import atomic_write
 from xsection_toolkit.trainer.preprocess import base_inputs, inpaint_depth, is_scaled, pixel_size_m, preprocess
-
-CROP_SIZE = (128, 96)  # (width, height)
 
 
 @torch.no_grad()
@@ -218,7 +217,5 @@ def save_prediction(path: str | os.PathLike, pred: FramePrediction, K: np.ndarra
         arrays["K"] = np.asarray(K, np.float64)
     if pred.sigma is not None:
         arrays["thickness_sigma"] = pred.sigma.astype(np.float32)
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:  # a file object: savez keeps the name as it is
         np.savez_compressed(fh, **arrays)
-    os.replace(tmp, path)

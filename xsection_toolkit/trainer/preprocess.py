@@ -22,7 +22,7 @@ Channel layouts (``inputs``):
 - ``"ds"``: depth + silhouette, 2 channels ``[centred depth (dm), mask (0/1)]``
 - ``"rgbd"``: RGB + depth, 4 channels ``[r, g, b (0..1, or ImageNet-normalised), centred depth (dm)]``
 - ``"ds+scale"``, ``"rgbd+scale"``: the same in crop-pixel units, plus a last channel holding the crop's pixel
-  size. A crop is resized to 128x96 whatever the object's distance and size, so in metres the network cannot
+  size. A crop is resized to the crop size whatever the object's distance and size, so in metres the network cannot
   tell a near small object from a far large one and must guess the absolute size; what it sees is shape. These
   layouts make the problem scale-free: the centred depth is divided by the metric size of one crop pixel at the
   object (``pixel_size_m``: mean object depth / focal length of the crop, from the crop box and K), so relief
@@ -142,7 +142,7 @@ def centre_depth(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     obj = np.asarray(mask).reshape(d.shape).astype(bool)
     valid = d > 0
     # Missing pixels hold 0, so plain sums over a region are sums over its valid pixels. Row sums over a
-    # contiguous axis use numpy's pairwise summation: float32 keeps ~1e-6 m on a 96x128 region at a few metres.
+    # contiguous axis use numpy's pairwise summation: float32 keeps ~1e-6 m on a crop-sized region at a few metres.
     sum_all, sum_obj = d.sum(axis=1), np.where(obj, d, 0).sum(axis=1)
     n_all, n_obj = valid.sum(axis=1), (obj & valid).sum(axis=1)
     mean_obj = sum_obj / np.maximum(n_obj, 1)

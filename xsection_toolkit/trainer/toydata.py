@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -37,7 +38,7 @@ def _ellipsoid_hits(d: np.ndarray, centre: np.ndarray, axes: np.ndarray, R: np.n
     return disc > 0, (-qb - root) / qa, (-qb + root) / qa
 
 
-def ellipsoid_crop(rng: np.random.Generator, width: int = 128, height: int = 96, focal: float = 300.0,
+def ellipsoid_crop(rng: np.random.Generator, width: int = CROP_SIZE[0], height: int = CROP_SIZE[1], focal: float = 300.0,
                    hole_fraction: float = 0.0, occluder: bool = False, layers: int = 1) -> dict:
     """One analytic crop.
 
@@ -123,7 +124,7 @@ def _sample_record(crop: dict, index: int, seed: int, split: int, width: int, he
 
 
 def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20, val_every: int = 10,
-                      seed: int = 0, width: int = 128, height: int = 96, hole_fraction: float = 0.0,
+                      seed: int = 0, width: int = CROP_SIZE[0], height: int = CROP_SIZE[1], hole_fraction: float = 0.0,
                       split: str | None = None, occluder: bool = False, layers: int = 1) -> Path:
     """Write ``num_shards`` shards of ``per_shard`` ellipsoid crops plus the manifest; every ``val_every``-th
     sample is in the val split (0: none), or all of them in ``split`` (a name of ``SPLITS``) if given. Returns ``root``.

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from xsection_toolkit.dataset_spec.files import atomic_write
 from xsection_toolkit.trainer import checkpoint as ckpt_io
 from xsection_toolkit.trainer.augment import AugmentConfig
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader
@@ -229,12 +230,10 @@ def _read_rows(path: Path) -> list[dict]:
 
 
 def _write_rows(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    with open(tmp, "w", newline="") as fh:
+    with atomic_write(path) as tmp, open(tmp, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def _fmt(v) -> str:
@@ -274,7 +273,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     if config.threads:
         torch.set_num_threads(config.threads)
     if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True  # fixed 96x128 inputs: let cuDNN pick its fastest kernels once
+        torch.backends.cudnn.benchmark = True  # fixed crop-sized inputs: let cuDNN pick its fastest kernels once
     seed_everything(config.seed)
 
     init = ckpt_io.load(config.init_from) if (config.init_from and not resume) else None
@@ -346,7 +345,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scaler": scaler.state_dict(),
                 "epoch": done_epoch, "batch_in_epoch": in_epoch, "step": step, "best_val_loss": best,
                 "rng": ckpt_io.rng_state(), "config": dataclasses.asdict(config), "model_config": model.config(),
-                "train_mean_thickness": baseline, "crop_size": list(train_ds.crop_size), "depth_scale": DEPTH_SCALE,
+                # Checkpoints have always recorded [height, width] as crop_size (the dataset's is (W, H)).
+                "train_mean_thickness": baseline, "crop_size": list(train_ds.crop_size[::-1]), "depth_scale": DEPTH_SCALE,
                 "scale_unit_px": SCALE_UNIT_PX,
                 "crop_margin": train_ds.crop_margin, "stale_epochs": stale_epochs,
                 "weights_source": weights_source}
