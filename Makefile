@@ -16,6 +16,7 @@ help:
 	@echo "make validate      check every shard of $(DATASET) against the spec (DATASET=... or OUT=...)"
 	@echo "make preview       contact sheet, statistics and per-sample views of $(DATASET)"
 	@echo "make test          run the test suite (real Blender renders, CPU)"
+	@echo "make test-fast     the tests that need neither Blender renders nor training (under 2 minutes)"
 	@echo "make lint          ruff: pyflakes, import order, docstrings (config in pyproject.toml)"
 	@echo "make mutation-check plant known bugs one at a time; every one must make its tests fail"
 	@echo "make dataset-ycbv  YCB-Video-aligned shards (YCBV_ROOT=..., default: a small fixture it writes)"
@@ -56,8 +57,10 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q
 
+# Everything but Blender renders, training runs and the slow tests (markers: pyproject.toml, set by tests/conftest.py):
+# 1.5-2 minutes on 2 cores. -q ends with the count of tests run.
 test-fast: $(STAMP)
-	$(BIN)/pytest -q -m "not slow"
+	$(BIN)/pytest -q -m "not slow and not blender and not train"
 
 # Not part of CI (minutes per mutation); run it before calling a change to a tested module done.
 mutation-check: $(STAMP)

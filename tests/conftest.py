@@ -6,7 +6,9 @@ install step cannot pass as a green run of skips.
 """
 
 import importlib
+import inspect
 import os
+import re
 
 import pytest
 
@@ -57,3 +59,45 @@ def renderer():
     r = BlenderRenderer()
     yield r
     r.close()
+
+
+
+# Fixtures that open or hand out a Blender session: any test that needs one, however indirectly, renders.
+BLENDER_FIXTURES = {"renderer"}
+# Optimiser steps, in a test or in any fixture it uses: the trainer's ``train(...)``, a ``.backward()``, a
+# ``torch.optim`` optimiser. A forward pass of a small network is not training and stays in the fast tier.
+TRAINING = re.compile(r"(?<![\w.])train\(|\.backward\(|torch\.optim\.")
+
+
+def _source(func) -> str:
+    try:
+        return inspect.getsource(func)
+    except (OSError, TypeError):
+        return ""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Mark tests by what they need, so ``make test-fast`` can leave out renders and training without every test
+    file having to say so: a test whose fixture closure holds a Blender session is ``blender``; a test whose module
+    imports torch at module level is ``torch``; a test that runs optimiser steps, itself or through a fixture, is
+    ``train``. Module-level ``pytestmark`` lines cover what this cannot see (a subprocess that renders)."""
+    sources: dict[object, bool] = {}
+
+    def trains(func) -> bool:
+        if func not in sources:
+            sources[func] = bool(TRAINING.search(_source(func)))
+        return sources[func]
+
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        if BLENDER_FIXTURES & names and not item.get_closest_marker("blender"):
+            item.add_marker(pytest.mark.blender)
+        module = getattr(item, "module", None)
+        if getattr(getattr(module, "torch", None), "__name__", None) == "torch" and not item.get_closest_marker("torch"):
+            item.add_marker(pytest.mark.torch)
+        if not item.get_closest_marker("torch"):
+            continue  # training needs torch; a test without it that calls a train() of its own is not training
+        defs = getattr(getattr(item, "_fixtureinfo", None), "name2fixturedefs", {})
+        funcs = [getattr(item, "function", None)] + [d.func for name in names for d in defs.get(name, ())]
+        if any(f is not None and trains(f) for f in funcs):
+            item.add_marker(pytest.mark.train)
