@@ -80,7 +80,7 @@ def test_train_writes_checkpoints_metrics_and_curves(run_dir):
         assert all(np.isfinite(float(v)) for k, v in r.items() if v and k != "epoch"), r
     config = json.loads((out / "config.json").read_text())
     assert config["backbone"] == "resnet18" and config["epochs"] == 2 and config["batch_size"] == 2
-    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
     state = ckpt.get("model") or ckpt.get("state_dict") or ckpt.get("model_state")
     assert state, sorted(ckpt)
     assert all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point())

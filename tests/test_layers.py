@@ -172,9 +172,12 @@ def test_a_planted_bad_import_is_reported(tmp_path, package, source, bad):
         assert layer_violations({"xsection_toolkit.experiments.planted": (planted, False)}) == []
 
 
-def test_imports_inside_functions_are_seen_as_lazy():
-    path = ROOT / "xsection_toolkit" / "experiments" / "demo.py"
-    assert any(t == "torch" and lazy for t, _, lazy in _imports(path, "xsection_toolkit.experiments.demo", False))
+def test_imports_inside_functions_are_seen_as_lazy(tmp_path):
+    path = tmp_path / "planted.py"
+    path.write_text("import numpy\n\n\ndef f():\n    import torch\n")
+    found = _imports(path, "xsection_toolkit.experiments.planted", False)
+    assert any(t == "torch" and lazy for t, _, lazy in found)
+    assert any(t == "numpy" and not lazy for t, _, lazy in found)
 
 
 @pytest.mark.slow

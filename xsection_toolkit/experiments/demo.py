@@ -109,11 +109,11 @@ def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
 
 
 def _steps_done(run: Path) -> int:
-    import torch
+    from xsection_toolkit.trainer import checkpoint
 
-    try:
-        return int(torch.load(run / "last.pt", map_location="cpu", weights_only=False).get("step", 0))
-    except Exception:
+    try:  # the checkpoint module's loader runs no code from the file
+        return int(checkpoint.load(run / "last.pt").get("step", 0))
+    except (OSError, ValueError):  # no run yet, or a file that is no checkpoint: start afresh
         return 0
 
 
