@@ -97,6 +97,7 @@ COMMANDS = {
     "dataset-ycbv": ("xsection_toolkit.pipelines.ycbv_pipeline:cli", "render thickness aligned with YCB-Video frames into shards"),
     "validate": ("xsection_toolkit.pipelines.validate:cli", "check every shard of a dataset folder against the spec"),
     "preview": ("xsection_toolkit.pipelines.dataset_preview:cli", "write a contact sheet and statistics of a dataset"),
+    "export": ("xsection_toolkit.pipelines.export:cli", "write a dataset as WebDataset tar shards (.npy per field, .json metadata) for other loaders"),
     "view": ("xsection_toolkit.pipelines.view:cli", "write a PNG per sample (RGB, depth, mask, thickness, ...) with colour bars in mm"),
     "tabletop": ("xsection_toolkit.pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
     "train": ("xsection_toolkit.trainer.cli:train", "train the X-Section network on shards"),

@@ -5,6 +5,11 @@ h5py handles must not cross a ``fork``: files are opened lazily on first read in
 :func:`make_loader` asks for) and ``__getitems__`` (what a plain ``DataLoader(batch_size=...)`` asks for) read a
 whole batch in one call and preprocess it vectorised; decoding the LZF chunks is then the dominant cost (see
 ``benchmarks/bench_trainer.py``).
+
+A folder of WebDataset tars written by ``xsection export --to webdataset`` (``dataset_spec/webdataset.py``) reads
+like an HDF5 dataset folder: the samples in the same order, the same arrays, the split from their ``split`` field.
+Its tars are indexed once (member offsets from the tar headers) and read by seeking, so batches are random access
+as with HDF5.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.dataset_spec import webdataset as wds
 from xsection_toolkit.dataset_spec.crop import CROP_SIZE
 from xsection_toolkit.trainer.preprocess import base_inputs, is_scaled, num_channels, pixel_size_m, preprocess
 
@@ -59,7 +65,8 @@ class ShardDataset(Dataset):
 
     Parameters
     ----------
-    root : dataset folder (with ``manifest.json``), or a list of them (concatenated in order)
+    root : dataset folder (with ``manifest.json``, or a WebDataset export with ``info.json``), or a list of them
+        (concatenated in order, the two kinds mixed as they come)
     split : ``"train"``, ``"val"`` or None (all samples)
     inputs : ``"ds"``, ``"rgbd"`` or their ``"+scale"`` layouts (see :mod:`xsection_toolkit.trainer.preprocess`)
     inpaint : fill depth holes with Telea inpainting (test-time setting; False for training)
@@ -91,7 +98,12 @@ class ShardDataset(Dataset):
         self.paths: list[Path] = []
         shard_of, rows = [], []
         sizes, margins = set(), []
+        # shard position in self.paths -> the index of a WebDataset tar (absent: an HDF5 shard)
+        self._tars: dict[int, wds.TarIndex] = {}
         for r in self.roots:
+            if wds.is_webdataset(r):
+                self._add_tars(r, split, sizes, margins, shard_of, rows)
+                continue
             manifest = spec.read_manifest(r)
             sizes.add((int(manifest["crop_width"]), int(manifest["crop_height"])))
             margins.append(_crop_margin(manifest))
@@ -111,7 +123,12 @@ class ShardDataset(Dataset):
         if mask_input == "amodal":
             import h5py
 
-            for path in self.paths:
+            for k, path in enumerate(self.paths):
+                if k in self._tars:
+                    if "amodal_mask" not in self._tars[k].fields:
+                        raise spec.SpecError(f"{path}: no field 'amodal_mask' (mask_input 'amodal' needs a dataset "
+                                             f"rendered with clutter)")
+                    continue
                 with h5py.File(path, "r") as h5:
                     if "amodal_mask" not in h5:
                         raise spec.SpecError(f"{path}: no field 'amodal_mask' (mask_input 'amodal' needs a dataset "
@@ -121,11 +138,30 @@ class ShardDataset(Dataset):
         self._handles: dict[int, object] = {}
         self._pid = None
 
+    def _add_tars(self, root: Path, split: str | None, sizes: set, margins: list, shard_of: list, rows: list) -> None:
+        """Index the tars of the WebDataset export ``root`` as the HDF5 branch of ``__init__`` lists shards."""
+        info = wds.read_info(root)
+        sizes.add((int(info["crop_width"]), int(info["crop_height"])))
+        margins.append(_crop_margin(info))
+        if split is not None and split not in spec.SPLITS:
+            raise ValueError(f"split must be one of {spec.SPLITS} or None, got {split!r}")
+        for index in wds.index_dataset(root, info):
+            keep = np.arange(len(index)) if split is None else np.flatnonzero(index.split == spec.SPLIT_CODE[split])
+            if keep.size == 0:
+                continue
+            self.paths.append(index.path)
+            self._tars[len(self.paths) - 1] = index
+            shard_of.extend([len(self.paths) - 1] * keep.size)
+            rows.extend(int(r) for r in keep)
+
     # -- file handles -------------------------------------------------------------------------------
     def _h5(self, shard: int):
+        """The open shard ``shard`` of this process: HDF5, or a tar that reads alike (``h5[name][rows]``)."""
         if self._pid != os.getpid():  # first use in this process (e.g. a fresh worker): never reuse a parent's handle
             self._handles, self._pid = {}, os.getpid()
         h5 = self._handles.get(shard)
+        if h5 is None and shard in self._tars:
+            h5 = self._handles[shard] = wds.TarShard(self._tars[shard])
         if h5 is None:
             import h5py
 

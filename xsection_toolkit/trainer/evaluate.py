@@ -95,12 +95,17 @@ HELD_OUT_SPLITS = ("val", "test_objects")
 
 
 def present_splits(data: Sequence[str | os.PathLike], splits: Sequence[str] = HELD_OUT_SPLITS) -> list[str]:
-    """Those of ``splits`` that hold at least one sample in ``data`` (the manifests' split counts)."""
+    """Those of ``splits`` that hold at least one sample in ``data`` (the split counts of the HDF5 manifests, or
+    of an exported WebDataset folder's ``info.json``)."""
     from xsection_toolkit.dataset_spec import shards as spec
+    from xsection_toolkit.dataset_spec import webdataset as wds_spec
 
     have = set()
     for root in data:
-        for entry in spec.read_manifest(root)["shards"]:
+        root = Path(root)
+        entries = (wds_spec.read_info(root)["tars"] if wds_spec.is_webdataset(root)
+                   else spec.read_manifest(root)["shards"])
+        for entry in entries:
             have.update(k for k, v in entry["splits"].items() if v)
     return [s for s in splits if s in have]
 
