@@ -9,7 +9,8 @@
   object's depth (hard silhouette edges, no blending of depth). Missing background depth stays 0.
 - Silhouette and thickness are the renderer's, untouched.
 - Optional sensor-like corruption of the composited depth: noise growing with z^2 and holes along the
-  object's silhouette edge.
+  object's silhouette edge. Published sensor models (config ``sensor``: Kinect v1, D435, Azure Kinect) are
+  ``pipelines/sensors.py``'s, applied after it.
 """
 
 from __future__ import annotations

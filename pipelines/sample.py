@@ -31,7 +31,7 @@ from xsection_toolkit.dataset_spec import crop
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.camera import PinholeCamera
 from xsection_toolkit.dataset_spec.scene import Scene
-from xsection_toolkit.pipelines import compose
+from xsection_toolkit.pipelines import compose, sensors
 from xsection_toolkit.pipelines.clutter import Placement, occluded_fraction
 from xsection_toolkit.pipelines.plan import SamplePlan
 
@@ -266,7 +266,8 @@ def crop_grid_scene(ds: SyntheticDataset, scene: Scene, region: tuple, box, size
 # -- compose -> crop -> record -------------------------------------------------------------------------
 
 def compose_view(ds: SyntheticDataset, view: View, box: tuple, shading: Shading, timings: dict) -> Composite:
-    """``view`` over its background (``pipelines/compose.py``), then the config's depth corruption.
+    """``view`` over its background (``pipelines/compose.py``), then the config's depth corruption
+    (``compose.depth_noise_m`` / ``hole_fraction``) and sensor model (``sensor``, :func:`sensor_depth`).
 
     Distractors and the support plane are rendered objects too: they keep their depth, and the background is
     moved behind all of them within the crop (what lies outside it, e.g. the plane's far edge, does not count,
@@ -301,8 +302,35 @@ def compose_view(ds: SyntheticDataset, view: View, box: tuple, shading: Shading,
                                                         c["depth_noise_m"], c["hole_fraction"])
         else:
             depth = compose.corrupt_depth(depth, view.silhouette, rng, c["depth_noise_m"], c["hole_fraction"])
+    sensor = ds.config.get("sensor")
+    if sensor and sensor.get("model", "none") != "none":
+        depth = sensor_depth(ds, view, shading, rendered, depth)
     timings["compose"] += time.perf_counter() - t
     return Composite(rgb, rgb_crop, depth, shift, bg_id)
+
+
+#: Backgrounds whose depth is exact (ray-cast), so a sensor model applies to them as to the objects; real frames
+#: (NYU, folders) already hold a real sensor's noise and holes.
+SYNTHETIC_BACKGROUNDS = ("procedural", "none")
+#: The sensor model's random stream, apart from ``compose``'s (the sample's seed alone), so that either can be
+#: switched on without changing the other's numbers.
+SENSOR_STREAM = 1
+
+
+def sensor_depth(ds: SyntheticDataset, view: View, shading: Shading, rendered: np.ndarray, depth: np.ndarray
+                 ) -> np.ndarray:
+    """``depth`` (H, W) float32 m as the config's ``sensor`` model reports it (``pipelines/sensors.py``).
+
+    Over a synthetic background every pixel is exact and gets the model; over a real frame only the
+    ``rendered`` (H, W) bool pixels do, plus what they do to the frame (shadows they cast, their edges). Like
+    the compose corruption it runs over the background window only, drawn from the sample's seed.
+    """
+    rng = np.random.default_rng([view.plan.seed, SENSOR_STREAM])
+    x0, y0, x1, y1 = shading.window or (0, 0, ds.width, ds.height)
+    synthetic = None if ds.config["background"]["type"] in SYNTHETIC_BACKGROUNDS else rendered[y0:y1, x0:x1]
+    out = depth.copy()
+    out[y0:y1, x0:x1] = sensors.apply(depth[y0:y1, x0:x1], rng, ds.K, ds.config["sensor"], synthetic, x_offset=x0)
+    return out
 
 
 def record(ds: SyntheticDataset, view: View, box: tuple, comp: Composite, timings: dict) -> dict:

@@ -51,6 +51,14 @@ def _hashed_config(config: dict) -> dict:
         out.get("render", {}).pop("sampling_pattern", None)
     if out.get("render", {}).get("rgb_grid", "frame") == "frame":
         out.get("render", {}).pop("rgb_grid", None)
+    # No sensor model renders what came before the section; a model hashes with its defaults filled, so a
+    # change of a default makes new datasets.
+    if out.get("sensor", {}).get("model", "none") == "none":
+        out.pop("sensor", None)
+    else:
+        from xsection_toolkit.pipelines import sensors
+
+        out["sensor"] = sensors.params(out["sensor"])
     if out.get("background", {}).get("type") == "procedural":
         # Rooms made since their per-pixel noise was re-keyed in row blocks (so that a crop's window can be made
         # alone) differ pixel by pixel from older ones: older output folders are not resumed with them.
