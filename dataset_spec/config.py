@@ -60,6 +60,101 @@ class ConfigError(ValueError):
     """An invalid configuration; the message names the file and the field."""
 
 
+#: Nodes a config may hold once its YAML aliases are expanded: every reader (the schema check, the config
+#: hash, the copies) walks the expanded tree, so a few lines of nested aliases (an "alias bomb") would otherwise
+#: hang them. The largest shipped config has a few hundred.
+MAX_CONFIG_NODES = 100_000
+#: Full-frame pixels: the renderer allocates several float32 passes of the frame (about 8 GiB at this bound).
+MAX_IMAGE_PIXELS = 8192 * 8192
+#: Crop pixels: every field of a sample is a crop-sized array.
+MAX_CROP_PIXELS = 2048 * 1536
+#: Views of one object: the split of each sample draws a permutation of all of them.
+MAX_VIEWS_PER_OBJECT = 10_000_000
+#: Samples of a dataset (views x listed objects), so a plan and its manifest stay in memory.
+MAX_SAMPLES = 1_000_000_000
+#: Bytes of one shard's samples, all held in memory until the shard is written.
+MAX_SHARD_BYTES = 8 << 30
+
+
+def _yaml_loader():
+    """A PyYAML SafeLoader that refuses duplicate keys (naming the key and both lines) and aliases that expand
+    beyond :data:`MAX_CONFIG_NODES` nodes or into themselves."""
+    import yaml
+    from yaml.nodes import MappingNode, SequenceNode
+
+    class StrictLoader(yaml.SafeLoader):
+        def compose_document(self):
+            node = super().compose_document()
+            _check_expanded_size(node)
+            return node
+
+        def construct_mapping(self, node, deep=False):
+            if isinstance(node, MappingNode):
+                seen: dict = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":
+                        continue  # "<<" merges are meant to be overridden by the keys beside them
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        first = seen.get(key)
+                    except TypeError:
+                        continue  # an unhashable key: SafeLoader itself refuses it with its own message
+                    if first is not None:
+                        raise ConfigError(f"duplicate key '{key}' at line {key_node.start_mark.line + 1} "
+                                          f"(first at line {first + 1})")
+                    seen[key] = key_node.start_mark.line
+            return super().construct_mapping(node, deep=deep)
+
+    def _check_expanded_size(root) -> None:
+        # Sizes are counted per node object, once each: an alias is the same node object as its anchor, so this
+        # counts the expansion without making it.
+        size: dict[int, int] = {}
+        active: set[int] = set()
+
+        def count(node) -> int:
+            key = id(node)
+            if key in size:
+                return size[key]
+            if key in active:
+                raise ConfigError(f"an alias refers to a node that contains it (line {node.start_mark.line + 1})")
+            active.add(key)
+            children = node.value if isinstance(node, SequenceNode) else \
+                [n for pair in node.value for n in pair] if isinstance(node, MappingNode) else []
+            total = 1
+            for child in children:
+                total += count(child)
+                if total > MAX_CONFIG_NODES:
+                    raise ConfigError(f"aliases expand to more than {MAX_CONFIG_NODES} nodes (from line "
+                                      f"{node.start_mark.line + 1}); write the values out")
+            active.discard(key)
+            size[key] = total
+            return total
+
+        if root is not None:
+            count(root)
+
+    return StrictLoader
+
+
+def _no_duplicate_json_keys(pairs: list) -> dict:
+    out: dict = {}
+    for key, value in pairs:
+        if key in out:
+            raise ConfigError(f"duplicate key '{key}'")
+        out[key] = value
+    return out
+
+
+def parse_config_text(text: str, yaml_syntax: bool) -> Any:
+    """The data of a config file's ``text`` (YAML or JSON); raises :class:`ConfigError` (without the file name)
+    for a duplicate key or an alias expansion beyond :data:`MAX_CONFIG_NODES`, other parser errors as raised."""
+    if yaml_syntax:
+        import yaml
+
+        return yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - a SafeLoader subclass
+    return json.loads(text, object_pairs_hook=_no_duplicate_json_keys)
+
+
 def merge(base: dict, override: dict) -> dict:
     """``override`` merged into a deep copy of ``base``, mapping by mapping (``objects``, ``background`` and
     ``clutter.source`` are replaced whole)."""
@@ -88,12 +183,13 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
         except OSError as exc:
             raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from exc
         try:
-            if path.suffix in (".yaml", ".yml"):
-                import yaml
-
-                data = yaml.safe_load(text) or {}
-            else:
-                data = json.loads(text)
+            data = parse_config_text(text, path.suffix in (".yaml", ".yml"))
+            if data is None and path.suffix in (".yaml", ".yml"):
+                data = {}  # an empty YAML file: the defaults
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+        except RecursionError:
+            raise ConfigError(f"{path}: cannot parse config: nested too deeply") from None
         except Exception as exc:
             raise ConfigError(f"{path}: cannot parse config: {exc}") from exc
         if not isinstance(data, dict):
@@ -121,8 +217,38 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
         lo, hi = config[section][name]
         if lo > hi:
             raise ConfigError(f"{source}: field '{section}.{name}': low {lo} exceeds high {hi}")
+    check_sizes(config, source)
     intrinsics(config, source)
     return config
+
+
+def check_sizes(config: dict, source: str = "<config>") -> None:
+    """Refuse a crop that is not 4:3 and sizes that cannot fit in memory, naming the field, before anything is
+    allocated for them."""
+    crop, image = config["crop"], config["image"]
+    cw, ch = crop["width"], crop["height"]
+    # The crop rule (dataset_spec/crop.py) fits a 4:3 box around the silhouette; another crop shape would
+    # stretch every sample.
+    if cw * 3 != ch * 4:
+        raise ConfigError(f"{source}: field 'crop': {cw}x{ch} is not 4:3 (crop.width * 3 must equal crop.height * 4)")
+    if image["width"] * image["height"] > MAX_IMAGE_PIXELS:
+        raise ConfigError(f"{source}: field 'image': {image['width']}x{image['height']} exceeds "
+                          f"{MAX_IMAGE_PIXELS} pixels")
+    if cw * ch > MAX_CROP_PIXELS:
+        raise ConfigError(f"{source}: field 'crop': {cw}x{ch} exceeds {MAX_CROP_PIXELS} pixels")
+    views = config["views_per_object"]
+    if views > MAX_VIEWS_PER_OBJECT:
+        raise ConfigError(f"{source}: field 'views_per_object': {views} exceeds {MAX_VIEWS_PER_OBJECT}")
+    names = config["objects"].get("names") if isinstance(config.get("objects"), dict) else None
+    if isinstance(names, list) and views * len(names) > MAX_SAMPLES:
+        raise ConfigError(f"{source}: field 'views_per_object': {views} views of {len(names)} objects exceeds "
+                          f"{MAX_SAMPLES} samples")
+    # rgb 3 + depth 4 + mask 1 + thickness 4 + amodal mask 1 bytes per pixel, and 8 per pixel and layer.
+    layers = config["render"].get("layers", 1)
+    per_sample = cw * ch * (13 + (8 * layers if layers > 1 else 0))
+    if config["samples_per_shard"] * per_sample > MAX_SHARD_BYTES:
+        raise ConfigError(f"{source}: field 'samples_per_shard': {config['samples_per_shard']} samples of "
+                          f"{per_sample} bytes exceeds {MAX_SHARD_BYTES >> 30} GiB per shard")
 
 
 #: The ``[low, high]`` fields drawn uniformly per sample; low must not exceed high.

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -104,7 +105,13 @@ FILE_ATTRS = {
 #: Attributes a shard may carry (older shards and analytic toy shards have none).
 OPTIONAL_FILE_ATTRS = {
     "render_device": 'JSON {"type": "CPU" | "CUDA" | "OPTIX", "name": ...} of the Cycles device that rendered the shard',
+    "items": "the items (sample indices, frames) the shard was rendered from (items_attr); a rerun keeps a shard only "
+             "if they are the items its name stands for (shards without it: by their 'sample_index' field)",
 }
+
+#: Items encoded in full up to this many characters; beyond, the ``items`` attribute keeps their sha256 (HDF5
+#: keeps attributes in the object header, which holds 64 KiB).
+MAX_ITEMS_CHARS = 16_384
 
 
 class SpecError(ValueError):
@@ -128,6 +135,89 @@ def present_fields(names) -> tuple[Field, ...]:
 def shard_name(index: int) -> str:
     """File name of shard ``index`` inside the shard folder."""
     return f"shard-{index:05d}.h5"
+
+
+_SHARD_NAME = re.compile(r"shard-(\d{5,})\.h5")
+
+
+def shard_index_of(name: str) -> int | None:
+    """The index a shard's file name stands for (``shard-00007.h5`` -> 7), None for any other name."""
+    m = _SHARD_NAME.fullmatch(name)
+    return int(m.group(1)) if m else None
+
+
+def is_plain_file_name(name: Any) -> bool:
+    """True for a bare file name: no folder, no ``..``, not absolute, so it stays inside the shard folder."""
+    return (isinstance(name, str) and name not in ("", ".", "..") and "/" not in name and "\\" not in name
+            and "\0" not in name and not Path(name).is_absolute())
+
+
+def items_attr(items: Iterable[Any]) -> str:
+    """The ``items`` attribute of a shard rendered from ``items``: canonical JSON, equal for equal items.
+
+    A run of consecutive integers (synthetic sample indices) is ``{"range": [start, stop]}``; other items are
+    listed (tuples as lists); a list too long for an attribute is ``{"sha256": ...}`` of its JSON.
+    """
+    items = [list(i) if isinstance(i, tuple) else i for i in items]
+    ints = [int(i) for i in items if isinstance(i, (int, np.integer)) and not isinstance(i, bool)]
+    if items and len(ints) == len(items) and ints == list(range(ints[0], ints[0] + len(ints))):
+        return json.dumps({"range": [ints[0], ints[0] + len(ints)]})
+    text = json.dumps(items, sort_keys=True, default=int)
+    if len(text) > MAX_ITEMS_CHARS:
+        return json.dumps({"sha256": hashlib.sha256(text.encode()).hexdigest()})
+    return text
+
+
+def item_ints(attr: str) -> list[int] | None:
+    """The integer items an ``items`` attribute lists, None where they are not integers or only a digest."""
+    try:
+        value = json.loads(attr)
+    except (TypeError, ValueError):
+        return None
+    if isinstance(value, dict) and isinstance(value.get("range"), list) and len(value["range"]) == 2:
+        return list(range(int(value["range"][0]), int(value["range"][1])))
+    if isinstance(value, list) and all(isinstance(i, int) and not isinstance(i, bool) for i in value):
+        return value
+    return None
+
+
+def _short(values: list, limit: int = 8) -> str:
+    return str(values) if len(values) <= limit else f"[{', '.join(map(str, values[:limit]))}, ... ({len(values)})]"
+
+
+def identity_problems(h5, index: int | None, items: Sequence[Any] | None = None) -> list[str]:
+    """What contradicts the name of an open shard: ``index`` is the index its file name stands for, ``items``
+    those that index stands for in the plan (None: not known, as for the validator).
+
+    A shard says which it is three ways: its ``shard_index`` attribute, its ``items`` attribute (written by
+    engines since the attribute existed) and, for integer items, the ``sample_index`` of its samples, which
+    is how a shard written before ``items`` existed is checked. Each message names the attribute or field.
+    """
+    problems = []
+    stored_index = h5.attrs.get("shard_index")
+    if index is not None and stored_index is not None and int(stored_index) != index:
+        problems.append(f"attribute 'shard_index' is {int(stored_index)}, its file name says {index}")
+    stored_items = h5.attrs.get("items")
+    if isinstance(stored_items, bytes):
+        stored_items = stored_items.decode()
+    if items is not None and stored_items is not None and stored_items != items_attr(items):
+        problems.append(f"attribute 'items' is {stored_items}, shard {index} holds {items_attr(items)}")
+    if problems or "sample_index" not in h5:
+        return problems
+    held = sorted(int(i) for i in h5["sample_index"][()])
+    if items is not None:
+        expected = item_ints(items_attr(items))
+        # A shard without samples (a marker of work done elsewhere) has no sample_index to say which it is.
+        if stored_items is None and expected is not None and held and held != sorted(expected):
+            problems.append(f"field 'sample_index' holds samples {_short(held)}, shard {index} holds "
+                            f"{_short(sorted(expected))}")
+    elif stored_items is not None:
+        listed = item_ints(stored_items)
+        stray = sorted(set(held) - set(listed)) if listed is not None else []
+        if stray:
+            problems.append(f"field 'sample_index' holds samples {_short(stray)} not among its attribute 'items' "
+                            f"{stored_items}")
+    return problems
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
@@ -265,24 +355,46 @@ def write_shard(path: Path, samples: list[Mapping[str, Any]], attrs: Mapping[str
     return digest
 
 
-def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: int, verify: bool = False) -> bool:
+def shard_is_current(path: Path, config_hash: str, count_attr: str, expected: int, verify: bool = False,
+                     index: int | None = None, items: Sequence[Any] | None = None) -> bool:
     """True for a complete shard (final name) of this config: same ``config_hash`` and ``count_attr == expected``,
-    and with ``verify`` its data still match the content checksum written with it (every byte is read).
+    with ``index`` / ``items`` the shard its name stands for (:func:`identity_problems`), and with ``verify`` its
+    data still match the content checksum written with it (every byte is read).
 
-    Anything else (missing, unreadable, another config, another size, changed data) is to be rendered again.
+    Anything else (missing, unreadable, another config, another size, another shard, changed data) is to be
+    rendered again; :func:`stale_reason` says which.
     """
+    return stale_reason(path, config_hash, count_attr, expected, verify, index, items) is None
+
+
+#: :func:`stale_reason` of a shard that does not exist yet (nothing to report).
+MISSING = "missing"
+
+
+def stale_reason(path: Path, config_hash: str, count_attr: str, expected: int, verify: bool = False,
+                 index: int | None = None, items: Sequence[Any] | None = None) -> str | None:
+    """Why the shard at ``path`` is not current (see :func:`shard_is_current`), None when it is;
+    :data:`MISSING` when there is no file."""
     import h5py
 
     path = Path(path)
     if not path.exists():
-        return False
+        return MISSING
     try:
         with h5py.File(path, "r") as h5:
-            if h5.attrs.get("config_hash") != config_hash or int(h5.attrs.get(count_attr, -1)) != expected:
-                return False
-            return not verify or not content_mismatches(h5)
-    except (OSError, KeyError, ValueError):  # unreadable, truncated or damaged beyond HDF5's own checks
-        return False
+            stored = h5.attrs.get("config_hash")
+            if stored != config_hash:
+                return f"attribute 'config_hash' {str(stored)[:12]}... is of another config than {config_hash[:12]}..."
+            count = int(h5.attrs.get(count_attr, -1))
+            if count != expected:
+                return f"attribute '{count_attr}' is {count}, this run plans {expected} items for it"
+            identity = identity_problems(h5, index, items)
+            if identity:
+                return "; ".join(identity)
+            bad = content_mismatches(h5) if verify else []
+            return f"data differ from the content checksum written with them (fields {bad})" if bad else None
+    except (OSError, KeyError, ValueError) as exc:  # unreadable, truncated or damaged beyond HDF5's own checks
+        return f"unreadable ({exc})"
 
 
 def manifest_entry(path: Path) -> dict:
@@ -339,7 +451,16 @@ def read_manifest(root: Path) -> dict:
         for key in ("file", "num_samples", "sha256", "splits"):
             if key not in entry:
                 raise SpecError(f"{path}: shards[{i}] missing field '{key}'")
+        check_entry_file(path, i, entry["file"])
     return manifest
+
+
+def check_entry_file(manifest_path: Path, i: int, name: Any) -> None:
+    """Raise :class:`SpecError` naming entry ``shards[i]`` of ``manifest_path`` if its ``file`` is not a bare file
+    name: every reader joins it to the shard folder, and an absolute path or ``..`` would lead outside."""
+    if not is_plain_file_name(name):
+        raise SpecError(f"{manifest_path}: shards[{i}]: file {name!r} is not a shard file name inside "
+                        f"{Path(manifest_path).parent / SHARD_DIR}")
 
 
 def shard_paths(root: Path, manifest: dict | None = None) -> list[Path]:

@@ -68,19 +68,65 @@ def shard_path(out: Path, shard: int) -> Path:
 
 
 def shard_is_complete(job: ShardJob, out: Path, shard: int, verify: bool = True) -> bool:
-    """A shard under its final name, of this job's config, with all of its planned items and (``verify``) data
-    that still match the content checksum written with them, so a damaged shard is rendered again."""
-    return spec.shard_is_current(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(job.shard_items(shard)),
-                                 verify=verify)
+    """A shard under its final name, of this job's config, that is the shard its name says (its stored index and
+    items), with all of its planned items and (``verify``) data that still match the content checksum written
+    with them, so a damaged, misplaced or foreign shard is rendered again."""
+    return stale_reason(job, out, shard, verify) is None
+
+
+def stale_reason(job: ShardJob, out: Path, shard: int, verify: bool = True) -> str | None:
+    """Why shard ``shard`` under ``out`` is not complete (:func:`shard_is_complete`), None if it is."""
+    items = job.shard_items(shard)
+    return spec.stale_reason(shard_path(out, shard), job.config_hash, COUNT_ATTR, len(items), verify=verify,
+                             index=shard, items=items)
 
 
 def pending_shards(job: ShardJob, out: Path, shards: Sequence[int] | None = None) -> list[int]:
-    """The listed (default: all) shards that are not complete yet; raises ``ValueError`` for unknown indices."""
+    """The listed (default: all) shards that are not complete yet; raises ``ValueError`` for unknown indices.
+
+    A shard that exists but is not complete (changed, copied from another shard or another config, cut short)
+    is named on stderr with the reason, since rendering it again replaces a file someone may have meant to keep.
+    """
     shard_list = list(range(job.num_shards)) if shards is None else list(shards)
     bad = [k for k in shard_list if not 0 <= k < job.num_shards]
     if bad:
         raise ValueError(f"--shards {bad}: this dataset has shards 0..{job.num_shards - 1}")
-    return [k for k in shard_list if not shard_is_complete(job, out, k)]
+    todo = []
+    for k in shard_list:
+        reason = stale_reason(job, out, k)
+        if reason is None:
+            continue
+        if reason != spec.MISSING:
+            print(f"{shard_path(out, k)}: {reason}: rendering it again", file=sys.stderr)
+        todo.append(k)
+    return todo
+
+
+def check_existing_manifest(job: ShardJob, out: Path) -> None:
+    """Refuse to run into ``out`` when its manifest lists a file outside the shard folder or is the manifest of
+    another config; raises :class:`~xsection_toolkit.dataset_spec.shards.SpecError` naming the entry.
+
+    A manifest that cannot be parsed is left to be rewritten (an older writer, or a run cut short before the
+    atomic manifest write existed); one that parses says what the folder holds, and rendering another config over
+    it would silently replace a finished dataset.
+    """
+    path = Path(out) / spec.MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(manifest, dict):
+        return
+    entries = manifest.get("shards") if isinstance(manifest.get("shards"), list) else []
+    for i, entry in enumerate(entries):
+        if isinstance(entry, dict) and "file" in entry:
+            spec.check_entry_file(path, i, entry["file"])
+    theirs = manifest.get("config_hash")
+    if theirs is not None and theirs != job.config_hash:
+        first = f"shards[0] {entries[0].get('file')!r}" if entries and isinstance(entries[0], dict) else "no shards"
+        raise spec.SpecError(f"{path}: config_hash {str(theirs)[:12]}... is not this run's {job.config_hash[:12]}...: "
+                             f"the folder holds a dataset of another config ({len(entries)} shards, {first}); "
+                             f"render into another --out, or delete {path} to replace that dataset")
 
 
 def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], renderer=None, threads: int | None = None,
@@ -140,7 +186,7 @@ def _render_todo(job: ShardJob, out: Path, todo: list[int], renderer, threads: i
             attrs = {**job.shard_attrs(k), "source": job.source, "config_hash": job.config_hash,
                      "tool_version": __version__, "blender_version": renderer.blender_version,
                      "render_device": json.dumps(renderer.render_device),
-                     "shard_index": k, COUNT_ATTR: len(items)}
+                     "shard_index": k, COUNT_ATTR: len(items), "items": spec.items_attr(items)}
             spec.write_shard(shard_path(out, k), samples, attrs, *job.crop_size)
             stats["write"] += time.perf_counter() - t
             stats["samples"] += len(samples)
@@ -268,6 +314,7 @@ def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, wor
     """
     out = Path(out)
     job = factory()
+    check_existing_manifest(job, out)
     todo = pending_shards(job, out, shards)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -348,6 +395,7 @@ def run_on_slurm(factory: JobFactory, out: Path, shards: Sequence[int] | None = 
     options = options or SlurmOptions()
     out = Path(out)
     job = factory()
+    check_existing_manifest(job, out)
     todo = pending_shards(job, out, shards)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -516,11 +564,11 @@ def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=No
                                args.slurm_mem_gb)
         try:
             return run_on_slurm(factory, Path(args.out), args.shards, options, name=name, progress=not args.quiet)
-        except SlurmRunError as exc:
+        except (SlurmRunError, spec.SpecError) as exc:
             raise SystemExit(f"error: {exc}") from None
     try:
         return run(factory, Path(args.out), args.shards, args.workers, progress=not args.quiet, renderer=renderer)
-    except WorkerDiedError as exc:
+    except (WorkerDiedError, spec.SpecError) as exc:
         raise SystemExit(f"error: {exc}") from None
 
 

@@ -56,10 +56,15 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
     cw, ch = manifest["crop_width"], manifest["crop_height"]
     n_objects = len(manifest["object_names"])
     listed = set()
+    holder: dict = {}  # sample_index, and "items <attribute>", -> the shard that holds it
     for entry in manifest["shards"]:
         path = root / spec.SHARD_DIR / entry["file"]
         listed.add(path.name)
         where = str(path)
+        index = spec.shard_index_of(path.name)
+        if index is None:
+            report.problems.append(f"{where}: file name is not {spec.shard_name(0).replace('00000', 'NNNNN')}: "
+                                   f"which shard it is cannot be checked")
         if not path.exists():
             report.problems.append(f"{where}: listed in the manifest but missing")
             continue
@@ -83,6 +88,7 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
                 if name not in h5.attrs:
                     report.problems.append(f"{where}: missing file attribute '{name}'")
             report.samples += max(n, 0)
+            _check_identity(h5, index, manifest.get("config_hash"), holder, where, report)
             before = len(report.problems)
             optional = [f for f in spec.OPTIONAL_FIELDS if f.name in h5]
             for f in spec.FIELDS + tuple(optional):
@@ -105,10 +111,46 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
     stale = sorted(p.name for p in (root / spec.SHARD_DIR).glob(f"*{files.TMP_MARKER}*"))
     if stale:
         report.warnings.append(f"{root / spec.SHARD_DIR}: temporary files of an interrupted run: {stale}")
+    if manifest.get("format") == "bop":  # xsection scenes: the scene folders beside the chunk markers
+        from xsection_toolkit.dataset_spec.bop import check_layout
+
+        report.problems += check_layout(root, manifest)
     if not manifest.get("complete", True):
         report.warnings.append(f"{root / spec.MANIFEST}: dataset incomplete "
                                f"({manifest['num_samples']} of {manifest.get('planned_samples')} samples)")
     return report
+
+
+def _check_identity(h5, index: int | None, config_hash: str | None, holder: dict, where: str,
+                    report: Report) -> None:
+    """The shard is the one its name and the manifest say: its index, items and config, and neither its items nor
+    any of its samples are held by another shard too (``holder`` gathers them over the manifest's shards)."""
+    for problem in spec.identity_problems(h5, index):
+        report.problems.append(f"{where}: {problem}")
+    items = h5.attrs.get("items")
+    if items is not None:
+        # Without the job the validator cannot say which items a name stands for, but no two shards hold the same.
+        items = items.decode() if isinstance(items, bytes) else str(items)
+        other = holder.setdefault(f"items {items}", where)
+        if other != where:
+            report.problems.append(f"{where}: attribute 'items' {items} is also the attribute of {other}")
+    stored = h5.attrs.get("config_hash")
+    if config_hash is not None and stored is not None and stored != config_hash:
+        report.problems.append(f"{where}: attribute 'config_hash' {str(stored)[:12]}... differs from the manifest's "
+                               f"{str(config_hash)[:12]}... (a shard of another config)")
+    if "sample_index" not in h5 or h5["sample_index"].ndim != 1:
+        return
+    twice = []
+    for i in h5["sample_index"][()].tolist():
+        if i < 0:
+            continue  # not a global index (a pipeline that has none)
+        if i in holder:
+            twice.append((i, holder[i]))
+        else:
+            holder[i] = where
+    for i, other in twice[:1]:
+        more = f" (and {len(twice) - 1} more samples)" if len(twice) > 1 else ""
+        report.problems.append(f"{where}: 'sample_index' {i} also in {other}{more}")
 
 
 def _check_content(h5, where: str, report: Report) -> None:

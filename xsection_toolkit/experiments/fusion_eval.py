@@ -130,21 +130,66 @@ def object_regions(grid: VoxelGrid, meshes, poses, margin_m: float) -> np.ndarra
     return np.where(dist * grid.voxel_size <= margin_m, near, -1).astype(np.int16)
 
 
+def sequence_frame_paths(sequence_dir: Path) -> list[Path]:
+    """The frame files of a rendered sequence in order, as :func:`~xsection_toolkit.dataset_spec.sequence.load_frames`
+    reads them; a frame's name (its stem) is what its prediction is named by."""
+    from xsection_toolkit.dataset_spec.sequence import FRAMES_DIR
+
+    return sorted((Path(sequence_dir) / FRAMES_DIR).glob("[0-9]*.npz"))
+
+
+def pair_predictions(frame_paths: list[Path], all_frames: list[Path], predictions_dir: Path,
+                     strict: bool = False) -> tuple[dict[str, Path], dict]:
+    """Pair each frame with the prediction of the same stem (``xsection predict`` writes ``OUT/<frame stem>.npz``).
+
+    ``frame_paths`` are the frames fused, ``all_frames`` every frame of the sequence (a prediction of a frame
+    beyond ``--frames`` is not a stray). Returns ``{stem: prediction path}`` and the counts for the report.
+    A frame without a prediction, or a prediction without a frame, is a skip with a warning on stderr, or with
+    ``strict`` a ``FileNotFoundError`` naming it; never a shift of the later pairs.
+    """
+    import sys
+
+    predictions_dir = Path(predictions_dir)
+    if not predictions_dir.is_dir():
+        raise FileNotFoundError(f"{predictions_dir}: no such folder of predictions (run xsection predict on the "
+                                f"sequence)")
+    predicted = {p.stem: p for p in sorted(predictions_dir.glob("*.npz"))}
+    known = {p.stem for p in all_frames}
+    missing = [p for p in frame_paths if p.stem not in predicted]
+    strays = [stem for stem in predicted if stem not in known]
+    if strict and (missing or strays):
+        first = (f"{missing[0]}: no prediction {predictions_dir / (missing[0].stem + '.npz')}" if missing else
+                 f"{predicted[strays[0]]}: no frame {strays[0]} in {frame_paths[0].parent if frame_paths else ''}")
+        raise FileNotFoundError(f"{first} ({len(missing)} frames without a prediction, {len(strays)} predictions "
+                                f"without a frame; --strict)")
+    for p in missing:
+        print(f"warning: {p}: no prediction {predictions_dir / (p.stem + '.npz')}: frame skipped for the predicted "
+              f"methods", file=sys.stderr)
+    folder = all_frames[0].parent if all_frames else Path("frames")
+    for stem in strays:
+        print(f"warning: {predicted[stem]}: no frame {stem} in {folder}: prediction skipped", file=sys.stderr)
+    pairs = {p.stem: predicted[p.stem] for p in frame_paths if p.stem in predicted}
+    return pairs, {"paired": len(pairs), "frames_without_prediction": [p.stem for p in missing],
+                   "predictions_without_frame": strays}
+
+
 def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path | None = None, frames: int = 50,
                       voxel_size: float = 0.004, truncation_voxels: float = 2.0, rule: str = "paper",
                       progress: bool = True, max_sigma_ratio: float | None = None, layers=None,
-                      object_margin_m: float = 0.02) -> dict:
+                      object_margin_m: float = 0.02, strict: bool = False) -> dict:
     """Run the comparison and write the report; returns ``{"table": {method: {iou, precision, recall}}, "final":
-    ..., "per_object": {method: {object: {...}}}, ...}``.
+    ..., "per_object": {method: {object: {...}}}, ...}`` (with ``predictions_dir`` also ``"predictions"``: the
+    pairing counts of :func:`pair_predictions`).
 
     ``layers``: layer counts k of the "L-layer GT thickness (L=k)" methods (each <= the sequence's stored L);
-    None: one method with every stored layer, where the sequence stores layers with L > 1.
+    None: one method with every stored layer, where the sequence stores layers with L > 1. Predictions are
+    paired with frames by name; ``strict`` makes a frame or prediction without its partner an error.
     """
     import sys
 
     from tqdm import tqdm
 
-    from xsection_toolkit.dataset_spec.sequence import load_description, load_frames
+    from xsection_toolkit.dataset_spec.sequence import load_description
 
     sequence_dir, out_dir = Path(sequence_dir), Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -157,7 +202,16 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     with_pred = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01) if predictions_dir else None
     with_unc = None  # made on the first prediction file that holds a thickness_sigma
     unc_kwargs = {} if max_sigma_ratio is None else {"max_sigma_ratio": max_sigma_ratio}
-    frame_list = list(load_frames(sequence_dir, frames))
+    all_paths = sequence_frame_paths(sequence_dir)
+    paths = all_paths[:frames]
+    if not paths:
+        raise FileNotFoundError(f"{sequence_dir}/frames: no frames (render the sequence first)")
+    frame_list = []
+    for p in paths:
+        with np.load(p) as z:
+            frame_list.append({k: z[k] for k in z.files})
+    pairs, pairing = pair_predictions(paths, all_paths, predictions_dir, strict) if predictions_dir else ({}, None)
+    fused_pred = 0
     stored = frame_list[0]["layers"].shape[2] if frame_list and "layers" in frame_list[0] else 0
     if layers is None:
         layers = (stored,) if stored > 1 else ()
@@ -168,7 +222,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
     multi = {k: TSDFVolume.from_grid(grid, tau, warn_outside=1.01) for k in layers}
     multi_rows = {k: [] for k in layers}
     overlaps = 0
-    for i, f in enumerate(tqdm(frame_list, unit="frame", desc="fusing", disable=not progress, file=sys.stderr)):
+    for i, (path, f) in enumerate(tqdm(list(zip(paths, frame_list)), unit="frame", desc="fusing",
+                                       disable=not progress, file=sys.stderr)):
         mask = np.isin(f["instance"], object_ids)
         thickness = np.where(mask, f["thickness"], 0.0).astype(np.float32)
         with_gt.add_frame(f["depth"], f["K"], f["world_from_camera"], thickness, mask=mask, frame_id=i)
@@ -181,21 +236,20 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
                 overlaps += n
                 vol.integrate(None, f["K"], f["world_from_camera"], intervals_m=iv)
                 multi_rows[k].append(occupancy_metrics(vol.occupancy(rule), gt).__dict__)
-        if with_pred is not None:
-            pred_path = Path(predictions_dir) / f"{i:06d}.npz"
-            if not pred_path.exists():
-                raise FileNotFoundError(f"{pred_path}: no prediction for frame {i} (run xsection predict on the sequence)")
+        if with_pred is not None and path.stem in pairs:
+            pred_path = pairs[path.stem]
             with np.load(pred_path) as z:
                 pred = np.where(mask, z["thickness"], 0.0).astype(np.float32)
                 sigma = z["thickness_sigma"].astype(np.float32) if "thickness_sigma" in z.files else None
             with_pred.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i)
             if sigma is not None:
                 if with_unc is None:
-                    if i:
-                        raise ValueError(f"{pred_path}: thickness_sigma appears only from frame {i} on")
+                    if fused_pred:
+                        raise ValueError(f"{pred_path}: thickness_sigma appears only from frame {path.stem} on")
                     with_unc = FusionEvaluator(grid, tau, gt, rule=rule, warn_outside=1.01)
                 with_unc.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i,
                                    thickness_sigma_m=sigma, **unc_kwargs)
+            fused_pred += 1
 
     methods = {"DF": (with_gt, "df"), "Ours (GT thickness)": (with_gt, "ours")}
     if with_pred is not None:
@@ -230,6 +284,10 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
                f"- grid {settings['grid_shape']} at {voxel_size * 1000:.1f} mm, truncation {tau * 1000:.1f} mm; "
                f"objects only (depth masked by instance), ground truth: solid voxelisation of the object meshes",
                "- all methods fuse the same depth frames; only the thickness (or the intervals) differs", ""]
+    if pairing is not None:
+        report += [f"- predictions paired with frames by name: {pairing['paired']} paired, "
+                   f"{len(pairing['frames_without_prediction'])} frames without a prediction (not fused by the "
+                   f"predicted methods), {len(pairing['predictions_without_frame'])} predictions without a frame", ""]
     (out_dir / "report.md").write_text("\n".join(report))
     with_gt.to_csv(out_dir / "metrics_gt_thickness.csv")
     with_gt.to_json(out_dir / "metrics_gt_thickness.json")
@@ -259,6 +317,8 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
         except ValueError:
             pass
     result = {"table": table, "final": final, "settings": settings, "frames": len(frame_list)}
+    if pairing is not None:
+        result["predictions"] = pairing
     if multi:
         result.update(per_object=per_object, layers_stored=stored, interval_rounding_overlaps=overlaps,
                       object_margin_m=object_margin_m)
@@ -353,7 +413,11 @@ def fuse_add_arguments(p) -> None:
     src.add_argument("--ycbv", metavar="ROOT", help="a YCB-Video root; fuse --video's first --frames frames")
     p.add_argument("--video", type=int, nargs="+", help="YCB-Video videos (default: the validation videos 48-59 found)")
     p.add_argument("--checkpoint", help="with --ycbv: a trainer checkpoint for predicted thickness")
-    p.add_argument("--predictions", help="with --sequence: predicted thickness maps <frame>.npz (xsection predict)")
+    p.add_argument("--predictions", help="with --sequence: predicted thickness maps <frame>.npz (xsection predict), "
+                   "paired with the frames by name; a frame or prediction without its partner is skipped with a "
+                   "warning")
+    p.add_argument("--strict", action="store_true",
+                   help="with --predictions: a frame without a prediction or a prediction without a frame is an error")
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--frames", type=int, default=50, help="first N frames (default 50, as the paper)")
     p.add_argument("--voxel-size", type=float, default=0.004, help="metres (default 0.004)")
@@ -382,6 +446,6 @@ def fuse_run(args) -> int:
         return 0
     result = evaluate_sequence(Path(args.sequence), Path(args.out), Path(args.predictions) if args.predictions else None,
                                args.frames, args.voxel_size, args.truncation_voxels, args.rule, progress=not args.quiet,
-                               layers=args.layers)
+                               layers=args.layers, strict=args.strict)
     print((Path(args.out) / "report.md").read_text())
     return 0 if result["frames"] else 1
