@@ -45,21 +45,32 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
                         "(never downloads; warns and starts random otherwise), a path loads a torchvision ResNet "
                         f"state dict, 'none' is random (default {d.pretrained})")
     p.add_argument("--init-from", metavar="CKPT", help="start from this checkpoint's weights (fine-tuning; fresh optimiser)")
-    p.add_argument("--epochs", type=int, help=f"epochs (default {d.epochs})")
+    p.add_argument("--epochs", type=int, help=f"epochs (default {d.epochs}); the run's budget is min(--max-steps, "
+                   "epochs x steps per epoch) optimiser steps, and the learning-rate schedule ends at its floor on "
+                   "the budget's last step")
     p.add_argument("--lr", type=float, help=f"Adam learning rate (default {d.lr:g})")
     p.add_argument("--batch-size", type=int, help=f"crops per batch (default {d.batch_size})")
     p.add_argument("--weight-decay", type=float, help=f"Adam weight decay (default {d.weight_decay:g})")
-    p.add_argument("--steps-per-epoch", type=int, metavar="N", help="cap batches per epoch (quick runs)")
-    p.add_argument("--max-steps", type=int, metavar="N", help="stop after N optimiser steps in total; --resume continues")
+    p.add_argument("--steps-per-epoch", type=int, metavar="N", help="cap batches per epoch (quick runs; part of the "
+                   "budget)")
+    p.add_argument("--max-steps", type=int, metavar="N", help="at most N optimiser steps in total (the budget, with "
+                   "--epochs); --resume without --epochs/--max-steps keeps the run's budget")
     p.add_argument("--val-batches", type=int, metavar="N", help="cap validation batches per epoch")
     p.add_argument("--read-block", type=int, metavar="K", help="shuffle blocks of K consecutive samples instead of "
                    "single samples: fewer, larger HDF5 reads (default 1 = fully random)")
-    p.add_argument("--workers", dest="num_workers", type=int, metavar="N", help=f"DataLoader workers (default {d.num_workers})")
+    p.add_argument("--workers", dest="num_workers", type=int, metavar="N", help="DataLoader workers (default: 2 "
+                   "with a GPU; on the CPU the cores the training threads leave free, often 0)")
     p.add_argument("--seed", type=int, help=f"seed of torch/numpy/random, batch order and workers (default {d.seed})")
     p.add_argument("--device", help="auto (CUDA if available), cpu, cuda, cuda:N (default auto)")
-    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default: torch's choice); on a CPU "
+    p.add_argument("--threads", type=int, metavar="N", help="torch CPU threads (default: torch's, one per core; the "
+                   "run's first log line states it); on a CPU "
                    "shared with other jobs 1 can be much faster than all cores, whose threads then spin-wait")
     p.add_argument("--no-amp", dest="amp", action="store_const", const=False, help="disable mixed precision on CUDA")
+    p.add_argument("--channels-last", dest="channels_last", action="store_const", const=True,
+                   help="NHWC tensors (default: on the CPU where oneDNN runs them, where they are faster)")
+    p.add_argument("--no-channels-last", dest="channels_last", action="store_const", const=False, help="NCHW tensors")
+    p.add_argument("--cpu-bf16", action="store_const", const=True, help="bfloat16 autocast on a CPU with native bf16 "
+                   "kernels (AVX-512 BF16, AMX): faster, but moves losses by about 1e-3 relative (default off)")
     p.add_argument("--imagenet-norm", action="store_const", const=True, help="ImageNet-normalise RGB (rgbd input)")
     p.add_argument("--no-progress", dest="progress", action="store_const", const=False, help="no tqdm bars")
     p.add_argument("--resume", action="store_true", help="continue --out/last.pt (same run, same batches); "
@@ -104,6 +115,29 @@ def train_config_from_args(args: argparse.Namespace):
     return TrainConfig.from_dict(values)
 
 
+def _keep_stored_budget(config, args: argparse.Namespace):
+    """``--resume`` continues the stored run's budget (``epochs``, ``max_steps``) unless a flag or the config file
+    names a new one: the defaults would otherwise silently re-lay its learning-rate schedule."""
+    from xsection_toolkit.trainer import checkpoint as ckpt_io
+
+    last = Path(config.out) / "last.pt"
+    if not last.is_file():
+        return config  # train() says what is missing
+    given = set(_config_file_keys(args))
+    stored = ckpt_io.load(last)["config"]
+    keep = {k: stored[k] for k in ("epochs", "max_steps") if getattr(args, k, None) is None and k not in given}
+    return dataclasses.replace(config, **keep)
+
+
+def _config_file_keys(args: argparse.Namespace) -> list[str]:
+    """The fields ``--config`` (and ``--preset``) set, if any."""
+    from xsection_toolkit.trainer.train import PRESETS, load_config_file
+
+    values = load_config_file(args.config) if getattr(args, "config", None) else {}
+    preset = getattr(args, "preset", None) or values.get("preset")
+    return [*values, *PRESETS.get(preset, {})] if preset else list(values)
+
+
 def train_run(args: argparse.Namespace) -> int:
     """``xsection train``."""
     from xsection_toolkit.trainer.train import train
@@ -111,6 +145,8 @@ def train_run(args: argparse.Namespace) -> int:
     config = train_config_from_args(args)
     if not config.data and not args.resume:
         raise SystemExit("xsection train: give --data DIR (or 'data' in --config)")
+    if args.resume:
+        config = _keep_stored_budget(config, args)
     summary = train(config, resume=args.resume, overwrite=args.overwrite)
     print(json.dumps({k: v for k, v in summary.items() if k != "val"}, indent=2, default=str))
     return 0

@@ -17,6 +17,13 @@ a learning-rate schedule (``lr_schedule`` cosine or step, with linear warm-up), 
 head (``uncertainty="laplace" | "gaussian"``, trained with the negative log-likelihood; its validation loss is
 then the NLL, and best.pt / early stopping follow it).
 
+Budget: ``max_steps``, ``epochs`` and ``steps_per_epoch`` make one number of optimiser steps, whichever ends first
+(:func:`step_budget`); the learning-rate schedule and its warm-up are laid over it, so its last step has the
+schedule's floor, the progress bars count it, the checkpoint records it and a resumed run keeps it.
+
+Speed on the CPU (:func:`resolve_speed`): torch's threads (one per core, stated in the run's first log line),
+channels_last where oneDNN runs it, and bfloat16 autocast only when asked for and the CPU has native kernels.
+
 Reproducibility: one seed sets torch, numpy and ``random``; the batch order of epoch ``e`` depends only on
 ``(seed, e)`` and DataLoader worker seeds on ``(seed, e)`` too, so ``resume`` from ``last.pt`` (saved at the end
 of each epoch and when ``max_steps`` stops a run, possibly mid-epoch) replays exactly the batches an uninterrupted
@@ -96,11 +103,13 @@ class TrainConfig:
     max_steps: int | None = None                          # stop after this many steps in total (resumable)
     val_batches: int | None = None                        # cap validation batches per epoch
     read_block: int = 1                                   # shuffle blocks of consecutive samples (faster reads)
-    num_workers: int = 2
+    num_workers: int | None = None                        # DataLoader workers; None: 2 on CUDA, spare cores on the CPU
     seed: int = 0
     device: str = "auto"                                  # "auto" (CUDA if available), "cpu", "cuda", "cuda:1"
-    threads: int | None = None                            # torch intra-op CPU threads (None: torch's default)
+    threads: int | None = None                            # torch intra-op CPU threads (None: torch's, one per core)
     amp: bool = True                                      # mixed precision, CUDA only
+    channels_last: bool | None = None                     # NHWC tensors; None: on the CPU where oneDNN runs them
+    cpu_bf16: bool = False                                # bfloat16 autocast on a CPU that has bf16 kernels
     imagenet_norm: bool = False                           # ImageNet-normalise RGB (rgbd)
     progress: bool = True                                 # tqdm bars
 
@@ -123,21 +132,73 @@ class TrainConfig:
         return cls.from_dict(load_config_file(path))
 
 
+def step_budget(config: TrainConfig, batches_per_epoch: int) -> int:
+    """The run's budget: how many optimiser steps it takes, whichever of its limits ends first.
+
+    Parameters
+    ----------
+    config
+        Its ``epochs``, ``steps_per_epoch`` and ``max_steps`` are the limits.
+    batches_per_epoch
+        Batches in one pass over the training split; ``config.steps_per_epoch`` caps it.
+
+    Returns
+    -------
+    int
+        ``min(max_steps, epochs * min(batches_per_epoch, steps_per_epoch))``, the absent limits left out. The
+        learning-rate schedule, warm-up, the loop and the progress bars are all laid over this one number, and
+        the checkpoint records it; early stopping can only end a run sooner.
+    """
+    per_epoch = batches_per_epoch if config.steps_per_epoch is None else min(batches_per_epoch, config.steps_per_epoch)
+    total = config.epochs * max(per_epoch, 0)
+    return max(total if config.max_steps is None else min(total, config.max_steps), 0)
+
+
+def warmup_steps(config: TrainConfig, budget: int) -> int:
+    """Warm-up steps that fit the budget: ``config.warmup_steps``, at most half the budget, so the schedule still
+    has room to decay to its floor by the last step."""
+    return max(min(config.warmup_steps, budget // 2), 0)
+
+
 def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
-    """The learning rate of optimiser step ``step`` (0-based): a pure function of the step, so a resumed run
-    continues the same schedule. ``steps_per_epoch`` sets the schedule's length (``epochs * steps_per_epoch``)."""
+    """The learning rate of optimiser step ``step`` (0-based): a pure function of the step and the budget, so a
+    resumed run with the same budget continues the same schedule.
+
+    Parameters
+    ----------
+    config
+        The schedule's fields, and the limits of :func:`step_budget`.
+    step
+        0-based optimiser step.
+    steps_per_epoch
+        Batches per epoch, as :func:`step_budget` takes them.
+
+    Returns
+    -------
+    float
+        After a linear warm-up (:func:`warmup_steps`), the schedule runs over the rest of the budget and the
+        budget's last step has its floor: ``cosine`` decays to ``lr_min_factor * lr``; ``step`` is the staircase
+        an ``epochs``-long run would climb down (times ``lr_step_gamma`` every ``lr_step_epochs`` epochs), laid
+        over the budget, so its floor is ``lr * lr_step_gamma ** (ceil(epochs / lr_step_epochs) - 1)``;
+        ``constant`` stays at ``lr``. Steps past the budget keep the floor.
+    """
     if config.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"train config: field 'lr_schedule' must be one of {LR_SCHEDULES}, got {config.lr_schedule!r}")
     lr = config.lr
-    if config.warmup_steps and step < config.warmup_steps:
-        return lr * (step + 1) / config.warmup_steps
+    budget = step_budget(config, steps_per_epoch)
+    warmup = warmup_steps(config, budget)
+    if warmup and step < warmup:
+        return lr * (step + 1) / warmup
+    if config.lr_schedule == "constant":
+        return lr
+    # 0 at the first step after warm-up, 1 at the budget's last step (and after it).
+    span = budget - 1 - warmup
+    frac = 1.0 if span <= 0 else min(max(step - warmup, 0) / span, 1.0)
     if config.lr_schedule == "cosine":
-        total = max(config.epochs * steps_per_epoch - config.warmup_steps, 1)
-        frac = min(max(step - config.warmup_steps, 0) / total, 1.0)
         return lr * (config.lr_min_factor + (1 - config.lr_min_factor) * 0.5 * (1 + math.cos(math.pi * frac)))
-    if config.lr_schedule == "step":
-        return lr * config.lr_step_gamma ** (step // max(config.lr_step_epochs * steps_per_epoch, 1))
-    return lr
+    every = max(config.lr_step_epochs, 1)
+    drops = -(-max(config.epochs, 1) // every) - 1
+    return lr * config.lr_step_gamma ** min(int(frac * config.epochs / every), drops)
 
 
 def load_config_file(path: str | os.PathLike) -> dict:
@@ -171,6 +232,74 @@ def seed_everything(seed: int) -> None:
 
 def _amp_enabled(config: TrainConfig, device: torch.device) -> bool:
     return bool(config.amp) and device.type == "cuda"
+
+
+def cpu_bf16_supported() -> bool:
+    """Whether this CPU runs oneDNN's bfloat16 kernels natively (AVX-512 BF16, AMX): elsewhere torch emulates
+    them, slower than float32."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+@dataclass
+class StepSpeed:
+    """How the training step runs, resolved from a config and a device (see :func:`resolve_speed`)."""
+
+    device: torch.device
+    threads: int
+    cpus: int
+    channels_last: bool
+    autocast_dtype: torch.dtype | None                    # None: float32 throughout
+    workers: int                                          # DataLoader worker processes
+
+    def describe(self) -> str:
+        """One line for the start of a run's log."""
+        where = (f"cpu, {self.threads} thread{'s' * (self.threads != 1)} of {self.cpus} CPUs"
+                 if self.device.type == "cpu" else str(self.device))
+        precision = {None: "float32", torch.float16: "float16 autocast",
+                     torch.bfloat16: "bfloat16 autocast"}[self.autocast_dtype]
+        return (f"{where}, {precision}" + (", channels_last" if self.channels_last else "")
+                + f", {self.workers} loader worker{'s' * (self.workers != 1)}")
+
+
+def resolve_speed(config: TrainConfig, device: torch.device) -> StepSpeed:
+    """Threads, memory format and autocast of the training step on ``device``.
+
+    Threads: ``config.threads``, else torch's count (one per core this process may use, unless ``OMP_NUM_THREADS``
+    or an earlier ``torch.set_num_threads`` chose fewer). ``channels_last`` (None) is on for the CPU when oneDNN is
+    there: its NHWC convolutions ran a ResNet-18 step about 1.4x faster than NCHW with the same losses
+    (BENCHMARKS.md); CUDA keeps NCHW. ``cpu_bf16`` is opt-in because bfloat16 moves losses by about 1e-3
+    relative, beyond float32 noise, and is refused (with a warning) on a CPU without native bf16 kernels.
+    Loader workers: ``config.num_workers``, else 2 beside a GPU and on the CPU only the cores the step's threads
+    leave free: a worker on a core the step computes on slowed a ResNet-18 step 1.6x (BENCHMARKS.md), while
+    reading a batch in-process costs about 1 % of the step.
+    """
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    on_cpu = device.type == "cpu"
+    channels_last = (on_cpu and torch.backends.mkldnn.is_available()) if config.channels_last is None \
+        else bool(config.channels_last)
+    dtype = torch.float16 if _amp_enabled(config, device) else None
+    if config.cpu_bf16 and on_cpu:
+        if cpu_bf16_supported():
+            dtype = torch.bfloat16
+        else:
+            warnings.warn("train config: cpu_bf16 asked for, but this CPU has no native bfloat16 kernels "
+                          "(torch.ops.mkldnn._is_mkldnn_bf16_supported() is False); training in float32",
+                          stacklevel=3)
+    threads = torch.get_num_threads()
+    workers = config.num_workers if config.num_workers is not None else (
+        max(cpus - threads, 0) if on_cpu else 2)
+    return StepSpeed(device, threads, cpus, channels_last, dtype, workers)
+
+
+def _budget_words(config: TrainConfig, per_epoch: int) -> str:
+    """The limits a budget came from, for the log: ``min(max_steps 400, 40 epochs x 30 steps)``."""
+    epochs = f"{config.epochs} epoch{'s' * (config.epochs != 1)} x {per_epoch} steps"
+    return f"min(max_steps {config.max_steps}, {epochs})" if config.max_steps is not None else epochs
 
 
 @torch.no_grad()
@@ -245,8 +374,13 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     ``resume=True`` continues ``config.out/last.pt`` with the stored model, optimiser, position and RNG states; the
     stored config is used except for the fields that only say where, how far or how loud to run (``out``,
-    ``epochs``, ``max_steps``, ``num_workers``, ``device``, ``threads``, ``progress``, ``val_batches``), which come from
-    ``config``, and ``data``/``val_data`` when ``config`` gives them (moved folders).
+    ``epochs``, ``max_steps``, ``num_workers``, ``device``, ``threads``, ``progress``, ``val_batches``,
+    ``channels_last``), which come from ``config``, and ``data``/``val_data`` when ``config`` gives them (moved
+    folders).
+
+    The run takes :func:`step_budget` optimiser steps (early stopping may end it sooner); the checkpoint records
+    the budget under ``budget``. A resume with the same ``epochs`` and ``max_steps`` continues the same schedule;
+    raising either lays the schedule of the steps still to come over the new budget (with a warning).
     """
     from tqdm import tqdm
 
@@ -256,7 +390,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     if resume:
         state = ckpt_io.load(last_path)
         stored = TrainConfig.from_dict(state["config"])
-        for key in ("out", "epochs", "max_steps", "num_workers", "device", "threads", "progress", "val_batches"):
+        for key in ("out", "epochs", "max_steps", "num_workers", "device", "threads", "progress", "val_batches",
+                    "channels_last"):
             setattr(stored, key, getattr(config, key))
         # Dataset folders may have moved since: paths given now win, none given keeps the stored ones.
         stored.data = config.data or stored.data
@@ -270,8 +405,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     device = pick_device(config.device)
     amp = _amp_enabled(config, device)
-    if config.threads:
-        torch.set_num_threads(config.threads)
+    speed = resolve_speed(config, device)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed crop-sized inputs: let cuDNN pick its fastest kernels once
     seed_everything(config.seed)
@@ -309,6 +443,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         model.load_state_dict(init["model"])
     config.decoder_channels = list(model.decoder_channels)
     model.to(device)
+    if speed.channels_last:
+        model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
@@ -322,6 +458,16 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         warnings.warn(f"{config.val_data or config.data}: no samples in the 'val' split; validation metrics are "
                       f"NaN and best.pt simply follows last.pt", stacklevel=2)
 
+    # The budget is fixed before the first step: the schedule of step k must not depend on where a run resumed.
+    per_epoch = EpochBatchSampler(len(train_ds), config.batch_size, max_batches=config.steps_per_epoch).num_batches()
+    budget = step_budget(config, per_epoch)
+    warmup = warmup_steps(config, budget)
+    if warmup < config.warmup_steps:
+        warnings.warn(f"train config: warmup_steps {config.warmup_steps} does not fit a budget of {budget} steps; "
+                      f"warming up over {warmup} (half the budget)", stacklevel=2)
+    budget_record = {"steps": budget, "batches_per_epoch": per_epoch, "warmup_steps": warmup, "epochs": config.epochs,
+                     "max_steps": config.max_steps, "steps_per_epoch": config.steps_per_epoch}
+
     epoch, batch_in_epoch, step, best, stale_epochs = 0, 0, 0, math.inf, 0
     weights_source = model.weights_source if not init else f"init_from {config.init_from}"
     if resume:
@@ -333,6 +479,11 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         stale_epochs = state.get("stale_epochs", 0)
         weights_source = state.get("weights_source", "unknown")
         ckpt_io.set_rng_state(state["rng"])
+        before = (state.get("budget") or {}).get("steps")
+        if before is not None and before != budget and (config.lr_schedule != "constant" or warmup):
+            warnings.warn(f"{last_path}: the run's budget changes from {before} to {budget} steps, so the "
+                          f"{config.lr_schedule} learning-rate schedule of the steps still to come is laid over "
+                          f"{budget}", stacklevel=2)
     else:
         baseline = train_ds.mean_object_thickness()
     (out / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
@@ -349,12 +500,15 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 "train_mean_thickness": baseline, "crop_size": list(train_ds.crop_size[::-1]), "depth_scale": DEPTH_SCALE,
                 "scale_unit_px": SCALE_UNIT_PX,
                 "crop_margin": train_ds.crop_margin, "stale_epochs": stale_epochs,
-                "weights_source": weights_source}
+                "weights_source": weights_source, "budget": budget_record}
 
     last_val: dict = {}
     bad_steps = 0
     stopped_early = False
-    while epoch < config.epochs and (config.max_steps is None or step < config.max_steps):
+    budget_epochs = -(-budget // max(per_epoch, 1))
+    print(f"train: {budget} steps ({_budget_words(config, per_epoch)}), {config.lr_schedule} lr {config.lr:g}"
+          + (f" after {warmup} warm-up steps" if warmup else "") + f"; {speed.describe()}", flush=True)
+    while step < budget and epoch < config.epochs:
         if config.early_stopping and stale_epochs >= config.early_stopping:
             stopped_early = True
             break
@@ -362,17 +516,20 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                                     start_batch=batch_in_epoch, max_batches=config.steps_per_epoch,
                                     block=config.read_block)
         train_ds.epoch = epoch  # augmentation draws follow (seed, epoch, indices), as the batch order does
-        loader = make_loader(train_ds, sampler, num_workers=config.num_workers,
+        loader = make_loader(train_ds, sampler, num_workers=speed.workers,
                              seed=config.seed * 100_003 + epoch, pin_memory=device.type == "cuda")
         model.train()
         t0, loss_sum, loss_n = time.time(), 0.0, 0
-        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", leave=False, disable=not config.progress,
-                   initial=batch_in_epoch, total=sampler.num_batches())
+        bar = tqdm(loader, desc=f"epoch {epoch + 1}/{budget_epochs}", leave=False, disable=not config.progress,
+                   initial=batch_in_epoch, total=min(sampler.num_batches(), batch_in_epoch + budget - step))
         for x, t, m in bar:
             x, t, m = (v.to(device, non_blocking=True) for v in (x, t, m))
+            if speed.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
             for group in opt.param_groups:
-                group["lr"] = learning_rate(config, step, sampler.num_batches())
-            with torch.autocast(device.type, dtype=torch.float16, enabled=amp):
+                group["lr"] = learning_rate(config, step, per_epoch)
+            with torch.autocast(device.type, dtype=speed.autocast_dtype or torch.float16,
+                                enabled=speed.autocast_dtype is not None):
                 p, s = model.forward_all(x)
             # The loss itself in float32.
             loss = (nll_loss(p.float(), s.float(), t, m, config.uncertainty) if config.uncertainty
@@ -394,12 +551,12 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 loss_sum += value
                 loss_n += 1
             bar.set_postfix(loss=f"{loss_sum / loss_n:.3g}")
-            if config.max_steps is not None and step >= config.max_steps:
+            if step >= budget:
                 break
         bar.close()
         epoch_done = batch_in_epoch >= sampler.num_batches()
 
-        val_loader = make_loader(val_ds, batch_size=config.batch_size, num_workers=config.num_workers,
+        val_loader = make_loader(val_ds, batch_size=config.batch_size, num_workers=speed.workers,
                                  seed=config.seed) if len(val_ds) else []
         last_val = validate(model, val_loader, device, amp, config.val_batches, config.progress)
         run_seconds += time.time() - t0
@@ -428,5 +585,6 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
             f"abs_rel {r['val_abs_rel']:.4g}  rmse {r['val_rmse']:.4g} m")
 
     return {"out": str(out), "last": str(last_path), "best": str(best_path) if best_path.exists() else None,
-            "step": step, "epoch": epoch, "best_val_loss": best, "val": last_val, "stopped_early": stopped_early,
+            "step": step, "budget_steps": budget, "epoch": epoch, "best_val_loss": best, "val": last_val,
+            "stopped_early": stopped_early,
             "train_mean_thickness": baseline, "seconds": run_seconds}
