@@ -9,7 +9,7 @@ DATASET ?= $(OUT)/dataset
 # (BENCHMARKS.md: processes against threads); WORKERS=N runs N processes.
 WORKERS ?= 1
 
-.PHONY: help setup dataset dataset-clutter dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-fusion-layers bench-clutter-training demo validate preview addon clean
+.PHONY: help setup dataset scenes dataset-clutter dataset-ycbv lint test test-fast mutation-check bench bench-learning bench-fusion-layers bench-clutter-training demo validate preview addon gpu-check clean
 
 help:
 	@echo "make dataset       render the embedded-default dataset into $(OUT)/dataset (validated, with previews)"
@@ -25,8 +25,10 @@ help:
 	@echo "make addon         the Blender extension zip of the GUI panel in $(OUT)/addon (built and validated)"
 	@echo "make bench-learning  render a synthetic set, train DS and RGB-D on the CPU, Table 1 + fusion (long)"
 	@echo "make bench-fusion-layers  cluttered tabletop with a mug and a bowl: DF, first-layer and L-layer fusion"
+	@echo "make scenes        BOP scenes of the embedded default (configs/scenes.yaml) into $(OUT)/scenes"
 	@echo "make dataset-clutter  the embedded default with distractors (configs/clutter.yaml) into $(OUT)/dataset-clutter"
 	@echo "make bench-clutter-training  train with visible vs amodal silhouettes, evaluate on held-out cluttered crops (long)"
+	@echo "make gpu-check     one GPU: Cycles OptiX/CUDA vs CPU, training steps/s, learning, fusion (< 8 min; ARGS=--dry-run)"
 	@echo "make setup         only create $(VENV)"
 
 $(STAMP): pyproject.toml
@@ -45,6 +47,9 @@ dataset: $(STAMP)
 dataset-clutter: $(STAMP)
 	$(BIN)/xsection dataset --config configs/clutter.yaml --out $(OUT)/dataset-clutter --workers $(WORKERS) --preview
 	$(BIN)/xsection validate $(OUT)/dataset-clutter
+
+scenes: $(STAMP)
+	$(BIN)/xsection scenes --config configs/scenes.yaml --out $(OUT)/scenes --workers $(WORKERS)
 
 YCBV_ROOT ?=
 dataset-ycbv: $(STAMP)
@@ -93,6 +98,12 @@ bench-fusion-layers: $(STAMP)
 # Not part of `make bench`: renders a cluttered set and trains two networks (about an hour or more on 2 cores).
 bench-clutter-training: $(STAMP)
 	$(BIN)/python benchmarks/bench_clutter_training.py --out $(OUT)/bench-clutter-training
+
+# One results file for one GPU machine (out/gpu-check/results.json, results.md), under 8 minutes; ARGS=--dry-run
+# runs the same steps at toy size on the CPU (under 3 minutes on 2 cores), ARGS="--budget-s S" bounds the wall time.
+ARGS ?=
+gpu-check: $(STAMP)
+	$(BIN)/python scripts/gpu-check $(ARGS)
 
 clean:
 	rm -rf $(OUT)

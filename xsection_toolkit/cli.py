@@ -99,11 +99,13 @@ COMMANDS = {
     "preview": ("xsection_toolkit.pipelines.dataset_preview:cli", "write a contact sheet and statistics of a dataset"),
     "export": ("xsection_toolkit.pipelines.export:cli", "write a dataset as WebDataset tar shards (.npy per field, .json metadata) for other loaders"),
     "view": ("xsection_toolkit.pipelines.view:cli", "write a PNG per sample (RGB, depth, mask, thickness, ...) with colour bars in mm"),
+    "scenes": ("xsection_toolkit.pipelines.scenes:cli", "render full-frame multi-object scenes on a support plane in the BOP layout (rgb, depth, masks, COCO, thickness)"),
     "tabletop": ("xsection_toolkit.pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
     "train": ("xsection_toolkit.trainer.cli:train", "train the X-Section network on shards"),
     "eval": ("xsection_toolkit.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
     "predict": ("xsection_toolkit.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
     "fuse": ("xsection_toolkit.experiments.fusion_eval:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
+    "reconstruct": ("xsection_toolkit.experiments.reconstruct:reconstruct", "reconstruct a recording's objects (TUM RGB-D or a tabletop sequence) with thickness fusion: mesh, volume, report"),
     "demo": ("xsection_toolkit.experiments.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
 }
 
