@@ -171,41 +171,49 @@ def validate(data: Any, source: str = "<config>") -> None:
         raise ConfigError(f"{source}: {problem}")
 
 
+def read_config_file(path: Path | str) -> dict:
+    """The mapping a YAML or JSON config file holds, strictly parsed (:func:`parse_config_text`), with its
+    relative source paths (``objects.root``, ``background.path``, ...) resolved against the file's folder; not
+    yet validated. Raises :class:`ConfigError` naming the file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from exc
+    try:
+        data = parse_config_text(text, path.suffix in (".yaml", ".yml"))
+        if data is None and path.suffix in (".yaml", ".yml"):
+            data = {}  # an empty YAML file: the defaults
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: cannot parse config: nested too deeply") from None
+    except Exception as exc:
+        raise ConfigError(f"{path}: cannot parse config: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: top level must be a mapping of fields")
+    base = path.parent
+    for section, key in (("objects", "root"), ("objects", "cache_dir"), ("background", "path"), ("background", "root")):
+        if isinstance(data.get(section), dict) and key in data[section]:
+            p = Path(data[section][key]).expanduser()
+            data[section][key] = str(p if p.is_absolute() else base / p)
+    clutter_source = (data.get("clutter") or {}).get("source") if isinstance(data.get("clutter"), dict) else None
+    if isinstance(clutter_source, dict):
+        for key in ("root", "cache_dir"):
+            if key in clutter_source:
+                p = Path(clutter_source[key]).expanduser()
+                clutter_source[key] = str(p if p.is_absolute() else base / p)
+    return data
+
+
 def load_config(path: Path | str | None = None, overrides: dict | None = None) -> dict:
     """The full configuration: DEFAULTS, then the file's keys (YAML or JSON), then ``overrides``."""
     data: dict = {}
     source = "<defaults>"
     if path is not None:
-        path = Path(path)
         source = str(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from exc
-        try:
-            data = parse_config_text(text, path.suffix in (".yaml", ".yml"))
-            if data is None and path.suffix in (".yaml", ".yml"):
-                data = {}  # an empty YAML file: the defaults
-        except ConfigError as exc:
-            raise ConfigError(f"{path}: {exc}") from None
-        except RecursionError:
-            raise ConfigError(f"{path}: cannot parse config: nested too deeply") from None
-        except Exception as exc:
-            raise ConfigError(f"{path}: cannot parse config: {exc}") from exc
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: top level must be a mapping of fields")
+        data = read_config_file(path)
         validate(data, source)
-        base = path.parent
-        for section, key in (("objects", "root"), ("objects", "cache_dir"), ("background", "path"), ("background", "root")):
-            if isinstance(data.get(section), dict) and key in data[section]:
-                p = Path(data[section][key]).expanduser()
-                data[section][key] = str(p if p.is_absolute() else base / p)
-        clutter_source = (data.get("clutter") or {}).get("source") if isinstance(data.get("clutter"), dict) else None
-        if isinstance(clutter_source, dict):
-            for key in ("root", "cache_dir"):
-                if key in clutter_source:
-                    p = Path(clutter_source[key]).expanduser()
-                    clutter_source[key] = str(p if p.is_absolute() else base / p)
     config = merge(DEFAULTS, data)
     if overrides:
         config = merge(config, overrides)

@@ -15,6 +15,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 import numpy as np
 
 from xsection_toolkit.pipelines import compose
+from xsection_toolkit.pipelines.sources import NO_BACKGROUND, load_background_source
 
 #: Fitted frames kept: procedural frames cost about 0.1 s to ray-cast and NYU frames a file read.
 CACHE_FRAMES = 64
@@ -96,3 +97,24 @@ class BackgroundFeed:
         rgb, depth = compose.fit_background(bg.rgb, bg.depth_m, self.width, self.height, self.resize,
                                             where=f"{self.source.name}: {bg.id}: field 'background'")
         return rgb, depth, bg.id
+
+
+def background_feed(config: dict) -> BackgroundFeed | None:
+    """The feed of a dataset config's ``background`` at its ``image`` size (None for ``type: none``), its first
+    frame checked: a frame that does not fit the camera fails here, before any render.
+
+    Procedural rooms are made at the camera's size from the config's seed unless the section says otherwise;
+    ``background.resize`` lets a smaller frame be enlarged.
+    """
+    bg = dict(config["background"])
+    resize = bool(bg.pop("resize", False))
+    if bg["type"] == NO_BACKGROUND:
+        return None
+    width, height = config["image"]["width"], config["image"]["height"]
+    if bg["type"] == "procedural":
+        bg.setdefault("width", width)
+        bg.setdefault("height", height)
+        bg.setdefault("seed", config["seed"])
+    feed = BackgroundFeed(load_background_source(bg), width, height, resize)
+    feed.check()
+    return feed

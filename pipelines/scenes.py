@@ -31,7 +31,7 @@ import numpy as np
 from xsection_toolkit.dataset_spec import bop
 from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec.camera import PinholeCamera, invert_rigid, transform_points
-from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config, merge
+from xsection_toolkit.dataset_spec.config import ConfigError, intrinsics, load_config, merge, read_config_file
 from xsection_toolkit.dataset_spec.files import atomic_write, write_bytes_atomic
 from xsection_toolkit.dataset_spec.scene import SAMPLING_FIELDS, LightSpec, ObjectSpec, RenderSettings, Scene
 from xsection_toolkit.pipelines import compose, engine, plan
@@ -83,27 +83,10 @@ def load_scenes_config(path: Path | str | None = None, overrides: dict | None = 
     Returns the synthetic dataset config (``load_config``) plus its ``scenes`` section. Raises
     :class:`ConfigError` naming the file and the field.
     """
-    import yaml
-
-    data: dict = {}
-    source = "<defaults>"
-    if path is not None:
-        path = Path(path)
-        source = str(path)
-        try:
-            data = yaml.safe_load(path.read_text()) or {}
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read config ({exc.strerror})") from exc
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: cannot parse config: {exc}") from exc
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: top level must be a mapping of fields")
-        # load_config resolves these against the file's folder; the file reaches it as overrides.
-        for section, key in (("objects", "root"), ("objects", "cache_dir"), ("background", "path"),
-                             ("background", "root")):
-            if isinstance(data.get(section), dict) and key in data[section]:
-                p = Path(data[section][key]).expanduser()
-                data[section][key] = str(p if p.is_absolute() else path.parent / p)
+    # The dataset configs' strict reader (duplicate keys and alias bombs refused, paths resolved against the
+    # file's folder); the file then reaches load_config as overrides, past its ``scenes`` section.
+    data = read_config_file(path) if path is not None else {}
+    source = str(path) if path is not None else "<defaults>"
     data = merge(data, overrides or {})
     section = {**SCENES_DEFAULTS, **(data.pop("scenes", None) or {})}
     _check_section(section, source)
@@ -146,9 +129,9 @@ class ScenesJob:
     source = "synthetic"
 
     def __init__(self, config: dict, out: Path | str):
-        from xsection_toolkit.pipelines.background_feed import BackgroundFeed
+        from xsection_toolkit.pipelines.background_feed import background_feed
         from xsection_toolkit.pipelines.objects import REPAIR_DEFAULT, check_models
-        from xsection_toolkit.pipelines.sources import load_background_source, load_object_source
+        from xsection_toolkit.pipelines.sources import load_object_source
 
         self.config, self.out = config, Path(out)
         self.settings = s = config["scenes"]
@@ -169,16 +152,7 @@ class ScenesJob:
         self.config_hash = spec.config_hash(hashed)
         # plan_sample draws view v of scene s as sample s * V + v of one object with every view of the run.
         self._view_config = {**config, "views_per_object": s["num_scenes"] * s["views_per_scene"]}
-        bg = dict(config["background"])
-        resize = bool(bg.pop("resize", False))
-        self.feed = None
-        if bg["type"] != "none":
-            if bg["type"] == "procedural":
-                bg.setdefault("width", self.width)
-                bg.setdefault("height", self.height)
-                bg.setdefault("seed", config["seed"])
-            self.feed = BackgroundFeed(load_background_source(bg), self.width, self.height, resize)
-            self.feed.check()
+        self.feed = background_feed(config)
         self._models_written = False
         self._render_warnings: set[str] = set()
 

@@ -28,7 +28,7 @@ from xsection_toolkit.dataset_spec.scene import (
     Scene,
 )
 from xsection_toolkit.pipelines import engine, plan
-from xsection_toolkit.pipelines.background_feed import BackgroundFeed
+from xsection_toolkit.pipelines.background_feed import background_feed
 from xsection_toolkit.pipelines.clutter import PLANE_COLOR, ClutterPlanner, Placement
 from xsection_toolkit.pipelines.sample import render_sample
 
@@ -77,7 +77,7 @@ class SyntheticDataset:
 
     def __init__(self, config: dict):
         from xsection_toolkit.pipelines.objects import REPAIR_DEFAULT, check_models
-        from xsection_toolkit.pipelines.sources import load_background_source, load_object_source
+        from xsection_toolkit.pipelines.sources import load_object_source
 
         self.config = config
         objects = load_object_source(config["objects"])
@@ -100,16 +100,7 @@ class SyntheticDataset:
         self.placer = ClutterPlanner(config, self.objects, self.K) if self.clutter_config["enabled"] else None
         if self.placer is not None:
             self.warnings = list(self.warnings) + self.placer.warnings
-        bg = dict(config["background"])
-        resize = bool(bg.pop("resize", False))
-        self.feed = None
-        if bg["type"] != "none":
-            if bg["type"] == "procedural":
-                bg.setdefault("width", self.width)
-                bg.setdefault("height", self.height)
-                bg.setdefault("seed", config["seed"])
-            self.feed = BackgroundFeed(load_background_source(bg), self.width, self.height, resize)
-            self.feed.check()  # a frame that does not fit the camera fails here, before any render
+        self.feed = background_feed(config)
 
     @property
     def num_samples(self) -> int:
