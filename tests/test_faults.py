@@ -415,6 +415,14 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _cmdline(pid: int) -> str:
+    """The command line of process ``pid``; "" once it has exited (a child may end between listing and reading)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text()
+    except OSError:
+        return ""
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -442,8 +450,8 @@ def test_workers_die_with_their_killed_parent_and_the_rerun_sweeps_its_temporari
     deadline = time.time() + 120
     workers: list[int] = []
     while time.time() < deadline and parent.poll() is None:
-        workers = [c for c in _children(parent.pid) if "multiprocessing" in Path(f"/proc/{c}/cmdline").read_text()]
-        if len([w for w in workers if "spawn_main" in Path(f"/proc/{w}/cmdline").read_text()]) >= 2:
+        workers = [c for c in _children(parent.pid) if "multiprocessing" in _cmdline(c)]
+        if len([w for w in workers if "spawn_main" in _cmdline(w)]) >= 2:
             break
         time.sleep(0.2)
     assert parent.poll() is None and len(workers) >= 2, "the workers never started"
@@ -493,7 +501,7 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging_and_the_rerun_finishes
         return done
 
     while time.time() < deadline and parent.poll() is None:
-        workers = [c for c in _children(parent.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_text()]
+        workers = [c for c in _children(parent.pid) if "spawn_main" in _cmdline(c)]
         if len(workers) >= 2 and rendered() >= 1:  # both up and rendering: the kill lands mid-run
             break
         time.sleep(0.1)
