@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import platform
 import resource
 import statistics
 import sys
@@ -29,6 +28,9 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import cpu_model  # noqa: E402
 
 from xsection_toolkit.dataset_spec.crop import CROP_SIZE  # noqa: E402
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader  # noqa: E402
@@ -40,16 +42,6 @@ from xsection_toolkit.trainer.toydata import write_toy_dataset  # noqa: E402
 def cpu_seconds() -> float:
     me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def bench_loading(root: Path, inputs: str, workers: int, block: int, passes: int = 2) -> dict:

@@ -45,6 +45,7 @@ HERE = Path(__file__).resolve().parent
 for _p in (str(ROOT), str(HERE)):  # the benchmark modules import each other by file name
     if _p not in sys.path:
         sys.path.insert(0, _p)
+from common import cpu_model  # noqa: E402
 
 SECTIONS = ("render", "training", "learning", "fusion")
 RENDER_DEVICES = ("cpu", "cuda", "optix")
@@ -127,16 +128,6 @@ def run_group(cmd: list[str], timeout_s: float) -> tuple[int | None, str, str]:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
         return None, out, err
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def machine() -> dict:
