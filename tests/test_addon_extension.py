@@ -68,10 +68,15 @@ def test_installed_from_disk_the_addon_renders_a_dataset(addon_zip, tmp_path):
         s.config, s.out_dir, s.preview = {str(cfg)!r}, {str(out)!r}, False
         assert bpy.ops.xsection.render_dataset() == {{"FINISHED"}}
         panel = sys.modules[name]
+        job = panel.scene_job(bpy.context.scene)
+        bpy.ops.wm.read_homefile()  # File > New: the installed add-on keeps following its run
+        assert panel.on_load_post in bpy.app.handlers.load_post and panel.scene_job(bpy.context.scene) is job
         deadline = time.time() + 240
-        while panel.poll_job(s.out_dir, s) is not None and time.time() < deadline:
+        while not job.ended and time.time() < deadline:
+            assert bpy.app.timers.is_registered(panel.poll_jobs)
+            panel.poll_jobs()
             time.sleep(0.2)
-        print("STATUS", s.status)
+        print("STATUS", panel.scene_job(bpy.context.scene).status)
     """)
     env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender-user")}
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=400, env=env,

@@ -7,6 +7,13 @@ engine writes into the output folder (``OUT/progress/total.json``). The child's 
 ``OUT/panel.log``, never to a pipe, so a long, chatty job cannot block on a full pipe. The child gets its own
 process group, and Cancel ends the whole group (the CLI, its worker processes, their Blender sessions).
 
+A run's state (its process, status, progress) lives in a module-level registry keyed by a job id, never in
+Blender data: Undo and File > New / Open free and replace the scenes, and a timer that kept a pointer into one
+would write into freed memory. One module-level timer (persistent, and registered again by a persistent
+``load_post`` handler) follows every running job; the panel shows the job of its scene's output folder, else the
+newest job, so a run started before a file load still reports its result. Relative paths (``//`` or plain) count
+from the .blend file's folder, or the current folder while the file is unsaved, and reach the child absolute.
+
 This add-on imports nothing of the toolkit: Blender's Python and the toolkit's environment are separate.
 """
 
@@ -19,13 +26,16 @@ import signal
 import subprocess
 import tempfile
 import time
+import uuid
 from pathlib import Path
 
 LOG_NAME = "panel.log"
 PROGRESS_TOTAL = Path("progress") / "total.json"  # written by the CLI (pipelines/progress.py)
 CHECK_TIMEOUT_S = 20.0
 CANCEL_GRACE_S = 5.0
-_jobs: dict = {}  # output folder -> Job
+POLL_INTERVAL_S = 0.5
+KEEP_ENDED = 8  # ended jobs kept for the panel to show
+_jobs: dict = {}  # job id -> Job, oldest first; the only home of a run's state (see the module docstring)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -97,6 +107,22 @@ def default_out_dir(blend_path: str = "") -> str:
     return str(Path.home() / "xsection" / "dataset")
 
 
+def resolve_path(path: str, blend_path: str = "", cwd: str = "") -> str:
+    """An absolute, normalised ``path`` that means the same from any folder (the child runs in the output folder).
+
+    ``//`` (Blender's relative-to-the-file prefix, as ``bpy.path.abspath`` reads it) and any other relative path
+    count from the folder of the .blend file ``blend_path``, or from ``cwd`` (default: the current folder) while
+    the file is unsaved; ``~`` is the home folder.
+    """
+    if path.startswith("//"):
+        path = path[2:]
+    path = os.path.expanduser(path)
+    if not os.path.isabs(path):
+        base = os.path.dirname(os.path.abspath(blend_path)) if blend_path else (cwd or os.getcwd())
+        path = os.path.join(base, path)
+    return os.path.normpath(path)
+
+
 def build_command(python: str, config: str, out: str, workers: int, preview: bool, shards: str = "") -> list[str]:
     """The CLI invocation the panel runs (also what a user would type); an empty config is the embedded default."""
     cmd = [python, "-m", "xsection_toolkit", "dataset", "--out", out, "--workers", str(max(1, workers)), "--quiet"]
@@ -150,28 +176,71 @@ def log_tail(path: Path, lines: int = 1, max_bytes: int = 8192) -> list[str]:
 
 
 class Job:
-    """One child CLI process in its own session (process group), its output in ``OUT/panel.log``."""
+    """One run of the CLI and all the panel shows of it: a child in its own session (process group) with its
+    output in ``OUT/panel.log``, and its ``status``, ``progress`` (0-1), ``progress_text`` and ``last_error``.
+
+    Made by :func:`launch`, which keeps it in the registry under ``id``. ``ended`` once the child has exited
+    (``returncode``) or when it could not start (``proc`` None, the reason in ``status``).
+    """
 
     def __init__(self, cmd: list[str], out: str):
-        self.cmd, self.out = cmd, out
-        Path(out).mkdir(parents=True, exist_ok=True)
-        # A stale aggregate from an earlier run must not show as this run's progress.
-        (Path(out) / PROGRESS_TOTAL).unlink(missing_ok=True)
+        self.id = uuid.uuid4().hex[:12]
+        self.cmd, self.out = list(cmd), out
         self.log_path = Path(out) / LOG_NAME
+        self.proc: subprocess.Popen | None = None
+        self.pgid = 0
+        self.cancelled = self.ended = False
+        self.returncode: int | None = None
+        self.status, self.progress, self.progress_text, self.last_error = "started", 0.0, "starting", ""
+
+    def start(self) -> None:
+        """Start the child; OSError (the output folder cannot be made or written) leaves nothing running."""
+        Path(self.out).mkdir(parents=True, exist_ok=True)
+        # A stale aggregate from an earlier run must not show as this run's progress.
+        (Path(self.out) / PROGRESS_TOTAL).unlink(missing_ok=True)
         with open(self.log_path, "wb") as log:
-            log.write((shlex.join(cmd) + "\n").encode())
+            log.write((shlex.join(self.cmd) + "\n").encode())
             log.flush()
-            self.proc = subprocess.Popen(cmd, cwd=out, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                         start_new_session=True)
+            self.proc = subprocess.Popen(self.cmd, cwd=self.out, stdin=subprocess.DEVNULL, stdout=log,
+                                         stderr=subprocess.STDOUT, start_new_session=True)
         self.pgid = self.proc.pid  # a new session's leader: its pid is the group id
-        self.cancelled = False
+
+    def fail(self, message: str) -> None:
+        """End a job that never ran, with ``message`` as its status."""
+        self.ended, self.status = True, f"failed: {message}"
 
     def poll(self) -> int | None:
-        """The child's exit code, or None while it runs."""
-        return self.proc.poll()
+        """The child's exit code, or None while it runs (or never started)."""
+        return self.proc.poll() if self.proc is not None else self.returncode
+
+    def update(self) -> bool:
+        """Read the child's exit code and the progress files into the status; True once the job has ended."""
+        if self.ended:
+            return True
+        code = self.proc.poll()
+        total = read_total(self.out)
+        self.progress, self.progress_text = progress_text(total)
+        self.last_error = (total or {}).get("last_error") or ""
+        if code is None:
+            self.status = "running"
+            return False
+        self.ended, self.returncode = True, code
+        if code == 0:
+            self.progress = 1.0
+            self.status = f"done: {(total or {}).get('samples', 0)} samples rendered; log in {self.log_path}"
+        elif self.cancelled:
+            self.status = "cancelled (complete shards are kept; Render again finishes the rest)"
+        else:
+            last = log_tail(self.log_path)
+            self.status = f"failed (exit {code}): {last[0] + '; ' if last else ''}log in {self.log_path}"
+        # The console hears of the end even when no panel is open to show it.
+        print(f"X-Section dataset {self.out}: {self.status}", flush=True)
+        return True
 
     def group_alive(self) -> bool:
         """Whether any process of the job's group still runs (zombies waiting for their reaper do not count)."""
+        if self.proc is None:
+            return False
         proc_root = Path("/proc")
         if proc_root.is_dir():
             for stat in proc_root.glob("[0-9]*/stat"):
@@ -202,6 +271,8 @@ class Job:
 
     def cancel(self, grace_s: float = CANCEL_GRACE_S) -> None:
         """SIGTERM to the whole group, SIGKILL to whatever is left after ``grace_s``; reaps the child."""
+        if self.proc is None:
+            return
         self.cancelled = True
         for sig in (signal.SIGTERM, signal.SIGKILL):
             try:
@@ -213,57 +284,104 @@ class Job:
         self.proc.poll()
 
 
+def job_for(out: str) -> Job | None:
+    """The newest job of output folder ``out`` (an absolute path, as :func:`resolve_path` gives), or None."""
+    for job in reversed(_jobs.values()):
+        if job.out == out:
+            return job
+    return None
+
+
+def shown_job(out: str) -> Job | None:
+    """The job the panel shows for a scene whose output folder is ``out``: that folder's newest job, else the
+    newest job of all (a run started before Undo or a file load changed the scene's settings)."""
+    return job_for(out) or (next(reversed(_jobs.values())) if _jobs else None)
+
+
+def running() -> list[Job]:
+    """The jobs that have not ended yet."""
+    return [job for job in _jobs.values() if not job.ended]
+
+
 def _redraw() -> None:
     import bpy
 
-    for window in getattr(bpy.context.window_manager, "windows", []):
+    # Looked up afresh on every call: a window manager kept from before a file load is freed memory.
+    wm = getattr(bpy.context, "window_manager", None)
+    for window in (wm.windows if wm is not None else []):
         screen = window.screen
         for area in (screen.areas if screen else []):
             if area.type == "VIEW_3D":
                 area.tag_redraw()
 
 
-def poll_job(key: str, settings) -> float | None:
-    """Timer callback: update the status and the bar, redraw; returns the next interval, or None once ended."""
-    job = _jobs.get(key)
-    if job is None:
-        return None
-    code = job.poll()
-    total = read_total(job.out)
-    settings.progress, settings.progress_text = progress_text(total)
-    settings.last_error = (total or {}).get("last_error") or ""
-    if code is None:
-        settings.status = "running"
-        _redraw()
-        return 0.5
-    _jobs.pop(key, None)
-    if code == 0:
-        settings.progress = 1.0
-        settings.status = f"done: {(total or {}).get('samples', 0)} samples rendered; log in {job.log_path}"
-    elif job.cancelled:
-        settings.status = "cancelled (complete shards are kept; Render again finishes the rest)"
-    else:
-        last = log_tail(job.log_path)
-        settings.status = f"failed (exit {code}): {last[0] if last else 'see ' + str(job.log_path)}"
+def poll_jobs() -> float | None:
+    """The timer callback: update every running job, redraw; the next interval, or None once none runs.
+
+    It holds no Blender data between calls, so it is safe after Undo and file loads.
+    """
+    for job in running():
+        job.update()
     _redraw()
-    return None
+    return POLL_INTERVAL_S if running() else None
 
 
-def launch(cmd: list[str], out: str, settings) -> "Job":
-    """Start ``cmd`` for output folder ``out`` and follow it with a timer (the panel's Render button)."""
+def ensure_timer() -> None:
+    """Register :func:`poll_jobs` as a timer while any job runs, unless it is registered already."""
     import bpy
 
+    if running() and not bpy.app.timers.is_registered(poll_jobs):
+        bpy.app.timers.register(poll_jobs, first_interval=POLL_INTERVAL_S, persistent=True)
+
+
+def on_load_post(*_args) -> None:
+    """``load_post`` handler (made persistent by :func:`register`): follow running jobs in the newly loaded file.
+
+    The timer is persistent too; this also covers a timer that was dropped (a Blender that drops timers on
+    load, or an add-on that cleared them).
+    """
+    ensure_timer()
+    _redraw()
+
+
+def _prune() -> None:
+    ended = [key for key, job in _jobs.items() if job.ended]
+    for key in ended[:max(len(ended) - KEEP_ENDED, 0)]:
+        del _jobs[key]
+
+
+def launch(cmd: list[str], out: str) -> Job:
+    """Start ``cmd`` for output folder ``out`` and follow it with the timer (the panel's Render button).
+
+    The job is in the registry either way; when the folder cannot be made or written it has ended with a
+    ``status`` naming the folder and the reason, and ``proc`` is None.
+    """
     job = Job(cmd, out)
-    _jobs[out] = job
-    settings.status, settings.progress, settings.progress_text, settings.last_error = "started", 0.0, "starting", ""
-    bpy.app.timers.register(lambda: poll_job(out, settings), first_interval=0.5)
+    _jobs[job.id] = job
+    try:
+        job.start()
+    except OSError as exc:
+        where = "" if exc.filename in (None, out) else f" ({exc.filename})"
+        job.fail(f"cannot write the output folder {out}{where}: {exc.strerror or exc}")
+    _prune()
+    if not job.ended:
+        ensure_timer()
     return job
 
 
-def cancel(out: str, grace_s: float = CANCEL_GRACE_S) -> bool:
-    """Cancel the job of ``out``; False if none runs. The timer reports it as cancelled."""
-    job = _jobs.get(out)
-    if job is None or job.poll() is not None:
+def record_failure(out: str, message: str) -> Job:
+    """An ended job that never ran, so the panel shows why Render refused (``status`` is ``failed: message``)."""
+    job = Job([], out)
+    job.fail(message)
+    _jobs[job.id] = job
+    _prune()
+    return job
+
+
+def cancel(job_id: str, grace_s: float = CANCEL_GRACE_S) -> bool:
+    """Cancel the job ``job_id``; False if it is unknown or not running. The timer reports it as cancelled."""
+    job = _jobs.get(job_id)
+    if job is None or job.proc is None or job.poll() is not None:
         return False
     job.cancel(grace_s)
     return True
@@ -289,8 +407,21 @@ def toolkit_python(context) -> str:
     return detect_python(prefs.repo if prefs is not None else "")
 
 
+def scene_out_dir(scene) -> str:
+    """The absolute output folder of ``scene``'s settings (empty: :func:`default_out_dir`)."""
+    import bpy
+
+    s = scene.xsection
+    return resolve_path(bpy.path.abspath(s.out_dir), bpy.data.filepath) if s.out_dir else default_out_dir(bpy.data.filepath)
+
+
+def scene_job(scene) -> Job | None:
+    """The job the panel shows for ``scene`` (see :func:`shown_job`)."""
+    return shown_job(scene_out_dir(scene))
+
+
 def register() -> None:
-    """Register the preferences, the scene settings, the operators and the panel with Blender."""
+    """Register the preferences, the scene settings, the operators, the panel, and the ``load_post`` handler."""
     import bpy
 
     def _check_on_edit(self, context):
@@ -316,22 +447,23 @@ def register() -> None:
             if self.check_message:
                 col.label(text=self.check_message, icon="CHECKMARK" if self.check_message == "ok" else "ERROR")
 
+    # Blender 4.5+ warns when a "//" path is set on a path property that does not declare it; 4.2 lacks the flag.
+    rel = {"PATH_SUPPORTS_BLEND_RELATIVE"} if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties \
+        else set()
+
+    # Only the user's inputs live in the scene; a run's state is in the module's registry (module docstring).
     class XSectionSettings(bpy.types.PropertyGroup):
-        config: bpy.props.StringProperty(name="Config", subtype="FILE_PATH",
-                                         description="dataset config YAML (empty: the embedded default)")
-        out_dir: bpy.props.StringProperty(name="Output", subtype="DIR_PATH",
-                                          description="dataset folder (empty: next to the .blend file, else ~/xsection/dataset)")
+        config: bpy.props.StringProperty(
+            name="Config", subtype="FILE_PATH", options=rel,
+            description="dataset config YAML (empty: the embedded default); relative paths count from the .blend "
+                        "file's folder, or the current folder while the file is unsaved")
+        out_dir: bpy.props.StringProperty(
+            name="Output", subtype="DIR_PATH", options=rel,
+            description="dataset folder (empty: next to the .blend file, else ~/xsection/dataset); relative paths "
+                        "count from the .blend file's folder, or the current folder while the file is unsaved")
         workers: bpy.props.IntProperty(name="Workers", default=1, min=1, max=64)
         shards: bpy.props.StringProperty(name="Shards", description="space-separated shard indices (empty: all)")
         preview: bpy.props.BoolProperty(name="Contact sheet", default=True)
-        status: bpy.props.StringProperty(name="Status", default="idle")
-        progress: bpy.props.FloatProperty(name="Progress", default=0.0, min=0.0, max=1.0)
-        progress_text: bpy.props.StringProperty(name="Progress text", default="")
-        last_error: bpy.props.StringProperty(name="Last error", default="")
-
-    def out_dir_of(context) -> str:
-        s = context.scene.xsection
-        return bpy.path.abspath(s.out_dir) if s.out_dir else default_out_dir(bpy.data.filepath)
 
     class XSECTION_OT_check_python(bpy.types.Operator):
         """Check that the toolkit's Python can import xsection_toolkit"""
@@ -357,22 +489,30 @@ def register() -> None:
         bl_idname = "xsection.render_dataset"
         bl_label = "Render dataset"
 
+        def refuse(self, out: str, problem: str):
+            record_failure(out, problem)
+            self.report({"ERROR"}, problem)
+            return {"CANCELLED"}
+
         def execute(self, context):
             s = context.scene.xsection
-            out = out_dir_of(context)
-            if out in _jobs and _jobs[out].poll() is None:
-                self.report({"WARNING"}, "a job for this output folder is still running")
+            out = scene_out_dir(context.scene)
+            job = job_for(out)
+            if job is not None and not job.update():  # update: a child that just exited no longer blocks
+                self.report({"WARNING"}, f"a job for {out} is still running")
                 return {"CANCELLED"}
+            config = resolve_path(bpy.path.abspath(s.config), bpy.data.filepath) if s.config else ""
+            if config and not Path(config).is_file():
+                return self.refuse(out, f"config file {config} not found")
             python = bpy.path.abspath(toolkit_python(context))
             problem = check_python(python)
             if problem:
-                s.status = problem
-                self.report({"ERROR"}, problem)
+                return self.refuse(out, problem)
+            job = launch(build_command(python, config, out, s.workers, s.preview, s.shards), out)
+            if job.proc is None:
+                self.report({"ERROR"}, job.status)
                 return {"CANCELLED"}
-            cmd = build_command(python, bpy.path.abspath(s.config) if s.config else "", out, s.workers, s.preview,
-                                s.shards)
-            launch(cmd, out, s)
-            self.report({"INFO"}, "started: " + shlex.join(cmd))
+            self.report({"INFO"}, "started: " + shlex.join(job.cmd))
             return {"FINISHED"}
 
     class XSECTION_OT_cancel(bpy.types.Operator):
@@ -382,8 +522,9 @@ def register() -> None:
         bl_label = "Cancel"
 
         def execute(self, context):
-            if not cancel(out_dir_of(context)):
-                self.report({"INFO"}, "no job is running for this output folder")
+            job = scene_job(context.scene)
+            if job is None or not cancel(job.id):
+                self.report({"INFO"}, "no job is running")
                 return {"CANCELLED"}
             return {"FINISHED"}
 
@@ -395,20 +536,26 @@ def register() -> None:
 
         def draw(self, context):
             s = context.scene.xsection
+            out = scene_out_dir(context.scene)
             col = self.layout.column()
             for name in ("config", "out_dir", "workers", "shards", "preview"):
                 col.prop(s, name)
             if not s.out_dir:
-                col.label(text=f"output: {out_dir_of(context)}")
+                col.label(text=f"output: {out}")
             row = col.row()
             row.operator(XSECTION_OT_render_dataset.bl_idname)
             row.operator(XSECTION_OT_cancel.bl_idname)
-            running = out_dir_of(context) in _jobs
-            if running or s.progress > 0:
-                col.progress(factor=s.progress, text=s.progress_text or "starting", type="BAR")
-            col.label(text=s.status)
-            if s.last_error:
-                col.label(text=s.last_error, icon="ERROR")
+            job = shown_job(out)
+            if job is None:
+                col.label(text="idle")
+                return
+            if job.out != out:
+                col.label(text=f"run of {job.out}:")
+            if job.proc is not None:
+                col.progress(factor=job.progress, text=job.progress_text or "starting", type="BAR")
+            col.label(text=job.status, icon="ERROR" if job.status.startswith("failed") else "NONE")
+            if job.last_error:
+                col.label(text=job.last_error, icon="ERROR")
 
     global _classes
     _classes = (XSectionPreferences, XSectionSettings, XSECTION_OT_check_python, XSECTION_OT_render_dataset,
@@ -416,16 +563,21 @@ def register() -> None:
     for cls in _classes:
         bpy.utils.register_class(cls)
     bpy.types.Scene.xsection = bpy.props.PointerProperty(type=XSectionSettings)
+    if on_load_post not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(bpy.app.handlers.persistent(on_load_post))
 
 
 def unregister() -> None:
     """Cancel running jobs and unregister everything :func:`register` registered."""
     import bpy
 
-    for job in list(_jobs.values()):
-        if job.poll() is None:
-            job.cancel()
+    for job in running():
+        job.cancel()
     _jobs.clear()
+    if bpy.app.timers.is_registered(poll_jobs):
+        bpy.app.timers.unregister(poll_jobs)
+    while on_load_post in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(on_load_post)
     del bpy.types.Scene.xsection
     for cls in reversed(_classes):
         bpy.utils.unregister_class(cls)
