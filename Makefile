@@ -49,7 +49,8 @@ dataset-clutter: $(STAMP)
 	$(BIN)/xsection validate $(OUT)/dataset-clutter
 
 scenes: $(STAMP)
-	$(BIN)/xsection scenes --config configs/scenes.yaml --out $(OUT)/scenes --workers $(WORKERS)
+	$(BIN)/xsection scenes --config configs/scenes.yaml --out $(OUT)/scenes --workers $(WORKERS) --preview
+	$(BIN)/xsection validate $(OUT)/scenes
 
 YCBV_ROOT ?=
 dataset-ycbv: $(STAMP)

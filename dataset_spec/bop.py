@@ -19,6 +19,12 @@ Layout (``DIR`` the output folder, ``<split>`` the config's ``scenes.split``, id
         thickness/<im_id>.png            (H, W) uint16, thickness_mm = value * thickness_scale
         back_depth/<im_id>.png           (H, W) uint16, back_depth_mm = value * back_depth_scale: where the ray
                                          leaves the first object it enters (depth + thickness)
+        layers/<im_id>_<l>_in.png        with ``render.layers: L`` > 1 only, l = 0 .. L - 1 (six digits):
+        layers/<im_id>_<l>_out.png       (H, W) uint16, mm = value * layers_scale: the l-th solid interval
+                                         (entry, exit planar z) along the pixel's ray through all matter
+                                         (every object and the support plane's 2 cm slab), 0 where the ray has
+                                         fewer than l + 1 intervals; scene_camera.json then also holds
+                                         ``num_layers`` (L) and ``layers_scale``
 
 Conventions (the same as ``camera.py``'s, in BOP's units): OpenCV camera axes, pixel centres at integer
 coordinates; ``cam_R_m2c``, ``cam_t_m2c`` map a model point ``x`` (mm) to the camera frame,
@@ -30,10 +36,17 @@ contains ``mask_visib``. ``px_count_all`` counts the amodal mask's pixels in the
 visible ones, ``px_count_valid`` the visible ones with depth, and ``visib_fract = px_count_visib /
 px_count_all`` (0 when the object lies outside the frame). An empty box is ``[-1, -1, -1, -1]``.
 
-The extras (``thickness/``, ``back_depth/``) hold values on the pixels of annotated objects (``scene_gt``) only;
-0 elsewhere (the support plane and the background). Their scale is ``EXTRA_SCALE_MM`` (0.05 mm per unit unless
+The extras (``thickness/``, ``back_depth/``, ``layers/``) hold values on the pixels of annotated objects
+(``scene_gt``: the union of the visible masks) only; 0 elsewhere (the support plane and the background). Their scale is ``EXTRA_SCALE_MM`` (0.05 mm per unit unless
 the config says otherwise): the rounding error is at most half a unit, 0.025 mm, so a value round-trips within
-0.1 mm, up to 65535 units (3.27675 m at 0.05 mm).
+0.1 mm, up to 65535 units (3.27675 m at 0.05 mm). The layers share that scale (``layers_scale``). On every
+object pixel with a back depth, layer 0 is the object's own interval: its entry equals the depth and its exit
+the back depth to within the PNGs' rounding (:data:`LAYER0_TOLERANCE_UNITS`), since objects never interpenetrate
+and rest a little (0.1 mm) above the plane; later intervals are ordered
+(entry <= exit <= next entry), with zeros only after the last one.
+
+Layout version (the manifest's ``layout_version``, :data:`LAYOUT_VERSION`): 2 adds ``layers/`` and its
+``scene_camera.json`` keys; a folder of version 1 (no key) has none, and reads and validates as before.
 
 Sixteen-bit range rule: a value that does not fit in 16 bits at its scale is **refused**
 (:class:`BopError`, naming the image and the scale that would hold it) for the depth of a rendered surface and
@@ -70,7 +83,14 @@ SCENE_GT = "scene_gt.json"
 SCENE_GT_INFO = "scene_gt_info.json"
 SCENE_GT_COCO = "scene_gt_coco.json"
 RGB_DIR, DEPTH_DIR, MASK_DIR, MASK_VISIB_DIR = "rgb", "depth", "mask", "mask_visib"
-THICKNESS_DIR, BACK_DEPTH_DIR = "thickness", "back_depth"
+THICKNESS_DIR, BACK_DEPTH_DIR, LAYERS_DIR = "thickness", "back_depth", "layers"
+#: Version of this layout, the manifest's ``layout_version`` (2: ``layers/``).
+LAYOUT_VERSION = 2
+#: ``num_layers`` a reader accepts (each layer is two full-frame images).
+MAX_LAYERS = 64
+#: Layer 0 against depth / back depth: at most this many PNG units of the coarser of the two scales apart (each
+#: value is rounded to half a unit of its own scale).
+LAYER0_TOLERANCE_UNITS = 1.0
 #: The per-image folders of a scene, in the order they are written.
 IMAGE_DIRS = (RGB_DIR, DEPTH_DIR, MASK_DIR, MASK_VISIB_DIR, THICKNESS_DIR, BACK_DEPTH_DIR)
 EMPTY_BOX = [-1, -1, -1, -1]
@@ -93,6 +113,13 @@ def image_name(im_id: int) -> str:
 def mask_name(im_id: int, gt_idx: int) -> str:
     """``<im_id:06d>_<gt_idx:06d>.png``, the name of an object's mask in ``mask/`` and ``mask_visib/``."""
     return f"{int(im_id):06d}_{int(gt_idx):06d}.png"
+
+
+def layer_name(im_id: int, layer: int, end: str) -> str:
+    """``<im_id:06d>_<layer:06d>_<end>.png`` (``end`` ``"in"`` or ``"out"``), a file of ``layers/``."""
+    if end not in ("in", "out"):
+        raise ValueError(f"layer end {end!r}: 'in' or 'out'")
+    return f"{int(im_id):06d}_{int(layer):06d}_{end}.png"
 
 
 def model_path(root: Path | str, obj_id: int) -> Path:
@@ -120,16 +147,30 @@ def to_uint16(values_mm: np.ndarray, scale_mm: float, where: str, clip_to_zero: 
 
 
 def camera_record(K: np.ndarray, world_from_camera: np.ndarray, depth_scale_mm: float,
-                  extra_scale_mm: float) -> dict:
+                  extra_scale_mm: float, num_layers: int = 1) -> dict:
     """The ``scene_camera.json`` entry of an image.
 
-    K : (3, 3) float64 px; world_from_camera : (4, 4) float64 rigid, metres; scales in mm per PNG unit.
+    K : (3, 3) float64 px; world_from_camera : (4, 4) float64 rigid, metres; scales in mm per PNG unit;
+    num_layers : L of ``layers/`` (1: no layers, and no layer keys).
     """
     cam_from_world = invert_rigid(world_from_camera, "world_from_camera")
-    return {"cam_K": np.asarray(K, dtype=np.float64).reshape(9).tolist(), "depth_scale": float(depth_scale_mm),
-            "cam_R_w2c": cam_from_world[:3, :3].reshape(9).tolist(),
-            "cam_t_w2c": (cam_from_world[:3, 3] * 1000.0).tolist(),
-            "thickness_scale": float(extra_scale_mm), "back_depth_scale": float(extra_scale_mm)}
+    record = {"cam_K": np.asarray(K, dtype=np.float64).reshape(9).tolist(), "depth_scale": float(depth_scale_mm),
+              "cam_R_w2c": cam_from_world[:3, :3].reshape(9).tolist(),
+              "cam_t_w2c": (cam_from_world[:3, 3] * 1000.0).tolist(),
+              "thickness_scale": float(extra_scale_mm), "back_depth_scale": float(extra_scale_mm)}
+    if num_layers > 1:
+        record.update(num_layers=int(num_layers), layers_scale=float(extra_scale_mm))
+    return record
+
+
+def layer_images(im_id: int, layers_mm: np.ndarray, scale_mm: float, where: str) -> dict[str, np.ndarray]:
+    """The ``layers/`` PNGs of one image: relative path -> (H, W) uint16, from ``layers_mm`` (L, 2, H, W) mm
+    (entry, exit per layer; 0 = no interval), by :func:`to_uint16` (a value that overflows is refused)."""
+    out = {}
+    for k, pair in enumerate(np.asarray(layers_mm)):
+        for end, values in zip(("in", "out"), pair):
+            out[f"{LAYERS_DIR}/{layer_name(im_id, k, end)}"] = to_uint16(values, scale_mm, f"{where}: layer {k} {end}")
+    return out
 
 
 def gt_record(camera_from_model: np.ndarray, obj_id: int) -> dict:
@@ -250,6 +291,43 @@ class BopImage:
         scale = self.camera.get(f"{name}_scale", EXTRA_SCALE_MM)
         return _read_png(self.folder / name / image_name(self.im_id)).astype(np.float64) * scale
 
+    @property
+    def num_layers(self) -> int:
+        """L of the image's ``layers/`` (``scene_camera.json``'s ``num_layers``); 0 when it has none.
+
+        Raises :class:`BopError` naming the file and the field for a value that is not an integer in
+        2 .. :data:`MAX_LAYERS`."""
+        n = self.camera.get("num_layers")
+        if n is None:
+            return 0
+        if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= MAX_LAYERS:
+            raise BopError(f"{self.folder / SCENE_CAMERA}: image {self.im_id}: field 'num_layers': {n!r} is not an "
+                           f"integer in 2..{MAX_LAYERS}")
+        return n
+
+    def layers_mm(self) -> np.ndarray | None:
+        """(L, 2, H, W) float64 mm: (entry, exit) planar z of each solid interval, 0 = none; None without layers.
+
+        Raises :class:`BopError` for a missing or unreadable layer image, one of another size than the depth
+        image, or a ``layers_scale`` that is not a positive number."""
+        n = self.num_layers
+        if not n:
+            return None
+        scale = self.camera.get("layers_scale")
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale < 1e3:
+            raise BopError(f"{self.folder / SCENE_CAMERA}: image {self.im_id}: field 'layers_scale': {scale!r} is "
+                           f"not a positive number (mm per unit)")
+        shape = _read_png(self.folder / DEPTH_DIR / image_name(self.im_id)).shape
+        out = np.zeros((n, 2, *shape), np.float64)
+        for k in range(n):
+            for e, end in enumerate(("in", "out")):
+                path = self.folder / LAYERS_DIR / layer_name(self.im_id, k, end)
+                png = _read_png(path)
+                if png.shape != shape or png.dtype != np.uint16:
+                    raise BopError(f"{path}: {png.dtype} {png.shape}, expected uint16 {shape} (the depth image's)")
+                out[k, e] = png * float(scale)
+        return out
+
 
 def _read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     image = cv2.imread(str(path), flags) if path.is_file() else None  # no OpenCV warning for a missing file
@@ -320,13 +398,64 @@ def check_scene(folder: Path | str) -> list[str]:
         for k, info in enumerate(im.info):
             if info.get("px_count_visib") != int(visib[k].sum()) or info.get("px_count_all") != int(amodal[k].sum()):
                 problems.append(f"{where}: object {k}: pixel counts differ from its masks")
+        try:
+            problems += layer_problems(im, visib.any(axis=0) if visib.size else None)
+        except BopError as exc:
+            problems.append(str(exc))
+    return problems
+
+
+def layer_problems(im: BopImage, on_objects: np.ndarray | None = None) -> list[str]:
+    """Problems of an image's ``layers/`` (empty: none, or no layers): every interval has entry <= exit and a
+    positive entry, intervals follow each other in order (exit <= next entry) with zeros only after the last,
+    nothing lies outside the objects' pixels ``on_objects`` (H, W) bool (the union of the visible masks), and on
+    every pixel with a back depth layer 0 is the depth and the back depth (:data:`LAYER0_TOLERANCE_UNITS`)."""
+    layers = im.layers_mm()
+    if layers is None:
+        return []
+    where = f"{im.folder / LAYERS_DIR}: image {im.im_id}"
+    entry, exit_ = layers[:, 0], layers[:, 1]  # (L, H, W) mm
+    present = (entry > 0) | (exit_ > 0)
+    problems = []
+    bad = present & ((entry > exit_) | (entry <= 0))
+    if bad.any():
+        problems.append(f"{where}: {int(bad.sum())} intervals with entry > exit or no entry (layers "
+                        f"{np.flatnonzero(bad.any(axis=(1, 2))).tolist()})")
+    crossed = present[1:] & present[:-1] & (entry[1:] < exit_[:-1])
+    if crossed.any():
+        problems.append(f"{where}: intervals out of order or overlapping on {int(crossed.any(axis=0).sum())} px")
+    gap = present[1:] & ~np.logical_and.accumulate(present, axis=0)[:-1]
+    if gap.any():
+        problems.append(f"{where}: an interval after an empty one on {int(gap.any(axis=0).sum())} px (zeros must "
+                        f"follow the last)")
+    if on_objects is not None:
+        outside = present.any(axis=0) & ~on_objects
+        if outside.any():
+            problems.append(f"{where}: intervals on {int(outside.sum())} px outside every visible mask (the layers "
+                            f"are stored on object pixels only)")
+    back = im.extra_mm(BACK_DEPTH_DIR)
+    has_back = back > 0
+    depth = im.depth_mm()
+    scale_in = max(im.depth_scale, float(im.camera["layers_scale"]))
+    scale_out = max(float(im.camera.get("back_depth_scale", EXTRA_SCALE_MM)), float(im.camera["layers_scale"]))
+    off = has_back & ((np.abs(entry[0] - depth) > LAYER0_TOLERANCE_UNITS * scale_in) |
+                      (np.abs(exit_[0] - back) > LAYER0_TOLERANCE_UNITS * scale_out))
+    if off.any():
+        worst = float(max(np.abs(entry[0] - depth)[off].max(), np.abs(exit_[0] - back)[off].max()))
+        problems.append(f"{where}: layer 0 differs from depth / back_depth on {int(off.sum())} of "
+                        f"{int(has_back.sum())} object px (worst {worst:.2f} mm)")
     return problems
 
 
 def check_layout(root: Path | str, manifest: dict) -> list[str]:
-    """Problems of a BOP folder whose manifest (``format: bop``) lists its written scenes: each scene folder
-    exists with its records and passes :func:`check_scene`, and every listed object has its model."""
+    """Problems of a BOP folder whose manifest (``format: bop``) lists its written scenes: a layout version this
+    reader understands, each scene folder exists with its records and passes :func:`check_scene`, and every listed
+    object has its model."""
     root = Path(root)
+    version = manifest.get("layout_version", 1)
+    if version not in range(1, LAYOUT_VERSION + 1):
+        return [f"{root / 'manifest.json'}: field 'layout_version': {version!r}, this reader understands 1 to "
+                f"{LAYOUT_VERSION}"]
     problems = []
     for obj_id in manifest.get("obj_ids", {}):
         if not model_path(root, int(obj_id)).exists():

@@ -1,6 +1,7 @@
 """The WebDataset layout of a dataset: member names, ``info.json``, and a random-access reader of the tars.
 
-``xsection export DATASET --to webdataset --out DIR`` writes::
+``xsection export DATASET --to webdataset --out DIR`` writes (and a run with ``output.format: webdataset``
+writes the same in ``OUT/webdataset/``, ``pipelines/export.py``'s ``finish_run``)::
 
     DIR/
       shard-000000.tar     # at most MAX_SAMPLES_PER_TAR samples each, in the dataset's manifest order

@@ -5,6 +5,12 @@ then streamed sample by sample from its HDF5 shards into tars of at most
 :data:`~xsection_toolkit.dataset_spec.webdataset.MAX_SAMPLES_PER_TAR` samples (layout and member names in
 ``dataset_spec/webdataset.py``). Each tar is written to a temporary name and renamed when complete; ``info.json``
 comes last and lists the tars with their sizes and sha256, so a folder without it is an unfinished export.
+
+A run with ``output.format: webdataset`` (:func:`finish_run`) ends the same way: the shard engine writes and
+checksums its HDF5 shards as always (so the run stays resumable shard by shard, and ``--workers`` / ``--slurm``
+work unchanged), and once the dataset is complete they are exported to ``OUT/webdataset/`` and the export is
+recorded in the manifest (``webdataset``). A rerun whose shards are unchanged keeps an export that still matches
+them (every tar's size and sha256 as ``info.json`` records them) and exports again otherwise.
 """
 
 from __future__ import annotations
@@ -22,6 +28,11 @@ from xsection_toolkit.dataset_spec import shards as spec
 from xsection_toolkit.dataset_spec import webdataset as wds
 
 FORMATS = ("webdataset",)
+#: ``output.format`` of a dataset config (``config.schema.json``): what a run leaves besides its HDF5 shards.
+OUTPUT_FORMATS = ("hdf5", "webdataset")
+DEFAULT_OUTPUT_FORMAT = "hdf5"
+#: Where a run with ``output.format: webdataset`` writes its tars, inside its output folder.
+RUN_EXPORT_DIR = "webdataset"
 
 
 def _samples(root: Path, manifest: dict) -> Iterator[tuple[str, dict, str, int]]:
@@ -168,6 +179,58 @@ def _first_shard_attrs(root: Path, manifest: dict) -> dict:
         return {}
     with h5py.File(paths[0], "r") as h5:
         return {k: str(h5.attrs[k]) for k in ("source", "config_hash") if k in h5.attrs}
+
+
+def output_format(config: dict) -> str:
+    """``output.format`` of a (validated) dataset config: one of :data:`OUTPUT_FORMATS`, default ``hdf5``."""
+    return (config.get("output") or {}).get("format", DEFAULT_OUTPUT_FORMAT)
+
+
+def current_export(root: Path, out: Path, manifest: dict) -> dict | None:
+    """The ``info.json`` of the export in ``out`` if it was made from exactly the shards ``manifest`` lists (names
+    and sha256) and every tar it lists is intact (size and sha256 as recorded); None otherwise."""
+    try:
+        info = wds.read_info(out)
+    except spec.SpecError:
+        return None
+    made_from = [{"file": e["file"], "sha256": e["sha256"]} for e in manifest["shards"]]
+    if (info.get("exported_from") or {}).get("shards") != made_from:
+        return None
+    for t in info["tars"]:
+        path = out / str(t["file"])
+        if not path.is_file() or path.stat().st_size != t["size"] or spec.sha256_file(path) != t["sha256"]:
+            return None
+    return info
+
+
+def finish_run(root: Path, progress: bool = True) -> dict | None:
+    """The last step of a run whose config asks for ``output.format: webdataset``.
+
+    Exports the complete dataset ``root`` (validated first) to ``root/webdataset/`` with
+    :func:`export_webdataset`, unless an export of exactly its shards is already there and intact (a rerun), and
+    records the export in the manifest as ``webdataset``: ``{path, format, format_version, num_samples, tars,
+    info_sha256}``. Returns that record, or None for an incomplete dataset (nothing is exported until every shard
+    is written; the rerun that completes it exports).
+
+    Raises
+    ------
+    shards.SpecError
+        The dataset fails validation (nothing is exported) or a shard is unreadable.
+    """
+    root = Path(root)
+    manifest = spec.read_manifest(root)
+    if not manifest.get("complete", False):
+        return None
+    out = root / RUN_EXPORT_DIR
+    info = current_export(root, out, manifest)
+    if info is None:
+        info = export_webdataset(root, out, progress=progress, validate=True)
+    record = {"path": RUN_EXPORT_DIR, "format": info["format"], "format_version": info["format_version"],
+              "num_samples": int(info["num_samples"]), "tars": len(info["tars"]),
+              "info_sha256": spec.sha256_file(out / wds.INFO)}
+    manifest["webdataset"] = record
+    spec.write_json_atomic(root / spec.MANIFEST, manifest)
+    return record
 
 
 def cli_add_arguments(p) -> None:

@@ -7,7 +7,7 @@ views (``camera`` ranges, :func:`~xsection_toolkit.pipelines.plan.plan_sample`),
 background (procedural rooms, or none). Every view is rendered on the full frame (RGB, depth, instance ids,
 thickness, amodal masks) and written as BOP files (``dataset_spec/bop.py`` holds the layout, the records and
 the 16-bit scales): RGB, depth, amodal and visible masks per object, COCO RLE annotations, and the extras
-``thickness/`` and ``back_depth/``; ``DIR/models/`` holds every object's mesh in millimetres.
+``thickness/``, ``back_depth/`` and, with ``render.layers: L`` > 1, ``layers/`` (L solid intervals per pixel); ``DIR/models/`` holds every object's mesh in millimetres.
 
 Through the shard engine: engine shard ``k`` is the chunk of scenes ``[k * scenes_per_chunk, ...)``. A chunk's
 scenes are written first, then its marker ``DIR/shards/shard-<k>.h5`` (a shard without samples that records
@@ -96,6 +96,9 @@ def load_scenes_config(path: Path | str | None = None, overrides: dict | None = 
     data["clutter"] = {"enabled": True, "support_plane": True, "source": "same", "distractors": [lo - 1, hi - 1],
                        "occlusion": [0.0, 1.0]}
     config = load_config(None, data)
+    if (config.get("output") or {}).get("format", "hdf5") != "hdf5":
+        raise ConfigError(f"{source}: field 'output.format': xsection scenes writes the BOP layout; "
+                          f"output.format is for xsection dataset")
     if config["object_pose"]["scale"] != [1.0, 1.0]:
         # A BOP model is one rigid mesh: a scaled instance would need a model of its own.
         raise ConfigError(f"{source}: field 'object_pose.scale': BOP poses are rigid; must be [1.0, 1.0]")
@@ -149,6 +152,7 @@ class ScenesJob:
         for key in ("threads", "device"):
             hashed["render"].pop(key, None)
         hashed.pop("name", None)
+        hashed.pop("output", None)  # refused above unless hdf5: scenes configs of before the key hash as then
         self.config_hash = spec.config_hash(hashed)
         # plan_sample draws view v of scene s as sample s * V + v of one object with every view of the run.
         self._view_config = {**config, "views_per_object": s["num_scenes"] * s["views_per_scene"]}
@@ -210,9 +214,11 @@ class ScenesJob:
         then the support plane (instance ``len(sp.objects) + 1``); the full frame."""
         p0, p = sp.views[0], sp.views[view]
         r = self.config["render"]
+        # render.layers > 1: the solid intervals come from the same all-hits data render as the amodal masks.
+        passes = PASSES + (("layers",) if r["layers"] > 1 else ())
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=None,
-                                  world_color=(1.0, 1.0, 1.0), world_strength=p0.world_strength, passes=PASSES,
-                                  **{k: r[k] for k in SAMPLING_FIELDS})
+                                  world_color=(1.0, 1.0, 1.0), world_strength=p0.world_strength, passes=passes,
+                                  layers=r["layers"], **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
                             np.array(li["target"])) for li in p0.lights]
         specs = [ObjectSpec(self.objects[oid].mesh_path, pose, self.objects[oid].name, self.objects[oid].texture_path,
@@ -261,6 +267,10 @@ class ScenesJob:
                       bop.to_uint16(thick_mm, s["extra_scale_mm"], f"{where}: thickness"),
                   f"{bop.BACK_DEPTH_DIR}/{bop.image_name(view)}":
                       bop.to_uint16(back_mm, s["extra_scale_mm"], f"{where}: back_depth")}
+        num_layers = self.config["render"]["layers"]
+        if num_layers > 1:  # (H, W, L, 2) m -> (L, 2, H, W) mm on the objects' pixels, as the other extras
+            layers_mm = np.where(on_object[..., None, None], frame["layers"], 0.0).transpose(2, 3, 0, 1) * 1000.0
+            images.update(bop.layer_images(view, layers_mm, s["extra_scale_mm"], where))
         stored_depth_mm = depth_u16.astype(np.float64) * s["depth_scale_mm"]
         cam_from_world = invert_rigid(scene.world_from_camera, "world_from_camera")
         gts, infos, visibles = [], [], []
@@ -273,7 +283,7 @@ class ScenesJob:
             visibles.append((oid + 1, visible))
         stats["compose"] += time.perf_counter() - t
         return {"images": images, "camera": bop.camera_record(self.K, scene.world_from_camera, s["depth_scale_mm"],
-                                                              s["extra_scale_mm"]),
+                                                              s["extra_scale_mm"], num_layers),
                 "gt": gts, "gt_info": infos, "coco": {"im_id": view, "width": self.width, "height": self.height,
                                                       "objects": visibles}}
 
@@ -283,10 +293,9 @@ class ScenesJob:
         folder = bop.scene_dir(self.out, self.settings["split"], scene_id)
         if folder.exists():  # a chunk rendered again: nothing of an older config may stay
             shutil.rmtree(folder)
-        for d in bop.IMAGE_DIRS:
-            (folder / d).mkdir(parents=True, exist_ok=True)
         for v in views:
             for rel, array in v["images"].items():
+                (folder / rel).parent.mkdir(parents=True, exist_ok=True)
                 _write_png(folder / rel, array)
         names = {i + 1: o.name for i, o in enumerate(self.objects)}
         spec.write_json_atomic(folder / bop.SCENE_CAMERA, {str(i): v["camera"] for i, v in enumerate(views)})
@@ -366,7 +375,8 @@ class ScenesJob:
         """Manifest fields: the BOP layout's split, the scenes and images written, the objects by obj_id."""
         self.write_models()  # every run ends with the models of its own config
         done = sorted(i for e in entries for i in self.shard_items(int(e["file"].split("-")[1].split(".")[0])))
-        return {"name": self.config["name"], "format": "bop", "split": self.settings["split"], "config": self.config,
+        return {"name": self.config["name"], "format": "bop", "layout_version": bop.LAYOUT_VERSION,
+                "split": self.settings["split"], "config": self.config, "num_layers": self.config["render"]["layers"],
                 "object_names": [o.name for o in self.objects],
                 "obj_ids": {str(i + 1): o.name for i, o in enumerate(self.objects)},
                 "planned_scenes": self.num_scenes, "scenes_written": done,
@@ -428,7 +438,9 @@ def cli_run(args) -> int:
     print(f"{report['out']}: {len(report['manifest']['scenes_written'])} of {config['scenes']['num_scenes']} scenes "
           f"in {config['scenes']['split']}/; rendered {images} images in {report['wall_s']:.1f} s "
           f"({rate:.2f} frames/s)")
-    if args.preview:  # the contact sheet reads shard samples; the chunk markers hold none
-        print(f"--preview: no contact sheet for BOP scenes; the images are in {args.out}/{config['scenes']['split']}/",
-              file=sys.stderr)
+    if args.preview:  # the chunk markers hold no samples for a contact sheet: one view per frame instead
+        from xsection_toolkit.pipelines.view import write_bop_views
+
+        for path in write_bop_views(Path(args.out), count=4):
+            print(f"wrote {path}")
     return 0

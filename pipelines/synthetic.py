@@ -39,6 +39,8 @@ def _hashed_config(config: dict) -> dict:
     out.get("render", {}).pop("threads", None)
     out.get("render", {}).pop("device", None)
     out.pop("name", None)
+    # The output format only adds an export of the same shards (pipelines/export.py's finish_run).
+    out.pop("output", None)
     # No held-out objects writes exactly what datasets made before the key existed: keep their hash.
     if out.get("holdout_objects") in ([], 0, 0.0):
         out.pop("holdout_objects")
@@ -230,8 +232,26 @@ def job(config: dict) -> functools.partial:
 
 def run(config: dict, out: Path, shards: list[int] | None = None, workers: int = 1, progress: bool = True,
         renderer=None) -> dict:
-    """Render (the listed or all) shards of ``config`` into ``out`` and write the manifest; returns a report."""
-    return engine.run(job(config), out, shards, workers, progress, renderer)
+    """Render (the listed or all) shards of ``config`` into ``out`` and write the manifest; returns a report.
+
+    With ``output.format: webdataset`` a complete dataset is then exported to ``out/webdataset/``
+    (:func:`finish_output`; the report's ``webdataset``).
+    """
+    report = engine.run(job(config), out, shards, workers, progress, renderer)
+    return finish_output(config, out, report, progress)
+
+
+def finish_output(config: dict, out: Path, report: dict, progress: bool = True) -> dict:
+    """The run's output format: for ``output.format: webdataset`` export the shards of ``out`` to tars
+    (``pipelines/export.py``'s :func:`~xsection_toolkit.pipelines.export.finish_run`); returns ``report`` with
+    ``webdataset``, the export's manifest record (None while the dataset is incomplete)."""
+    from xsection_toolkit.pipelines import export
+
+    if export.output_format(config) == "webdataset":
+        report["webdataset"] = export.finish_run(Path(out), progress)
+        if report["webdataset"] is not None:
+            report["manifest"]["webdataset"] = report["webdataset"]
+    return report
 
 
 def cli_add_arguments(p) -> None:
@@ -273,7 +293,9 @@ def config_from_args(args) -> dict:
 def cli_run(args) -> int:
     """Run ``xsection dataset`` with parsed ``args`` and print a summary; returns the exit status."""
     config = config_from_args(args)
-    report = engine.run_from_args(job(config), args, name=f"xsection-{config['name']}")
+    report = finish_output(config, Path(args.out),
+                           engine.run_from_args(job(config), args, name=f"xsection-{config['name']}"),
+                           progress=not args.quiet)
     stages = {k: v for k, v in report["stats"].items() if k not in ("samples", "items", "skipped_shards", "stale_temporaries_removed")}
     busy = sum(stages.values()) or 1.0
     print(f"{report['out']}: {report['num_samples']} samples in the manifest"
@@ -281,6 +303,13 @@ def cli_run(args) -> int:
           f"{report['samples_rendered']} in {report['wall_s']:.1f} s ({report['crops_per_s']:.2f} crops/s)")
     if report["samples_rendered"]:
         print("time per stage: " + ", ".join(f"{k} {100 * v / busy:.0f}%" for k, v in sorted(stages.items())))
+    if "webdataset" in report:
+        from xsection_toolkit.pipelines.export import RUN_EXPORT_DIR
+
+        where = Path(args.out) / RUN_EXPORT_DIR
+        print(f"{where}: {report['webdataset']['num_samples']} samples in {report['webdataset']['tars']} WebDataset "
+              f"tar(s)" if report["webdataset"] else f"{where}: not written yet (output.format webdataset exports "
+                                                     f"the dataset once every shard is rendered)")
     if args.preview:
         engine.print_preview(Path(args.out))
     return 0

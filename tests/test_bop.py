@@ -5,6 +5,7 @@ hand."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -18,11 +19,11 @@ SPLIT = "train_pbr"
 
 @pytest.fixture(scope="module")
 def dataset(renderer, tmp_path_factory):
-    """(job, out folder, engine report) of 2 scenes x 2 views at 160x120, 4 spp, one scene per chunk."""
+    """(job, out folder, engine report) of 2 scenes x 2 views at 160x120, 4 spp, one scene per chunk, with 2 layers."""
     from xsection_toolkit.pipelines import scenes
 
     config = scenes.load_scenes_config(Path(__file__).parents[1] / "configs" / "scenes.yaml", {
-        "image": {"width": 160, "height": 120}, "render": {"samples": 4},
+        "image": {"width": 160, "height": 120}, "render": {"samples": 4, "layers": 2},
         "background": {"type": "procedural", "count": 2, "holes": False},
         "scenes": {"num_scenes": 2, "views_per_scene": 2, "scenes_per_chunk": 1, "split": SPLIT}})
     out = tmp_path_factory.mktemp("bop")
@@ -223,3 +224,164 @@ def test_reader_reads_a_hand_written_scene(tmp_path):
     overlap[15:20, 5:15] = 255  # object 0's visible pixels in object 1's visible mask too
     cv2.imwrite(str(folder / "mask_visib" / "000007_000001.png"), overlap)
     assert any("overlap" in p for p in bop.check_scene(folder))
+
+
+def test_layers_round_trip_within_a_tenth_of_a_mm(dataset, rerender):
+    job, out, report = dataset
+    assert report["manifest"]["layout_version"] == bop.LAYOUT_VERSION and report["manifest"]["num_layers"] == 2
+    im = bop.read_scene(out / SPLIT / "000001")[1]
+    assert im.num_layers == 2 and im.camera["layers_scale"] == job.settings["extra_scale_mm"]
+    layers = im.layers_mm()  # (L, 2, H, W) mm
+    on_object = (rerender["instance"] > 0) & (rerender["instance"] <= len(im.obj_ids))
+    rendered = rerender["layers"].transpose(2, 3, 0, 1) * 1000.0  # (H, W, L, 2) m -> (L, 2, H, W) mm
+    assert np.abs(layers[:, :, on_object] - rendered[:, :, on_object]).max() <= 0.1
+    assert (layers[:, :, ~on_object] == 0).all()  # object pixels only, as the other extras
+    # Behind each object lies more matter (the support plane's slab, or another object): a second interval.
+    assert (layers[1, 1][on_object] > 0).mean() > 0.5
+    for _, image in _images(out):
+        assert bop.layer_problems(image, image.masks(True).any(axis=0)) == []
+
+
+def test_broken_layers_are_named_by_check_scene_and_validate(dataset, tmp_path):
+    from xsection_toolkit.pipelines.validate import validate_dataset
+
+    _, out, _ = dataset
+    root = tmp_path / "copy"
+    shutil.copytree(out, root)
+    folder = root / SPLIT / "000000"
+    layer_dir = folder / bop.LAYERS_DIR
+    paths = {(k, end): layer_dir / bop.layer_name(0, k, end) for k in (0, 1) for end in ("in", "out")}
+    original = {key: cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for key, p in paths.items()}
+    visible = bop.read_scene(folder)[0].masks(True).any(axis=0)
+    assert bop.check_scene(folder) == []
+
+    def broken(changes: dict) -> list[str]:
+        for key, image in changes.items():
+            cv2.imwrite(str(paths[key]), image)
+        try:
+            return bop.check_scene(folder)
+        finally:
+            for key, image in original.items():
+                cv2.imwrite(str(paths[key]), image)
+
+    ys, xs = np.nonzero(original[0, "in"] > 0)
+    y, x = ys[len(ys) // 2], xs[len(xs) // 2]
+    swapped_in, swapped_out = original[0, "in"].copy(), original[0, "out"].copy()
+    swapped_in[y, x], swapped_out[y, x] = original[0, "out"][y, x], original[0, "in"][y, x]
+    assert any("entry > exit" in p for p in broken({(0, "in"): swapped_in, (0, "out"): swapped_out}))
+    shifted = original[0, "in"].copy()
+    shifted[y, x] += 100  # 5 mm at 0.05 mm per unit, still before the exit
+    assert any("layer 0 differs from depth" in p for p in broken({(0, "in"): shifted}))
+    early = original[1, "in"].copy()
+    early[y, x] = original[0, "in"][y, x]  # layer 1 entering before layer 0 leaves
+    assert any("out of order" in p for p in broken({(1, "in"): early}))
+    stray_in, stray_out = original[1, "in"].copy(), original[1, "out"].copy()
+    yo, xo = np.argwhere(~visible)[0]
+    stray_in[yo, xo], stray_out[yo, xo] = 9000, 9100
+    assert any("outside every visible mask" in p for p in broken({(1, "in"): stray_in, (1, "out"): stray_out}))
+    cv2.imwrite(str(paths[0, "in"]), shifted)
+    report = validate_dataset(root)
+    assert not report.ok and any("layer 0 differs from depth" in p for p in report.problems)
+    paths[1, "out"].unlink()
+    assert any(f"{paths[1, 'out']}: missing" in p for p in bop.check_scene(folder))
+    manifest = json.loads((root / "manifest.json").read_text())
+    (root / "manifest.json").write_text(json.dumps({**manifest, "layout_version": bop.LAYOUT_VERSION + 1}))
+    assert any("field 'layout_version'" in p for p in validate_dataset(root, checksums=False).problems)
+
+
+def test_scenes_refuse_another_output_format_and_keep_their_hash():
+    from xsection_toolkit.dataset_spec.config import ConfigError
+    from xsection_toolkit.pipelines import scenes
+
+    with pytest.raises(ConfigError, match="field 'output.format': xsection scenes writes the BOP layout"):
+        scenes.load_scenes_config(None, {"output": {"format": "webdataset"}})
+    cfg = Path(__file__).parents[1] / "configs" / "scenes.yaml"
+    small = {"objects": {"type": "embedded", "names": ["sugar_box", "mustard_bottle"]}, "background": {"type": "none"}}
+    plain = scenes.ScenesJob(scenes.load_scenes_config(cfg, small), "unused")
+    named = scenes.ScenesJob(scenes.load_scenes_config(cfg, {**small, "output": {"format": "hdf5"}}), "unused")
+    assert plain.config_hash == named.config_hash
+
+
+def test_view_shows_a_rendered_frame_with_its_masks_and_layers(dataset, tmp_path):
+    from xsection_toolkit.pipelines import view
+
+    _, out, _ = dataset
+    (path,) = view.write_views(out, [3], save=tmp_path)  # the dataset folder: images of scenes 0 and 1 in turn
+    assert path.name == "000001_000001.png"
+    img = cv2.imread(str(path))[..., ::-1]
+    im = bop.read_scene(out / SPLIT / "000001")[1]
+    h, w = 120, 160
+    bar = 64
+    # rgb | depth + bar | masks | thickness + bar | layer 0 | layer 1 + bar, under an 18 px header
+    assert img.shape == (18 + h, 6 * w + 3 * bar + 5 * 2, 3), img.shape
+    m0 = 2 * w + bar + 2 * 2
+    tile = img[18:, m0:m0 + w]
+    visib, amodal = im.masks(True), im.masks(False)
+    inside = ~np.any([view.amodal_outline(a) for a in amodal], axis=0)
+    inside[:16] = False  # under the title
+    for k in range(len(visib)):
+        assert (tile[visib[k] & inside] == view.instance_color(k)).all(), k
+    assert (tile[~visib.any(axis=0) & inside] == 0).all()
+
+
+def test_layers_of_a_hand_written_scene_are_read_and_bad_records_named(tmp_path):
+    folder = tmp_path / "test" / "000000"
+    for d in ("rgb", "depth", "mask", "mask_visib", "thickness", "back_depth", "layers"):
+        (folder / d).mkdir(parents=True)
+    cam = {"cam_K": [50.0, 0, 15.5, 0, 50.0, 11.5, 0, 0, 1], "depth_scale": 0.1, "thickness_scale": 0.05,
+           "back_depth_scale": 0.05, "num_layers": 2, "layers_scale": 0.05}
+    (folder / "scene_camera.json").write_text(json.dumps({"0": cam}))
+    (folder / "scene_gt.json").write_text(json.dumps({"0": [
+        {"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0.0, 0.0, 500.0], "obj_id": 1}]}))
+    on = np.zeros((24, 32), bool)
+    on[5:15, 8:20] = True
+
+    def png(rel: str, mm: float, scale: float, where=on) -> None:
+        cv2.imwrite(str(folder / rel), np.where(where, round(mm / scale), 0).astype(np.uint16))
+
+    png("depth/000000.png", 500.0, 0.1)
+    png("thickness/000000.png", 20.0, 0.05)
+    png("back_depth/000000.png", 520.0, 0.05)
+    png("layers/000000_000000_in.png", 500.0, 0.05)
+    png("layers/000000_000000_out.png", 520.0, 0.05)
+    half = on.copy()
+    half[:, 14:] = False
+    png("layers/000000_000001_in.png", 560.0, 0.05, half)
+    png("layers/000000_000001_out.png", 580.0, 0.05, half)
+    for d in ("mask", "mask_visib"):
+        cv2.imwrite(str(folder / d / "000000_000000.png"), on.astype(np.uint8) * 255)
+    cv2.imwrite(str(folder / "rgb" / "000000.png"), np.zeros((24, 32, 3), np.uint8))
+
+    (im,) = bop.read_scene(folder)
+    layers = im.layers_mm()
+    assert layers.shape == (2, 2, 24, 32) and im.num_layers == 2
+    assert layers[0, :, 7, 10].tolist() == [500.0, 520.0] and layers[1, :, 7, 10].tolist() == [560.0, 580.0]
+    assert (layers[1][:, ~half] == 0).all()
+    assert bop.check_scene(folder) == []
+    for field, value in (("num_layers", 10**9), ("num_layers", 1), ("layers_scale", "x")):
+        (folder / "scene_camera.json").write_text(json.dumps({"0": {**cam, field: value}}))
+        problems = bop.check_scene(folder)
+        assert len(problems) == 1 and f"field '{field}'" in problems[0] and "scene_camera.json" in problems[0]
+
+
+@pytest.mark.blender
+def test_scenes_command_previews_its_frames_and_validates(tmp_path):
+    import subprocess
+    import sys
+
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).parents[1] / "configs" / "scenes.yaml").read_text())
+    cfg.update(image={"width": 80, "height": 60, "intrinsics": "nyu"}, background={"type": "none"})
+    cfg["render"].update(samples=1, denoise=False)
+    (tmp_path / "tiny.yaml").write_text(yaml.safe_dump(cfg))
+    out = tmp_path / "out"
+    cli = [sys.executable, "-m", "xsection_toolkit.cli"]
+    r = subprocess.run([*cli, "scenes", "--config", str(tmp_path / "tiny.yaml"), "--out", str(out), "--num-scenes", "1",
+                        "--views", "2", "--preview", "--quiet"], capture_output=True, text=True, timeout=600, check=False)
+    assert r.returncode == 0, r.stderr
+    views = sorted(p.name for p in (out / "previews" / "view").glob("*.png"))
+    assert views == ["000000_000000.png", "000000_000001.png"]
+    assert all(f"wrote {out / 'previews' / 'view' / v}" in r.stdout for v in views)
+    r = subprocess.run([*cli, "validate", str(out)], capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0 and ": OK:" in r.stdout, r.stdout + r.stderr

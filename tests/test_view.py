@@ -1,5 +1,6 @@
 """Inspection: units on every HDF5 dataset, `xsection view` PNGs with colour bars, the contact sheet's bars,
-and the make targets, on a small dataset rendered with real Blender."""
+and the make targets, on a small dataset rendered with real Blender (those tests are marked ``blender`` by their
+``renderer`` fixture); the views of analytic shards and of a BOP scene written here by hand need no Blender."""
 
 from __future__ import annotations
 
@@ -19,7 +20,6 @@ from xsection_toolkit.dataset_spec.config import load_config
 from xsection_toolkit.pipelines import synthetic, view
 from xsection_toolkit.pipelines.dataset_preview import write_preview
 
-pytestmark = pytest.mark.blender
 REPO = Path(__file__).resolve().parents[1]
 TILE_W, TILE_H = 128 * view.ZOOM, 96 * view.ZOOM
 BAR = 64
@@ -164,3 +164,79 @@ def test_make_validate_and_preview_targets(dataset, tmp_path):
     r = subprocess.run(["make", "-s", "validate", f"OUT={tmp_path / 'nowhere'}"], cwd=REPO, capture_output=True,
                        text=True, timeout=120, check=False)
     assert r.returncode != 0 and str(tmp_path / "nowhere" / "dataset") in r.stdout + r.stderr
+
+
+# -- BOP frames ---------------------------------------------------------------------------------------------------
+BOP_W, BOP_H = 64, 48
+
+
+@pytest.fixture(scope="module")
+def bop_scene(tmp_path_factory) -> Path:
+    """A BOP scene folder written with json and OpenCV alone: image 5, two objects, object 1 partly behind 0."""
+    import json
+
+    folder = tmp_path_factory.mktemp("bop") / "train_pbr" / "000002"
+    for d in ("rgb", "depth", "mask", "mask_visib", "thickness", "back_depth"):
+        (folder / d).mkdir(parents=True)
+    cam = {"cam_K": [60.0, 0, 31.5, 0, 60.0, 23.5, 0, 0, 1], "depth_scale": 0.1, "thickness_scale": 0.05,
+           "back_depth_scale": 0.05}
+    (folder / "scene_camera.json").write_text(json.dumps({"5": cam}))
+    eye = [1, 0, 0, 0, 1, 0, 0, 0, 1]
+    (folder / "scene_gt.json").write_text(json.dumps({"5": [{"cam_R_m2c": eye, "cam_t_m2c": [0, 0, 500], "obj_id": 3},
+                                                            {"cam_R_m2c": eye, "cam_t_m2c": [9, 0, 700], "obj_id": 1}]}))
+    amodal = np.zeros((2, BOP_H, BOP_W), bool)
+    amodal[0, 22:40, 10:34] = True
+    amodal[1, 24:44, 26:56] = True
+    visible = amodal.copy()
+    visible[1] &= ~amodal[0]  # object 0 in front
+    depth = np.zeros((BOP_H, BOP_W), np.uint16)
+    depth[visible[1]], depth[visible[0]] = 7000, 5000
+    thickness = np.where(visible.any(axis=0), 600, 0).astype(np.uint16)  # 30 mm
+    cv2.imwrite(str(folder / "rgb" / "000005.png"), np.full((BOP_H, BOP_W, 3), 90, np.uint8))
+    cv2.imwrite(str(folder / "depth" / "000005.png"), depth)
+    cv2.imwrite(str(folder / "thickness" / "000005.png"), thickness)
+    cv2.imwrite(str(folder / "back_depth" / "000005.png"), (depth * 2 + thickness).astype(np.uint16))
+    for k in range(2):
+        cv2.imwrite(str(folder / "mask" / f"000005_{k:06d}.png"), amodal[k].astype(np.uint8) * 255)
+        cv2.imwrite(str(folder / "mask_visib" / f"000005_{k:06d}.png"), visible[k].astype(np.uint8) * 255)
+    return folder
+
+
+def test_view_of_a_bop_frame_shows_each_visible_mask_in_its_instance_colour(bop_scene, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "view", str(bop_scene), "--index", "0",
+                        "--save", str(tmp_path)], capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 0, r.stderr
+    assert [p.name for p in tmp_path.glob("*.png")] == ["000002_000005.png"]
+    img = read_png(tmp_path / "000002_000005.png")
+    # Header, then rgb | depth + bar | masks | thickness + bar, 2 px gaps, at the frame's own size.
+    assert img.shape == (18 + BOP_H, 4 * BOP_W + 2 * BAR + 3 * 2, 3), img.shape
+    m0 = 2 * BOP_W + BAR + 2 * 2
+    tile = img[18:, m0:m0 + BOP_W]
+    visible = np.stack([cv2.imread(str(bop_scene / "mask_visib" / f"000005_{k:06d}.png"), 0) > 0 for k in range(2)])
+    amodal = np.stack([cv2.imread(str(bop_scene / "mask" / f"000005_{k:06d}.png"), 0) > 0 for k in range(2)])
+    outlines = []
+    for a in amodal:  # the pixels of each amodal mask with a 4-neighbour outside it
+        out = np.pad(~a, 1, constant_values=True)
+        outlines.append(a & (out[:-2, 1:-1] | out[2:, 1:-1] | out[1:-1, :-2] | out[1:-1, 2:]))
+    inside = ~np.any(outlines, axis=0)
+    inside[:16] = False  # under the tile's title
+    for k in range(2):
+        assert (visible[k] & inside).sum() > 100
+        assert (tile[visible[k] & inside] == view.instance_color(k)).all(), k
+    assert (tile[~visible.any(axis=0) & inside] == 0).all()
+    # The hidden part of object 1's amodal mask shows as its outline, over object 0's visible pixels.
+    hidden_edge = outlines[1] & visible[0]
+    hidden_edge[:16] = False
+    assert hidden_edge.any()
+    lighter = (view.instance_color(1).astype(int) + 255) // 2
+    assert (tile[hidden_edge] == lighter).all()
+
+
+def test_view_of_a_bop_frame_names_a_bad_index_and_key(bop_scene, tmp_path):
+    with pytest.raises(ValueError, match=r"--index 1: .*000002 has images 0..0"):
+        view.write_views(bop_scene, [1], save=tmp_path)
+    with pytest.raises(ValueError, match="--keys normals: a BOP frame shows rgb, depth, masks"):
+        view.write_views(bop_scene, [0], keys=["normals"], save=tmp_path)
+    (path,) = view.write_views(bop_scene, keys=["back_depth"])  # the default folder: DIR/previews/view
+    assert path == bop_scene.parents[1] / "previews" / "view" / "000002_000005.png"
+    assert read_png(path).shape == (18 + BOP_H, BOP_W + BAR, 3)

@@ -245,3 +245,91 @@ def test_evaluation_finds_the_held_out_splits_of_an_exported_folder(crops):
     from xsection_toolkit.trainer.evaluate import present_splits
 
     assert present_splits([crops[0]]) == present_splits([crops[1]]) == ["val"]
+
+
+# -- output.format: webdataset, a run that leaves tars ------------------------------------------------------------
+def test_output_format_is_in_the_schema_with_its_default_and_out_of_the_config_hash():
+    from xsection_toolkit.dataset_spec.config import SCHEMA_PATH, ConfigError, load_config
+    from xsection_toolkit.pipelines.synthetic import _hashed_config
+
+    schema = json.loads(SCHEMA_PATH.read_text())["properties"]["output"]["properties"]["format"]
+    assert schema["default"] == export.DEFAULT_OUTPUT_FORMAT and tuple(schema["enum"]) == export.OUTPUT_FORMATS
+    plain = load_config(None)
+    assert "output" not in plain and export.output_format(plain) == "hdf5"  # configs without it are as before
+    for fmt in export.OUTPUT_FORMATS:  # the format adds an export of the same shards: the samples are unchanged
+        cfg = load_config(None, {"output": {"format": fmt}})
+        assert export.output_format(cfg) == fmt
+        assert spec.config_hash(_hashed_config(cfg)) == spec.config_hash(_hashed_config(plain))
+    with pytest.raises(ConfigError, match="output"):
+        load_config(None, {"output": {"format": "tfrecord"}})
+    with pytest.raises(ConfigError, match="output"):
+        load_config(None, {"output": {"format": "webdataset", "shards": 3}})
+
+
+@pytest.fixture(scope="module")
+def run_wds(renderer, tmp_path_factory):
+    """A 3-sample run (2 shards) with ``output.format: webdataset``: first shard 0 alone (incomplete), then the rest.
+
+    Returns (out folder, report of the partial run, report of the completing run)."""
+    from xsection_toolkit.dataset_spec.config import load_config
+    from xsection_toolkit.pipelines import synthetic
+
+    config = load_config(None, {"objects": {"type": "embedded", "names": ["sugar_box"]}, "views_per_object": 3,
+                                "validation_fraction": 0.0,
+                                "samples_per_shard": 2, "image": {"width": 160, "height": 120},
+                                "render": {"samples": 1, "denoise": False},
+                                "background": {"type": "procedural", "count": 2},
+                                "output": {"format": "webdataset"}})
+    out = tmp_path_factory.mktemp("run-wds") / "ds"
+    partial = synthetic.run(config, out, shards=[0], progress=False, renderer=renderer)
+    partial_state = {"exported": (out / export.RUN_EXPORT_DIR).exists(),
+                     "manifest": json.loads((out / spec.MANIFEST).read_text())}
+    complete = synthetic.run(config, out, progress=False, renderer=renderer)
+    return config, out, partial, partial_state, complete
+
+
+def test_a_run_with_output_webdataset_leaves_tars_equal_to_its_hdf5_shards(run_wds):
+    _, out, partial, partial_state, report = run_wds
+    # Nothing is exported while shards are missing; the run that completes the dataset exports it.
+    assert partial["webdataset"] is None and not partial_state["exported"]
+    assert "webdataset" not in partial_state["manifest"]
+    assert report["complete"] and report["num_samples"] == 3
+    tar_dir = out / export.RUN_EXPORT_DIR
+    manifest = spec.read_manifest(out)
+    record = manifest["webdataset"]
+    assert record == report["webdataset"]
+    assert record["path"] == export.RUN_EXPORT_DIR and record["num_samples"] == 3 and record["tars"] == 1
+    assert record["info_sha256"] == spec.sha256_file(tar_dir / layout.INFO)
+    samples = list(wds.WebDataset(tars(tar_dir), shardshuffle=False).decode())
+    assert len(samples) == 3
+    assert sorted(json.loads((tar_dir / layout.KEY_TO_SHARD).read_text())) == sorted(s["__key__"] for s in samples)
+    handles = {p.name: h5py.File(p, "r") for p in spec.shard_paths(out)}
+    try:
+        for s in samples:
+            want = spec.read_sample(handles[s["json"]["source"]["file"]], s["json"]["source"]["row"])
+            for f in layout.array_fields(want):
+                got = s[layout.member_suffix(f.name)]
+                assert got.dtype == np.dtype(f.dtype) and np.array_equal(got, want[f.name], equal_nan=True), f.name
+            assert s["json"]["object_name"] == "sugar_box"
+        assert sorted(int(s["sample_index.npy"]) for s in samples) == [0, 1, 2]
+    finally:
+        for h in handles.values():
+            h.close()
+    info = layout.read_info(tar_dir)
+    assert info["config_hash"] == manifest["config_hash"]
+    assert not list(tar_dir.glob("*.tmp-*"))
+
+
+def test_a_rerun_keeps_an_intact_export_and_replaces_a_broken_one(run_wds, renderer):
+    from xsection_toolkit.pipelines import synthetic
+
+    config, out, _, _, _ = run_wds
+    tar = out / export.RUN_EXPORT_DIR / layout.tar_name(0)
+    before = (tar.stat().st_mtime_ns, tar.read_bytes())
+    again = synthetic.run(config, out, progress=False, renderer=renderer)
+    assert again["items_rendered"] == 0 and again["webdataset"]["num_samples"] == 3
+    assert tar.stat().st_mtime_ns == before[0]  # intact and made from these shards: kept as it is
+    tar.write_bytes(before[1][:len(before[1]) // 2])  # a tar cut short after the run
+    fixed = synthetic.run(config, out, progress=False, renderer=renderer)
+    assert fixed["items_rendered"] == 0 and tar.read_bytes() == before[1]  # exported again, byte for byte
+    assert spec.read_manifest(out)["webdataset"]["info_sha256"] == spec.sha256_file(tar.parent / layout.INFO)
