@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +31,13 @@ DEFAULTS: dict[str, Any] = {
     "camera": {"distance_m": [0.35, 1.1], "elevation_deg": [-20.0, 80.0], "roll_deg": [-20.0, 20.0],
                "center_jitter": 0.35},
     "object_pose": {"random_rotation": True, "scale": [1.0, 1.0]},
-    # The paper's domain randomisation: random number of lights, intensity, colour and position.
+    # The paper's domain randomisation: random number of lights, intensity, colour and position. Exposure "auto"
+    # then scales all of a sample's emitters by one factor so that a white diffuse surface at the target facing
+    # every light has linear radiance ``key`` (pipelines/plan.py, expose; BENCHMARKS.md, exposure); "none"
+    # renders the drawn watts as they are.
     "lights": {"count": [1, 4], "intensity_w": [10.0, 150.0], "distance_m": [0.6, 2.5], "saturation": [0.0, 0.6],
-               "types": ["point", "area", "spot"], "world_strength": [0.05, 0.6]},
+               "types": ["point", "area", "spot"], "world_strength": [0.05, 0.6], "exposure": "auto",
+               "key": [0.5, 1.2]},
     "material": {"hue_shift": [-0.5, 0.5], "value_scale": [0.5, 1.5], "roughness": [0.2, 1.0], "metallic": [0.0, 0.3]},
     "background": {"type": "procedural", "count": 64, "holes": True},  # + "resize": False (a smaller frame is an error)
     "compose": {"min_gap_m": 0.05, "depth_noise_m": 0.0, "hole_fraction": 0.0},
@@ -227,7 +232,18 @@ def load_config(path: Path | str | None = None, overrides: dict | None = None) -
             raise ConfigError(f"{source}: field '{section}.{name}': low {lo} exceeds high {hi}")
     check_sizes(config, source)
     intrinsics(config, source)
+    if config["validation_fraction"] > 0 and validation_views(config) == 0:
+        warnings.warn(f"{source}: field 'validation_fraction': {config['validation_fraction']} of "
+                      f"{config['views_per_object']} views per object rounds to 0 validation views: the dataset "
+                      f"will have no validation samples (raise views_per_object or validation_fraction, or set it "
+                      f"to 0 to say so)", UserWarning, stacklevel=2)
     return config
+
+
+def validation_views(config: dict) -> int:
+    """Views of each object in the validation split: ``round(validation_fraction * views_per_object)`` (the
+    split rule of ``pipelines/plan.py``, ``is_validation``)."""
+    return int(round(config["validation_fraction"] * config["views_per_object"]))
 
 
 def check_sizes(config: dict, source: str = "<config>") -> None:
@@ -262,7 +278,7 @@ def check_sizes(config: dict, source: str = "<config>") -> None:
 #: The ``[low, high]`` fields drawn uniformly per sample; low must not exceed high.
 RANGES = (("camera", "distance_m"), ("camera", "elevation_deg"), ("camera", "roll_deg"),
           ("object_pose", "scale"), ("lights", "count"), ("lights", "intensity_w"), ("lights", "distance_m"),
-          ("lights", "saturation"), ("lights", "world_strength"), ("material", "hue_shift"),
+          ("lights", "saturation"), ("lights", "world_strength"), ("lights", "key"), ("material", "hue_shift"),
           ("material", "value_scale"), ("material", "roughness"), ("material", "metallic"),
           ("clutter", "distractors"), ("clutter", "occlusion"))
 

@@ -22,6 +22,20 @@ ASPECT = 4.0 / 3.0
 #: The crop every dataset stores and the network reads by default: (width, height) in pixels, 4:3 like the box.
 #: Sizes are (width, height) everywhere in the toolkit, as OpenCV takes them; arrays are (height, width).
 CROP_SIZE = (128, 96)
+#: The X-Section network halves its input five times (a ResNet encoder) and doubles it back five times, so it
+#: runs on sides that are multiples of this; crops of any other size are padded up to them
+#: (:func:`network_padding`), so the network takes every crop size a dataset writes.
+NETWORK_STRIDE = 32
+
+
+def network_padding(size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """``(left, right, top, bottom)`` pixels that bring a crop of ``size`` = (w, h) to multiples of
+    :data:`NETWORK_STRIDE`, split as evenly as possible (all 0 for the default crop)."""
+    w, h = (int(v) for v in size)
+    if w < 1 or h < 1:
+        raise ValueError(f"crop size {w}x{h}: both sides must be at least 1 pixel")
+    pw, ph = -w % NETWORK_STRIDE, -h % NETWORK_STRIDE
+    return pw // 2, pw - pw // 2, ph // 2, ph - ph // 2
 
 
 def mask_box(mask: np.ndarray) -> tuple[float, float, float, float] | None:

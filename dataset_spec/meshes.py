@@ -8,6 +8,13 @@ seams (textured OBJ files split vertices along them) are welded first, so a seam
 - closed but **inside-out** (inverted winding, negative volume): :func:`read_solid` flips its faces and says so;
 - **open** (edges used by one face only): thickness is undefined where a ray leaves through the hole;
   :func:`fill_open` tries ``trimesh``'s hole filling and checks the result again.
+
+Closed is not enough: two overlapping boxes concatenated into one file are closed and outward, yet a ray through
+both meets two entries before the first exit, so the first exit behind the entry is inside the union and the
+thickness too thin. :func:`find_overlaps` tells a solid from such a mesh by its winding number (1 just inside
+every face, 0 just outside: the generalized winding number of Jacobson et al., "Robust Inside-Outside
+Segmentation using Generalized Winding Numbers", SIGGRAPH 2013, as ``manifold3d`` computes it), and
+:func:`union_shells` replaces overlapping shells by their boolean union (``manifold3d`` through ``trimesh``).
 """
 
 from __future__ import annotations
@@ -112,6 +119,102 @@ def check_solid(mesh: trimesh.Trimesh) -> SolidCheck:
 def is_closed_solid(mesh: trimesh.Trimesh) -> bool:
     """True if ``mesh``'s geometry is closed, consistently wound and outward facing (UV/normal seams ignored)."""
     return check_solid(mesh).solid
+
+
+@dataclass(frozen=True)
+class Overlap:
+    """What :func:`find_overlaps` found: parts of a closed mesh that lie inside other parts of it.
+
+    faces : faces with winding number other than 1 just inside or 0 just outside; total_faces : all faces;
+    shells : connected shells of the welded mesh; pairs : ``(shell inside, shell around it)`` for each overlap
+    (the same index twice for a shell that intersects itself).
+    """
+
+    faces: int
+    total_faces: int
+    shells: int
+    pairs: tuple[tuple[int, int], ...]
+
+    def describe(self) -> str:
+        """The overlapping shells, in words."""
+        cross = sorted({tuple(sorted(p)) for p in self.pairs if p[0] != p[1]})
+        own = sorted({p[0] for p in self.pairs if p[0] == p[1]})
+        parts = [f"shells {a} and {b} overlap" for a, b in cross] + [f"shell {a} intersects itself" for a in own]
+        return (f"{'; '.join(parts) or 'surfaces intersect'} ({self.shells} closed shell(s); {self.faces} of "
+                f"{self.total_faces} faces lie inside the solid), so a ray's first exit is not the solid's")
+
+
+def _manifold(mesh: trimesh.Trimesh, centre: np.ndarray):
+    """``mesh`` moved by ``-centre`` as a double-precision ``manifold3d.Manifold`` (winding numbers are
+    unchanged by the shift; near the origin the probes' offsets stay far above the coordinates' rounding)."""
+    import manifold3d
+
+    return manifold3d.Manifold(manifold3d.Mesh64(vert_properties=np.asarray(mesh.vertices, np.float64) - centre,
+                                                 tri_verts=np.asarray(mesh.faces, np.uint64)))
+
+
+def find_overlaps(mesh: trimesh.Trimesh) -> Overlap | None:
+    """Overlapping shells and self-intersections of a closed mesh, or None for a solid (or a mesh that is not
+    closed: :func:`check_solid` reports that). An inside-out mesh is tested as if flipped.
+
+    Every face is probed just inside and just outside its centre (1e-6 of the bounding-box diagonal away):
+    on a solid the winding number is 1 and 0 there; a face inside another shell, or inside its own shell where
+    the surface passes through itself, gets 2 (or -1). Requires ``manifold3d``.
+    """
+    geom = welded(mesh)
+    check = check_solid(geom)
+    if not check.closed:
+        return None
+    if check.inside_out:
+        geom = flip_inside_out(geom)
+    middle = geom.bounds.mean(axis=0)
+    try:
+        whole = _manifold(geom, middle)
+    except Exception:  # manifold3d refuses what it cannot take as an oriented 2-manifold
+        return None
+    eps = 1e-6 * float(np.linalg.norm(geom.extents))
+    centre, normal = geom.triangles_center - middle, geom.face_normals
+    inner, outer = centre - eps * normal, centre + eps * normal
+    w_in = np.asarray(whole.winding_number(inner))
+    w_out = np.asarray(whole.winding_number(outer))
+    # A degenerate (zero-area) face has no side to probe: it bounds nothing.
+    sided = geom.area_faces > (1e-9 * float(np.linalg.norm(geom.extents))) ** 2
+    bad = np.flatnonzero(sided & ((w_in != 1) | (w_out != 0)))
+    if not len(bad):
+        return None
+    labels = trimesh.graph.connected_component_labels(geom.face_adjacency, node_count=len(geom.faces))
+    shells = int(labels.max()) + 1
+    pairs = set()
+    if shells > 1:
+        probe = np.concatenate([inner[bad], outer[bad]])
+        owner = np.concatenate([labels[bad], labels[bad]])
+        for k in range(shells):
+            shell = trimesh.Trimesh(geom.vertices, geom.faces[labels == k], process=False)
+            shell.remove_unreferenced_vertices()
+            try:
+                around = np.asarray(_manifold(shell, middle).winding_number(probe)) != 0
+            except Exception:
+                continue
+            pairs |= {(int(j), k) for j in np.unique(owner[around & (owner != k)])}
+    found = {j for j, _ in pairs}
+    pairs |= {(int(j), int(j)) for j in np.unique(labels[bad]) if int(j) not in found}
+    return Overlap(len(bad), len(geom.faces), shells, tuple(sorted(pairs)))
+
+
+def union_shells(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, Overlap | None]:
+    """The solid an overlapping closed mesh encloses: the boolean union of its outward shells, less its cavities
+    (inward shells), by ``trimesh.boolean`` with the ``manifold`` engine (UVs are lost). Returns the union and
+    what :func:`find_overlaps` finds on it (None: the repair worked; a shell that intersects itself stays)."""
+    geom = welded(mesh)
+    if check_solid(geom).inside_out:
+        geom = flip_inside_out(geom)
+    shells = geom.split(only_watertight=False)
+    solids = [s for s in shells if s.volume > 0]
+    cavities = [flip_inside_out(s) for s in shells if s.volume < 0]
+    out = trimesh.boolean.union(solids, engine="manifold") if len(solids) > 1 else solids[0]
+    if cavities:
+        out = trimesh.boolean.difference([out, *cavities], engine="manifold")
+    return out, find_overlaps(out)
 
 
 def flip_inside_out(mesh: trimesh.Trimesh) -> trimesh.Trimesh:

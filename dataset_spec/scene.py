@@ -192,6 +192,10 @@ def scene_from_dict(data: Any, base_dir: Path | str = ".", source: str = "<scene
         raise SceneError(f"{source}: field '{bad[0]}': {bad[1]} is not a finite number")
     base_dir = Path(base_dir)
     cam = data["camera"]
+    from xsection_toolkit.dataset_spec.config import MAX_IMAGE_PIXELS
+
+    if cam["width"] * cam["height"] > MAX_IMAGE_PIXELS:  # refused before the renderer allocates its passes
+        raise SceneError(f"{source}: field 'camera': {cam['width']}x{cam['height']} exceeds {MAX_IMAGE_PIXELS} pixels")
     try:
         camera = PinholeCamera(np.array(cam["K"], dtype=np.float64), cam["width"], cam["height"])
         check_intrinsics(camera.K, camera.width, camera.height, where=f"{source}: field 'camera'")

@@ -1,4 +1,6 @@
-"""A dataset at a glance: a contact sheet of random samples and summary statistics."""
+"""A dataset at a glance: a contact sheet of random samples and summary statistics (samples per object and
+split, the thickness histogram, and the clipped fraction of the crops' RGB: how much of each crop is pure white
+in some channel, which a burnt-out exposure shows as)."""
 
 from __future__ import annotations
 
@@ -73,6 +75,38 @@ def write_preview(root: Path, count: int = 12, seed: int = 0, out_dir: Path | No
     return [sheet, hist, stats_path]
 
 
+#: Rows of ``rgb`` read at once for the clipped fraction (bounds the memory of a large shard).
+RGB_CHUNK = 256
+
+
+def clipped_fraction(rgb: np.ndarray) -> np.ndarray:
+    """(N,) float64: the fraction of each crop's pixels at 255 in any channel, in [0, 1].
+
+    rgb : (N, H, W, 3) uint8 crops. A channel at the top of the range carries no shading any more (the scene was
+    brighter than the exposure, or a highlight), whatever the other two channels hold.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 4 or rgb.shape[-1] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (N, H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    return (rgb == 255).any(axis=-1).mean(axis=(1, 2), dtype=np.float64) if rgb.size else np.zeros(len(rgb))
+
+
+def shard_clipped_fraction(h5) -> np.ndarray:
+    """(N,) float64 :func:`clipped_fraction` of an open shard's ``rgb`` (N, H, W, 3) uint8, read in chunks."""
+    ds = h5["rgb"]
+    return np.concatenate([clipped_fraction(ds[i:i + RGB_CHUNK]) for i in range(0, len(ds), RGB_CHUNK)] or
+                          [np.zeros(0)])
+
+
+def clipped_summary(fractions: np.ndarray) -> dict:
+    """Median, mean, 90th percentile and maximum of per-crop clipped fractions (N,) (all 0 for none)."""
+    f = np.asarray(fractions, np.float64)
+    if not f.size:
+        return {"median": 0.0, "mean": 0.0, "p90": 0.0, "max": 0.0, "crops": 0}
+    return {"median": float(np.median(f)), "mean": float(f.mean()), "p90": float(np.percentile(f, 90)),
+            "max": float(f.max()), "crops": int(f.size)}
+
+
 def _stats(root: Path, names: list[str]) -> dict:
     import h5py
 
@@ -81,8 +115,10 @@ def _stats(root: Path, names: list[str]) -> dict:
     edges = np.linspace(0, 300, 31)  # mm
     hist = np.zeros(len(edges) - 1, np.int64)
     t_sum, t_n = 0.0, 0
+    clipped = []
     for path in spec.shard_paths(root):
         with h5py.File(path, "r") as h5:
+            clipped.append(shard_clipped_fraction(h5))
             ids = h5["object_id"][()]
             per_object.update(names[int(i)] for i in ids)
             splits.update(spec.SPLITS[int(s)] for s in h5["split"][()])
@@ -95,6 +131,7 @@ def _stats(root: Path, names: list[str]) -> dict:
                 t_n += v.size
     return {"samples_per_object": dict(per_object), "samples_per_split": dict(splits),
             "mean_thickness_mm": t_sum / max(t_n, 1), "object_pixels": t_n,
+            "rgb_clipped_fraction": clipped_summary(np.concatenate(clipped) if clipped else np.zeros(0)),
             "thickness_histogram_edges_mm": edges.tolist(), "thickness_histogram": hist.tolist(), "_hist": hist.tolist()}
 
 
@@ -127,4 +164,7 @@ def cli_run(args) -> int:
         print(f"wrote {path}")
     stats = json.loads((Path(args.out) if args.out else Path(args.dataset) / "previews").joinpath("stats.json").read_text())
     print(f"samples per split: {stats['samples_per_split']}; mean object thickness {stats['mean_thickness_mm']:.1f} mm")
+    c = stats["rgb_clipped_fraction"]
+    print(f"RGB pixels at 255 in some channel, per crop: median {100 * c['median']:.1f} %, mean {100 * c['mean']:.1f} %, "
+          f"p90 {100 * c['p90']:.1f} %, max {100 * c['max']:.1f} %")
     return 0

@@ -7,15 +7,24 @@ complete shards, one Blender session per process (handed in, or opened here), at
 manifest and the run report. Jobs travel to worker processes and SLURM tasks as a picklable **factory** (a
 ``functools.partial`` of the pipeline's job class and its plain-data config), so every process rebuilds the
 same job and shard ``k`` comes out identical wherever it is rendered.
+
+A run holds the output folder's lock (:mod:`.runlock`) from start to end, so a second run on the same folder is
+refused. SIGINT and SIGTERM stop a run at the next safe point (:mod:`.interrupts`: after a render, between items,
+never inside a shard write): worker processes stop too, a SLURM array is cancelled (or left running with
+``--slurm-detach``), complete shards and the manifest of them are kept, and :class:`~.interrupts.Interrupted`
+carries the message of what was left for the CLI, which exits with status 130 or 143.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import multiprocessing as mp
 import os
 import shlex
-import subprocess
+import shutil
+import signal
 import sys
 import time
 from collections import defaultdict
@@ -26,6 +35,7 @@ from typing import Any, Callable, Protocol, Sequence
 from xsection_toolkit import __version__
 from xsection_toolkit.dataset_spec import files
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.pipelines import interrupts, runlock, slurm
 from xsection_toolkit.pipelines import progress as progress_files
 from xsection_toolkit.pipelines.progress import TaskProgress
 
@@ -146,17 +156,88 @@ def render_shards(factory: JobFactory, out: Path, shards: Sequence[int], rendere
     tracker = TaskProgress(out, task, total_items, todo) if task else None
     if not todo:
         if tracker:
-            tracker.finish()
+            tracker.finish(stats)
         return dict(stats)
     try:
-        stats.update(_render_todo(job, out, todo, renderer, threads, progress, position, total_items, tracker))
+        with interrupts.deferred(), interrupts.on_hard_stop(lambda: remove_own_temporaries(out)):
+            stats.update(_render_todo(job, out, todo, renderer, threads, progress, position, total_items, tracker))
     except BaseException as exc:
         if tracker:
-            tracker.fail(exc)
+            tracker.fail(str(exc) if isinstance(exc, interrupts.Interrupted) else exc)
         raise
     if tracker:
-        tracker.finish()
+        tracker.finish(stats)
     return dict(stats)
+
+
+#: Set in a ``--workers`` process: the parent's request to stop (the signal number, 0 while none).
+_STOP_REQUEST = None
+
+
+def stop_point() -> None:
+    """Raise :class:`~.interrupts.Interrupted` if this process, or the parent of a ``--workers`` process, was
+    asked to stop; called after every render and between items."""
+    interrupts.check()
+    if _STOP_REQUEST is not None and _STOP_REQUEST.value:
+        raise interrupts.Interrupted(_STOP_REQUEST.value)
+
+
+class _StoppingRenderer:
+    """The renderer handed to a job's ``render_item``, with a :func:`stop_point` after every render: a clutter
+    search renders many views per item, and each render is where a signal waits (Cycles swallows it)."""
+
+    def __init__(self, renderer):
+        self._renderer = renderer
+
+    def render(self, *args, **kwargs):
+        """:meth:`BlenderRenderer.render`, then a stop point."""
+        result = self._renderer.render(*args, **kwargs)
+        stop_point()
+        return result
+
+    def __getattr__(self, name):
+        return getattr(self._renderer, name)
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot take the run's files (a file given as the folder, no permission, a read-only or
+    full file system); the message names the flag or the path."""
+
+
+def _write_error(path: Path, exc: OSError) -> OutputError:
+    """The message of a failed write of ``path``: which file, why, and that nothing half-written was left."""
+    text = str(exc)
+    full = exc.errno in (errno.ENOSPC, errno.EDQUOT) or "No space left" in text or "quota" in text.lower()
+    why = ("no space left on the device (or the disk quota is used up)" if full else
+           (exc.strerror or text.split(":")[0]).strip().rstrip(".").lower())
+    return OutputError(f"{path}: could not write it: {why}; its temporary file is removed and complete shards "
+                       f"are kept: {'free some space' if full else 'fix the folder'} and rerun the same command")
+
+
+#: Room kept free beyond a shard's data when checking the space (HDF5's metadata, the file system's blocks).
+SPACE_MARGIN_BYTES = 256 << 10
+
+
+def check_free_space(path: Path, samples: list[dict]) -> None:
+    """Refuse (:class:`OutputError`) to write a shard whose uncompressed data would not fit in the free space
+    of ``path``'s file system.
+
+    HDF5 does not fail cleanly on a full disk: the write raises, but the half-closed file then fails again on
+    every later clean-up and can crash the interpreter at exit; so the space is checked first, for the
+    uncompressed size (an upper bound: the compressed shard is smaller).
+    """
+    import numpy as np
+
+    need = sum(np.asarray(v).nbytes for s in samples for v in s.values() if isinstance(v, np.ndarray))
+    need += SPACE_MARGIN_BYTES
+    try:
+        free = shutil.disk_usage(path.parent).free
+    except OSError:
+        return
+    if free < need:
+        raise OutputError(f"{path}: could not write it: no space left on the device ({free / 1e6:.1f} MB free, "
+                          f"the shard needs up to {need / 1e6:.1f} MB); no partial shard is left and complete "
+                          f"shards are kept: free some space and rerun the same command")
 
 
 def _render_todo(job: ShardJob, out: Path, todo: list[int], renderer, threads: int | None, progress: bool,
@@ -166,17 +247,23 @@ def _render_todo(job: ShardJob, out: Path, todo: list[int], renderer, threads: i
     from xsection_toolkit.blender_addon.renderer import session
 
     stats: dict = defaultdict(float)
-    with session(renderer, threads or job.threads, job.device) as renderer:
+    own_session = renderer is None
+    with session(renderer, threads or job.threads, job.device) as renderer, contextlib.ExitStack() as stack:
+        if own_session:  # its temporary folder (in /dev/shm) would outlive a process ended at once
+            workdir = renderer.workdir
+            stack.enter_context(interrupts.on_hard_stop(lambda: shutil.rmtree(workdir, ignore_errors=True)))
         bar = tqdm(total=total_items, unit="item",
                    desc=f"worker {position}" if position else "rendering", position=position, disable=not progress,
                    dynamic_ncols=True, file=sys.stderr)
         if tracker:
             tracker.begin_items()
+        checked = _StoppingRenderer(renderer)
         for k in todo:
             samples: list[dict] = []
             items = job.shard_items(k)
             for item in items:
-                new = job.render_item(renderer, item, stats)
+                stop_point()
+                new = job.render_item(checked, item, stats)
                 samples.extend(new)
                 stats["items"] += 1
                 bar.update(1)
@@ -187,7 +274,11 @@ def _render_todo(job: ShardJob, out: Path, todo: list[int], renderer, threads: i
                      "tool_version": __version__, "blender_version": renderer.blender_version,
                      "render_device": json.dumps(renderer.render_device),
                      "shard_index": k, COUNT_ATTR: len(items), "items": spec.items_attr(items)}
-            spec.write_shard(shard_path(out, k), samples, attrs, *job.crop_size)
+            check_free_space(shard_path(out, k), samples)
+            try:  # a signal now only marks the stop: the shard's samples are all rendered, so it is written
+                spec.write_shard(shard_path(out, k), samples, attrs, *job.crop_size)
+            except OSError as exc:
+                raise _write_error(shard_path(out, k), exc) from None
             stats["write"] += time.perf_counter() - t
             stats["samples"] += len(samples)
             if tracker:
@@ -231,7 +322,10 @@ def write_manifest(job: ShardJob, out: Path) -> dict:
         "render_devices": [json.loads(d) for d in devices],
         **job.manifest_extras(out, entries),
     }
-    spec.write_json_atomic(out / spec.MANIFEST, manifest)
+    try:
+        spec.write_json_atomic(out / spec.MANIFEST, manifest)
+    except OSError as exc:
+        raise _write_error(out / spec.MANIFEST, exc) from None
     return manifest
 
 
@@ -281,13 +375,27 @@ def sweep_stale_temporaries(out: Path) -> list[Path]:
     return removed
 
 
-def _worker_init(parent_pid: int) -> None:
-    import os
+def remove_own_temporaries(out: Path) -> None:
+    """Remove the temporary files this process is writing under ``out`` (a run that ends at once on a second
+    signal; its own temporaries are not stale to :func:`sweep_stale_temporaries` while it runs)."""
+    for folder in (Path(out), Path(out) / spec.SHARD_DIR, progress_files.progress_dir(out)):
+        for path in folder.glob(f"*{files.TMP_MARKER}{os.getpid()}*"):
+            if files.temporary_pid(path) == os.getpid():
+                path.unlink(missing_ok=True)
+
+
+def _worker_init(parent_pid: int, stop_request) -> None:
     import threading
 
     from tqdm import tqdm
 
+    global _STOP_REQUEST
     _die_with_parent(parent_pid)
+    # Started with SIGINT and SIGTERM blocked (the parent's interrupts.blocked()): the handlers go in first, then
+    # the signals are taken, so a Ctrl-C during start-up stops this worker quietly instead of with a traceback.
+    _STOP_REQUEST = stop_request
+    interrupts.install(announce=False, override_ignored=True, defer=True)
+    interrupts.unblock()
 
     # A spawned worker inherits the parent's sys.path; if the parent had imported bpy, that path starts with
     # Blender's own script folders, whose pure-Python "bpy" would shadow the real module.
@@ -304,29 +412,117 @@ def _worker(args) -> dict:
                          task=f"worker-{position}")
 
 
+def check_run_options(workers: int = 1, slurm_options: "SlurmOptions | None" = None) -> None:
+    """Refuse counts that cannot be run (``--workers 0``, ``--slurm-tasks 0``, ...) instead of clamping them;
+    raises ``ValueError`` naming the flag."""
+    values = [("--workers", workers)]
+    if slurm_options is not None:
+        values += [("--slurm-tasks", slurm_options.tasks), ("--slurm-cpus", slurm_options.cpus_per_task),
+                   ("--slurm-timeout-min", slurm_options.timeout_min), ("--slurm-mem-gb", slurm_options.mem_gb)]
+    for flag, value in values:
+        if value is not None and not value > 0:
+            raise ValueError(f"{flag} {value}: must be at least 1" if flag != "--slurm-mem-gb" else
+                             f"{flag} {value}: must be more than 0")
+
+
+def prepare_out(out: Path) -> None:
+    """Create the output folder; :class:`OutputError` naming ``--out`` for a file, a folder that cannot be
+    created, or one this process cannot write into (no permission, a read-only file system)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"--out {out}: is a file, not a folder; give a folder for the dataset")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise OutputError(f"--out {out}: a part of the path is a file, not a folder") from None
+    except OSError as exc:
+        raise OutputError(f"--out {out}: cannot create the folder: {(exc.strerror or str(exc)).lower()}") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        why = "read-only file system" if _read_only(out) else "permission denied"
+        raise OutputError(f"--out {out}: cannot write into the folder: {why}")
+
+
+def _read_only(path: Path) -> bool:
+    try:
+        return bool(os.statvfs(path).f_flag & os.ST_RDONLY)
+    except OSError:
+        return False
+
+
+def _shard_list(job: ShardJob, shards: Sequence[int] | None) -> list[int]:
+    """The shards asked for, checked before anything is created (``ValueError`` naming ``--shards``)."""
+    shard_list = list(range(job.num_shards)) if shards is None else list(shards)
+    bad = [k for k in shard_list if not 0 <= k < job.num_shards]
+    if bad:
+        raise ValueError(f"--shards {bad}: this dataset has shards 0..{job.num_shards - 1}")
+    return shard_list
+
+
+def _lock(out: Path, command: str | None = None) -> runlock.OutputLock:
+    """Take the output folder's lock (errors name ``--out``)."""
+    lock = runlock.OutputLock(out, command)
+    try:
+        lock.acquire()
+    except OSError as exc:
+        raise _write_error(lock.path, exc) from None
+    return lock
+
+
+def _interrupted_note(job: ShardJob, out: Path, todo: Sequence[int], extra: str = "") -> str:
+    """What an interrupted run leaves: the manifest of its complete shards and the command to finish."""
+    try:
+        manifest = write_manifest(job, out)
+        kept = f"{len(manifest['shards'])} of {job.num_shards} shards complete, in {out / spec.MANIFEST}"
+    except (OutputError, OSError) as exc:
+        kept = f"the manifest could not be written ({exc})"
+    left = pending_shards(job, out, todo)
+    return (f"{extra}{kept}; {len(left)} shard(s) not rendered; no partial shard is left; rerun the same command "
+            f"to finish: {shlex.join(['xsection', *sys.argv[1:]])}")
+
+
 def run(factory: JobFactory, out: Path, shards: Sequence[int] | None = None, workers: int = 1,
         progress: bool = True, renderer=None) -> dict:
     """Render the listed (default: all) shards into ``out`` and write the manifest; returns the run report.
 
     ``workers > 1`` renders in that many spawned processes (one Blender session each; bpy's state must not be
     forked), with the CPUs shared out between them unless the job fixes its threads. ``renderer`` serves a
-    one-process run (for example a session the caller keeps warm).
+    one-process run (for example a session the caller keeps warm). The run holds ``out``'s lock
+    (:class:`~.runlock.LockedError` if another run does); a signal stops it at the next safe point and raises
+    :class:`~.interrupts.Interrupted` saying what was kept.
     """
+    check_run_options(workers)
     out = Path(out)
     job = factory()
+    shard_list = _shard_list(job, shards)
+    prepare_out(out)
+    with interrupts.deferred():
+        lock = _lock(out)
+        try:
+            with interrupts.on_hard_stop(lock.release):
+                return _run_locked(factory, job, out, shard_list, workers, progress, renderer)
+        finally:
+            lock.release()
+
+
+def _run_locked(factory: JobFactory, job: ShardJob, out: Path, shard_list: list[int], workers: int,
+                progress: bool, renderer) -> dict:
     check_existing_manifest(job, out)
-    todo = pending_shards(job, out, shards)
-    out.mkdir(parents=True, exist_ok=True)
+    todo = pending_shards(job, out, shard_list)
     t0 = time.perf_counter()
     stats: dict = defaultdict(float)
     stats["stale_temporaries_removed"] = len(sweep_stale_temporaries(out))
     progress_files.clear(out)
-    with progress_files.Monitor(out, _count_items(job, todo), bar=progress):
-        if workers <= 1 or len(todo) <= 1:
-            _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=False, task="local"))
-        else:
-            for part in _run_pool(factory, out, todo, min(workers, len(todo)), job.threads):
-                _add(stats, part)
+    try:
+        with progress_files.Monitor(out, _count_items(job, todo), bar=progress):
+            if workers <= 1 or len(todo) <= 1:
+                _add(stats, render_shards(factory, out, todo, renderer=renderer, progress=False, task="local"))
+            else:
+                for part in _run_pool(factory, out, todo, min(workers, len(todo)), job.threads):
+                    _add(stats, part)
+        interrupts.check()
+    except interrupts.Interrupted as exc:
+        sweep_stale_temporaries(out)
+        raise interrupts.Interrupted(exc.signum, _interrupted_note(job, out, todo)) from None
     return _report(job, out, stats, time.perf_counter() - t0)
 
 
@@ -334,24 +530,70 @@ def _count_items(job: ShardJob, shards: Sequence[int]) -> int:
     return sum(len(job.shard_items(k)) for k in shards)
 
 
+def _kill_workers() -> None:
+    """End every worker process at once (a second signal) and wait briefly for them to die."""
+    children = mp.active_children()
+    # Two SIGTERMs end a worker at once through its own hard stop, which removes its temporaries and Blender's
+    # folder; the pause lets the first be taken before the second (signals of one kind do not queue). A worker
+    # that is still there a moment later is killed.
+    for _ in range(2):
+        for p in children:
+            with contextlib.suppress(OSError):
+                os.kill(p.pid, signal.SIGTERM)
+        time.sleep(0.1)
+    for p in children:
+        p.join(2.0)
+        if p.is_alive():
+            p.kill()
+            p.join(2.0)
+    # What interpreter exit would do and os._exit skips: unlink the pool's semaphores (else the resource
+    # tracker cleans them up with a warning about leaked semaphores).
+    from multiprocessing import util
+
+    util._exit_function()
+
+
 def _run_pool(factory: JobFactory, out: Path, todo: list[int], workers: int, threads: int | None) -> list[dict]:
     """Render ``todo`` in ``workers`` spawned processes; each writes its progress file, none draws a bar (the
-    caller's :class:`~.progress.Monitor` draws the one total bar)."""
-    from concurrent.futures import ProcessPoolExecutor
+    caller's :class:`~.progress.Monitor` draws the one total bar). A signal to this process is passed on to
+    the workers, which stop at their next safe point; a second one kills them."""
+    from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor
+    from concurrent.futures import wait as wait_futures
     from concurrent.futures.process import BrokenProcessPool
 
     threads = threads or max(1, mp.cpu_count() // workers)
     chunks = [todo[i::workers] for i in range(workers)]
+    ctx = mp.get_context("spawn")
+    stop_request = ctx.Value("i", 0, lock=False)  # one writer (this process), an int: no lock needed
     # An executor, not multiprocessing.Pool: a Pool replaces a worker that died (a crash, the OOM killer) and
     # waits forever for its lost task; the executor notices the death and fails the run.
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                             initargs=(os.getpid(),)) as pool:
+    with interrupts.on_hard_stop(_kill_workers), interrupts.on_hard_stop(lambda: sweep_stale_temporaries(out)):
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                   initargs=(os.getpid(), stop_request))
         try:
-            return list(pool.map(_worker, [(factory, out, c, threads, i, False) for i, c in enumerate(chunks)]))
+            with interrupts.blocked():  # the workers start with the signals blocked (see _worker_init)
+                futures = [pool.submit(_worker, (factory, out, c, threads, i, False)) for i, c in enumerate(chunks)]
+            waiting, failed = set(futures), None
+            while waiting:  # until every worker has ended: a stopped one ends at its next safe point
+                done, waiting = wait_futures(waiting, timeout=0.25, return_when=FIRST_EXCEPTION)
+                failed = failed or next((f.exception() for f in done if f.exception() is not None
+                                         and not isinstance(f.exception(), interrupts.Interrupted)), None)
+                signum = interrupts.requested() or (signal.SIGTERM if failed is not None else 0)
+                if signum and not stop_request.value:
+                    stop_request.value = signum  # the others stop too: the run fails or stops anyway
+            if failed is not None:
+                raise failed
+            stopped = [f.exception() for f in futures if isinstance(f.exception(), interrupts.Interrupted)]
+            signum = interrupts.requested() or (stopped[0].signum if stopped else None)
+            if signum:
+                raise interrupts.Interrupted(signum)
+            return [f.result() for f in futures]
         except BrokenProcessPool as exc:
             left = pending_shards(factory(), out, todo)
             raise WorkerDiedError(f"a --workers process died while rendering ({exc}); shards not written: {left}; "
                                   f"complete shards are kept: rerun the same command to finish") from None
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 class WorkerDiedError(RuntimeError):
@@ -360,22 +602,44 @@ class WorkerDiedError(RuntimeError):
 
 @dataclass
 class SlurmOptions:
-    """Resources of a SLURM array job; ``cpus_per_task`` is also Cycles' thread count."""
+    """Resources of a SLURM array job; ``cpus_per_task`` is also Cycles' thread count. ``detach``: on SIGINT or
+    SIGTERM leave the array running (and say how to cancel it) instead of cancelling it."""
 
     tasks: int = 4
     partition: str | None = None
     cpus_per_task: int | None = None
     timeout_min: int = 240
     mem_gb: float | None = None
+    detach: bool = False
 
 
 def _slurm_task(factory: JobFactory, out: Path, shards: list[int], threads: int | None, task: str | None = None) -> dict:
-    return render_shards(factory, out, shards, threads=threads, progress=False, task=task)
+    # The progress file is named per array, from the task's own SLURM ids (see slurm.task_file_name).
+    array, index = os.environ.get("SLURM_ARRAY_JOB_ID"), os.environ.get("SLURM_ARRAY_TASK_ID")
+    name = slurm.task_file_name(f"{array}_{index}") if array and index else task
+    render_shards(factory, out, shards, threads=threads, progress=False, task=name)
+    # What submitit pickles as the result: nothing, since the submitter never reads it (the stats are in the
+    # progress file).
+    return {}
 
 
 class SlurmRunError(RuntimeError):
     """Some array tasks of a SLURM run ended without finishing their shards; the message says which and how
     to finish them."""
+
+
+def _submit(executor, factory: JobFactory, out: Path, chunks: list[list[int]], threads: int | None) -> list:
+    """Submit the array job; :class:`OutputError` naming ``--slurm`` if the cluster does not take it."""
+    from submitit.core.utils import FailedJobError
+
+    tasks = len(chunks)
+    try:
+        return executor.map_array(_slurm_task, [factory] * tasks, [out] * tasks, chunks, [threads] * tasks,
+                                  [f"task-{i}" for i in range(tasks)])
+    except (FailedJobError, OSError) as exc:
+        text = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        raise OutputError(f"--slurm: sbatch could not submit the array job: {text[-1] if text else exc} (is the "
+                          f"SLURM controller up? try: sinfo)") from None
 
 
 def run_on_slurm(factory: JobFactory, out: Path, shards: Sequence[int] | None = None,
@@ -385,190 +649,142 @@ def run_on_slurm(factory: JobFactory, out: Path, shards: Sequence[int] | None = 
 
     Task ``i`` renders pending shards ``i, i + tasks, ...``; each shard is atomic, so a failed or preempted
     task is finished by running the same command again (complete shards are skipped). Job logs go to
-    ``out/slurm/``. The wait shows the total progress of all tasks (their progress files) and ends when every
-    task has ended, with or without job accounting on the cluster (:func:`wait_for_slurm_tasks`); if any
-    task ended without its result, :class:`SlurmRunError` names the tasks, the missing shards and
-    ``command`` (default: this process's command line), which finishes them.
+    ``out/slurm/``. The wait shows the total progress of all tasks (their progress files), the queue's pending,
+    running and lost tasks, and reports a lost task the moment it is known while the others carry on
+    (:func:`.slurm.wait_for_slurm_tasks`); if any task ended without finishing, :class:`SlurmRunError` names
+    the tasks, the missing shards and ``command`` (default: this process's command line), which finishes them.
+    A signal cancels the array (``scancel``), or with ``options.detach`` leaves it running and the lock with it,
+    and raises :class:`~.interrupts.Interrupted` saying which.
     """
     import submitit
 
     options = options or SlurmOptions()
+    check_run_options(1, options)
     out = Path(out)
     job = factory()
+    shard_list = _shard_list(job, shards)
+    missing = slurm.missing_tools()
+    if missing:
+        raise OutputError(f"--slurm: {', '.join(missing)} not on PATH: this machine has no SLURM client; run on "
+                          f"the cluster's login node, or drop --slurm to render here")
+    command = command or shlex.join(["xsection", *sys.argv[1:]])
+    prepare_out(out)
+    what = ("stopping; the array job is left running (--slurm-detach)" if options.detach else
+            "stopping; the array job is cancelled")
+    with interrupts.deferred(message=what):
+        lock = _lock(out, command)
+        try:
+            with interrupts.on_hard_stop(lock.release):
+                return _slurm_locked(submitit, factory, job, out, shard_list, options, name, progress, command, lock)
+        finally:
+            lock.release()
+
+
+def _slurm_locked(submitit, factory: JobFactory, job: ShardJob, out: Path, shard_list: list[int],
+                  options: SlurmOptions, name: str, progress: bool, command: str, lock: runlock.OutputLock) -> dict:
     check_existing_manifest(job, out)
-    todo = pending_shards(job, out, shards)
-    out.mkdir(parents=True, exist_ok=True)
+    todo = pending_shards(job, out, shard_list)
     t0 = time.perf_counter()
     stats: dict = defaultdict(float)
-    if todo:
-        tasks = max(1, min(options.tasks, len(todo)))
-        chunks = [todo[i::tasks] for i in range(tasks)]
-        executor = submitit.AutoExecutor(folder=out / "slurm", cluster="slurm")
-        params: dict = {"slurm_array_parallelism": tasks, "timeout_min": options.timeout_min, "name": name}
-        if options.partition:
-            params["slurm_partition"] = options.partition
-        if options.cpus_per_task:
-            params["cpus_per_task"] = options.cpus_per_task
-        if options.mem_gb:
-            params["mem_gb"] = options.mem_gb
-        executor.update_parameters(**params)
-        threads = job.threads or options.cpus_per_task
-        progress_files.clear(out)
-        jobs = executor.map_array(_slurm_task, [factory] * tasks, [out] * tasks, chunks, [threads] * tasks,
-                                  [f"task-{i}" for i in range(tasks)])
-        array_id = jobs[0].job_id.split("_")[0]
-        print(f"submitted SLURM array job {array_id} ({tasks} tasks, {len(todo)} shards); "
-              f"logs in {out / 'slurm'}", file=sys.stderr)
-        with progress_files.Monitor(out, _count_items(job, todo), bar=progress, desc=f"SLURM {array_id}"):
-            outcomes = wait_for_slurm_tasks(jobs)
-        failures = {}
-        for task_id, (outcome, value) in outcomes.items():
-            if outcome == "success":
-                _add(stats, value)
-            else:
-                failures[task_id] = value
-        if failures:
-            write_manifest(job, out)
-            raise SlurmRunError(slurm_failure_message(array_id, failures, pending_shards(job, out, todo),
-                                                      command or shlex.join(["xsection", *sys.argv[1:]])))
+    if not todo:
+        return _report(job, out, stats, time.perf_counter() - t0)
+    tasks = min(options.tasks, len(todo))
+    chunks = [todo[i::tasks] for i in range(tasks)]
+    executor = submitit.AutoExecutor(folder=out / "slurm", cluster="slurm")
+    params: dict = {"slurm_array_parallelism": tasks, "timeout_min": options.timeout_min, "name": name}
+    if options.partition:
+        params["slurm_partition"] = options.partition
+    if options.cpus_per_task:
+        params["cpus_per_task"] = options.cpus_per_task
+    if options.mem_gb:
+        params["mem_gb"] = options.mem_gb
+    executor.update_parameters(**params)
+    threads = job.threads or options.cpus_per_task
+    progress_files.clear(out)
+    if interrupts.requested():  # before anything is queued
+        raise interrupts.Interrupted(interrupts.requested(),
+                                     _interrupted_note(job, out, todo, extra="nothing was submitted; "))
+    jobs = _submit(executor, factory, out, chunks, threads)
+    array_id = jobs[0].job_id.split("_")[0]
+    lock.set_array(array_id)
+    print(f"submitted SLURM array job {array_id} ({tasks} tasks, {len(todo)} shards); "
+          f"logs in {out / 'slurm'}", file=sys.stderr)
+    task_ids = [j.job_id for j in jobs]
+    logs = {j.job_id: j.paths.stderr for j in jobs}
+    try:
+        with progress_files.Monitor(out, _count_items(job, todo), bar=progress, desc=f"SLURM {array_id}",
+                                    prefix=slurm.task_file_name(f"{array_id}_")) as monitor:
+            outcomes = slurm.wait_for_slurm_tasks(
+                out, array_id, task_ids, logs, on_status=monitor.set_status,
+                on_lost=lambda task_id, why: slurm.print_line(slurm.lost_message(task_id, why)))
+    except interrupts.Interrupted as exc:
+        raise interrupts.Interrupted(exc.signum, _stop_array(job, out, todo, array_id, options.detach, lock)) from None
+    failures = {}
+    for task_id, (outcome, value) in outcomes.items():
+        if outcome == "success":
+            _add(stats, value)
+        else:
+            failures[task_id] = value
+    left = pending_shards(job, out, todo)
+    if failures or left:
+        write_manifest(job, out)
+        raise SlurmRunError(slurm.failure_message(array_id, failures, left, command))
     return _report(job, out, stats, time.perf_counter() - t0)
 
 
-def _bounded(cmd: list[str], timeout_s: float) -> subprocess.CompletedProcess | None:
-    """Run a cluster query with a time limit; None if it did not answer (not installed, hung, killed)."""
-    try:
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
-    except (subprocess.TimeoutExpired, OSError):
-        return None
-
-
-def slurm_queued_tasks(array_id: str, timeout_s: float = 15.0) -> set[str] | None:
-    """The ``<array>_<task>`` ids still in the queue (pending, running, completing); None if squeue did not
-    answer. A job the controller has already forgotten ("Invalid job id") has no task in the queue."""
-    r = _bounded(["squeue", "--noheader", "--array", "--jobs", array_id, "--format", "%i"], timeout_s)
-    if r is None:
-        return None
-    if r.returncode != 0:
-        return set() if "invalid job id" in r.stderr.lower() else None
-    return {line.strip() for line in r.stdout.splitlines() if line.strip()}
-
-
-def slurm_task_states(array_id: str, timeout_s: float = 15.0) -> dict[str, str]:
-    """``<array>_<task>`` -> state from the accounting database (``sacct``); empty where the cluster keeps no
-    accounting or sacct does not answer."""
-    r = _bounded(["sacct", "--noheader", "--parsable2", "--allocations", "--jobs", array_id,
-                  "--format", "JobID,State"], timeout_s)
-    if r is None or r.returncode != 0:
-        return {}
-    states = {}
-    for line in r.stdout.splitlines():
-        task_id, _, state = line.partition("|")
-        if "[" not in task_id and state:
-            states[task_id.strip()] = state.strip()
-    return states
-
-
-def _read_result(path: Path) -> tuple[str, Any] | None:
-    """The ``(outcome, value)`` result submitit wrote for a task, or None while it does not exist or is half-written."""
-    import pickle
-
-    try:
-        with open(path, "rb") as fh:
-            return pickle.load(fh)
-    except (OSError, EOFError, pickle.UnpicklingError):
-        return None
-
-
-def _log_tail(path: Path) -> str:
-    try:
-        lines = [ln for ln in Path(path).read_text(errors="replace").splitlines() if ln.strip()]
-    except OSError:
-        return ""
-    return lines[-1].strip() if lines else ""
-
-
-def wait_for_slurm_tasks(jobs: Sequence, poll_s: float = 2.0, query_timeout_s: float = 15.0,
-                         grace_s: float = 10.0) -> dict[str, tuple[str, Any]]:
-    """Wait until every submitit array task has ended; returns ``task id -> (outcome, value)``.
-
-    ``outcome`` is ``"success"`` (value: the task's return value), ``"error"`` (value: what the task raised)
-    or ``"ended"`` (value: how it ended, for a task that left the queue without a result: killed, cancelled,
-    out of memory or time). A task has ended when submitit's result file exists, or when it has been gone
-    from ``squeue`` for ``grace_s`` without one; ``sacct`` supplies the state where the cluster keeps
-    accounting. Every query has a time limit, so no query and no lost task can make this wait forever.
-    """
-    array_id = jobs[0].job_id.split("_")[0]
-    waiting = {j.job_id: j for j in jobs}
-    outcomes: dict[str, tuple[str, Any]] = {}
-    gone_since: dict[str, float] = {}
-    while waiting:
-        queued = slurm_queued_tasks(array_id, query_timeout_s)
-        states: dict[str, str] | None = None
-        for task_id, j in list(waiting.items()):
-            result = _read_result(j.paths.result_pickle)
-            if result is not None:
-                outcome, value = result
-                outcomes[task_id] = (outcome, value if outcome == "success" else
-                                     f"raised {str(value).strip().splitlines()[-1] if str(value).strip() else value}"
-                                     f" (log: {j.paths.stderr})")
-                del waiting[task_id]
-                continue
-            if queued is None or task_id in queued:
-                gone_since.pop(task_id, None)
-                continue
-            if time.monotonic() - gone_since.setdefault(task_id, time.monotonic()) < grace_s:
-                continue  # submitit writes the result just before the task leaves the queue
-            states = slurm_task_states(array_id, query_timeout_s) if states is None else states
-            state = states.get(task_id)
-            how = (f"ended {state} without a result" if state else
-                   "left the queue without a result (killed, cancelled or out of time or memory; this cluster "
-                   "keeps no job accounting to say which)")
-            last = _log_tail(j.paths.stderr)
-            outcomes[task_id] = ("ended", f"{how} (log: {j.paths.stderr}{'; last line: ' + last if last else ''})")
-            del waiting[task_id]
-        if waiting:
-            time.sleep(poll_s)
-    return outcomes
-
-
-def slurm_failure_message(array_id: str, failures: dict[str, str], missing: Sequence[int], command: str) -> str:
-    """The message of :class:`SlurmRunError`: the tasks and why, the shards missing, the command to finish."""
-    lines = [f"SLURM array job {array_id}: {len(failures)} task(s) did not finish:"]
-    lines += [f"  task {task_id}: {why}" for task_id, why in sorted(failures.items())]
-    lines.append(f"shards missing: {', '.join(str(k) for k in missing) or 'none'} "
-                 f"(complete shards are kept; the manifest lists them)")
-    lines.append(f"finish them with the same command: {command}")
-    return "\n".join(lines)
+def _stop_array(job: ShardJob, out: Path, todo: list[int], array_id: str, detach: bool,
+                lock: runlock.OutputLock) -> str:
+    """Cancel (or with ``detach`` leave) the interrupted run's array job; returns what was done, for the message."""
+    if detach:
+        lock.keep = True  # the array still renders here: the lock stays until it leaves the queue
+        return (f"SLURM array job {array_id} is left running (--slurm-detach); cancel it with: scancel {array_id}; "
+                f"rerun the same command once it has ended to write the manifest")
+    slurm.print_line(f"cancelling SLURM array job {array_id} (scancel {array_id}) ...")
+    why = slurm.cancel(array_id)
+    if why:
+        lock.keep = True
+        return (f"SLURM array job {array_id} could NOT be cancelled ({why}); cancel it with: scancel {array_id}; ")
+    gone = slurm.wait_until_gone(array_id, timeout_s=60.0)
+    sweep_stale_temporaries(out)
+    if not gone:
+        lock.keep = True
+    return _interrupted_note(job, out, todo, extra=f"cancelled SLURM array job {array_id} (scancel {array_id})"
+                             f"{'' if gone else ', some tasks are still ending'}; ")
 
 
 def add_run_arguments(p) -> None:
     """The engine's command-line options, shared by every dataset command."""
-    p.add_argument("--out", required=True, help="dataset folder (created; complete shards are kept on rerun)")
+    p.add_argument("--out", required=True, help="dataset folder (created; complete shards are kept on rerun; "
+                                                "one run at a time: OUT/xsection.lock names the run that holds it)")
     p.add_argument("--shards", type=int, nargs="+", help="render only these shard indices")
     p.add_argument("--workers", type=int, default=1, help="parallel Blender processes (default 1)")
     p.add_argument("--preview", action="store_true", help="write previews/contact_sheet.png and stats afterwards")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    slurm = p.add_argument_group("cluster (SLURM, through submitit)")
-    slurm.add_argument("--slurm", action="store_true", help="render as a SLURM array job and wait for it")
-    slurm.add_argument("--slurm-tasks", type=int, default=4, help="array tasks (default 4)")
-    slurm.add_argument("--slurm-partition", help="partition (default: the cluster's default)")
-    slurm.add_argument("--slurm-cpus", type=int, help="CPUs per task (also Cycles' thread count)")
-    slurm.add_argument("--slurm-timeout-min", type=int, default=240, help="time limit per task in minutes")
-    slurm.add_argument("--slurm-mem-gb", type=float, help="memory per task")
+    cluster = p.add_argument_group("cluster (SLURM, through submitit)")
+    cluster.add_argument("--slurm", action="store_true", help="render as a SLURM array job and wait for it")
+    cluster.add_argument("--slurm-tasks", type=int, default=4, help="array tasks (default 4)")
+    cluster.add_argument("--slurm-partition", help="partition (default: the cluster's default)")
+    cluster.add_argument("--slurm-cpus", type=int, help="CPUs per task (also Cycles' thread count)")
+    cluster.add_argument("--slurm-timeout-min", type=int, default=240, help="time limit per task in minutes")
+    cluster.add_argument("--slurm-mem-gb", type=float, help="memory per task")
+    cluster.add_argument("--slurm-detach", action="store_true",
+                         help="on Ctrl-C or SIGTERM, leave the array job running (its id and the scancel line are "
+                              "printed) instead of cancelling it")
 
 
 def run_from_args(factory: JobFactory, args, name: str = "xsection", renderer=None) -> dict:
     """Run a job as the engine's command-line options ask (local, ``--workers`` or ``--slurm``)."""
+    errors = (SlurmRunError, WorkerDiedError, OutputError, runlock.LockedError, spec.SpecError)
     if args.slurm:
         options = SlurmOptions(args.slurm_tasks, args.slurm_partition, args.slurm_cpus, args.slurm_timeout_min,
-                               args.slurm_mem_gb)
+                               args.slurm_mem_gb, getattr(args, "slurm_detach", False))
         try:
             return run_on_slurm(factory, Path(args.out), args.shards, options, name=name, progress=not args.quiet)
-        except (SlurmRunError, spec.SpecError) as exc:
+        except errors as exc:
             raise SystemExit(f"error: {exc}") from None
     try:
         return run(factory, Path(args.out), args.shards, args.workers, progress=not args.quiet, renderer=renderer)
-    except (WorkerDiedError, spec.SpecError) as exc:
+    except errors as exc:
         raise SystemExit(f"error: {exc}") from None
 
 

@@ -8,9 +8,13 @@ Every source returns a list of :class:`ObjectModel`, sorted by name. Mesh coordi
 Thickness is only defined for closed surfaces, so every model is checked once when its source is loaded
 (``xsection_toolkit.dataset_spec.meshes``, the same test the renderer uses): ``watertight`` means every edge
 shared by exactly two faces and consistently wound, after merging vertices that only differ in UV or normal
-(textured OBJ files split vertices along UV seams; that is not a hole). :func:`check_models` applies a thickness
-dataset's policy (``objects.repair``): inside-out closed meshes are flipped (by the renderer) with a warning,
-open ones are an error, filled, or skipped.
+(textured OBJ files split vertices along UV seams; that is not a hole). A closed mesh is also probed for parts
+inside other parts (overlapping shells such as two boxes concatenated into one file, or a surface passing
+through itself: ``meshes.find_overlaps``), where a ray's first exit lies inside the solid. :func:`check_models`
+applies a thickness dataset's policy (``objects.repair``): inside-out closed meshes are flipped (by the renderer)
+with a warning, open ones are an error, filled, or skipped; overlapping shells are replaced by their union
+whatever the policy (the solid they enclose is not a guess), and a mesh whose union still overlaps (a shell
+that intersects itself) is an error, or skipped with ``skip``.
 """
 
 from __future__ import annotations
@@ -33,8 +37,10 @@ from xsection_toolkit.dataset_spec.meshes import (  # noqa: F401
     MeshError,
     check_solid,
     fill_open,
+    find_overlaps,
     is_closed_solid,
     read_mesh,
+    union_shells,
 )
 from xsection_toolkit.pipelines import procedural
 
@@ -71,6 +77,9 @@ class ObjectModel:
         Closed but wound inwards (negative volume); the renderer flips its faces.
     problem : str
         What is wrong with the mesh in words (open edges and holes, ...); empty for a solid.
+    overlap : str
+        For a closed mesh, which of its shells overlap or intersect themselves (``meshes.find_overlaps``);
+        empty when none do.
     """
 
     name: str
@@ -81,6 +90,7 @@ class ObjectModel:
     source: str = "folder"
     inside_out: bool = False
     problem: str = ""
+    overlap: str = ""
 
 
 # ------------------------------------------------------------------------------------------ reading
@@ -116,8 +126,9 @@ def _model(name: str, mesh_path: Path, texture_path: Path | None, source: str) -
     except MeshError as e:
         raise ObjectSourceError(str(e)) from e
     check = check_solid(mesh)
+    overlap = find_overlaps(mesh) if check.closed else None
     return ObjectModel(name, mesh_path, texture_path, check.closed, _extent(mesh), source, check.inside_out,
-                       check.describe())
+                       check.describe(), overlap.describe() if overlap else "")
 
 
 REPAIR_CHOICES = ("error", "fill", "skip")
@@ -138,7 +149,9 @@ def check_models(models: list[ObjectModel], repair: str = REPAIR_DEFAULT, cache_
     ``repair="error"`` raises :class:`ObjectSourceError` naming the file and its holes; ``"skip"`` drops them
     with a warning; ``"fill"`` closes the holes (``trimesh.repair.fill_holes``), checks again, and uses the
     filled copy (PLY under ``cache_dir``, default :func:`repaired_cache_dir`; UVs and texture are lost), or
-    raises if it is still open.
+    raises if it is still open. Closed meshes with overlapping shells (``ObjectModel.overlap``) are replaced by
+    their union (a PLY there too, without texture) under every policy; one whose union still overlaps is an
+    error (``skip``: dropped).
     """
     if repair not in REPAIR_CHOICES:
         raise ObjectSourceError(f"objects.repair: expected one of {list(REPAIR_CHOICES)}, got {repair!r}")
@@ -147,6 +160,22 @@ def check_models(models: list[ObjectModel], repair: str = REPAIR_DEFAULT, cache_
         if m.inside_out:
             notes.append(f"{m.mesh_path}: mesh is closed but inside-out (normals point inwards); "
                          f"its faces are flipped when rendered")
+        if m.watertight and m.overlap:
+            united, left = union_shells(read_mesh(m.mesh_path))
+            if left is not None or not check_solid(united).solid:
+                why = left.describe() if left is not None else check_solid(united).describe()
+                if repair == "skip":
+                    notes.append(f"{m.mesh_path}: object {m.name!r} skipped (objects.repair: skip): {m.overlap}; "
+                                 f"their union is still not a solid ({why})")
+                    continue
+                raise ObjectSourceError(f"{m.mesh_path}: field 'objects': mesh of object {m.name!r} is not a solid: "
+                                        f"{m.overlap}; their boolean union is still not one ({why}). Fix the mesh, "
+                                        f"or set objects.repair to 'skip'")
+            out = _cached_repair(m.mesh_path, united, "union", cache_dir)
+            notes.append(f"{m.mesh_path}: object {m.name!r}: {m.overlap}; replaced by their boolean union, "
+                         f"rendered from {out} without its texture")
+            kept.append(ObjectModel(m.name, out, None, True, _extent(united), m.source))
+            continue
         if m.watertight:
             kept.append(m)
             continue
@@ -158,21 +187,34 @@ def check_models(models: list[ObjectModel], repair: str = REPAIR_DEFAULT, cache_
             notes.append(f"{m.mesh_path}: object {m.name!r} skipped (objects.repair: skip): {m.problem}")
             continue
         filled, check = fill_open(read_mesh(m.mesh_path))
+        overlap = find_overlaps(filled) if check.solid else None
+        if overlap is not None:  # the patches closed the holes, but shells of the mesh overlap
+            filled, left = union_shells(filled)
+            if left is not None:
+                raise ObjectSourceError(f"{m.mesh_path}: field 'objects.repair': object {m.name!r} filled is not a "
+                                        f"solid: {left.describe()}; fix the mesh or skip it")
+            check = check_solid(filled)
         if not check.solid:
             raise ObjectSourceError(f"{m.mesh_path}: field 'objects.repair': filling the holes of object {m.name!r} "
                                     f"left it {check.describe()} (was {m.problem}); fix the mesh or skip it")
-        folder = Path(cache_dir) if cache_dir is not None else repaired_cache_dir()
-        folder.mkdir(parents=True, exist_ok=True)
-        key = hashlib.sha256(Path(m.mesh_path).read_bytes()).hexdigest()[:16]
-        out = folder / f"{Path(m.mesh_path).stem}-{key}-filled.ply"
-        if not out.is_file():
-            _atomic_write(out, filled.export(file_type="ply"))
+        out = _cached_repair(m.mesh_path, filled, "filled", cache_dir)
         notes.append(f"{m.mesh_path}: object {m.name!r} was {m.problem}; holes filled (objects.repair: fill), "
                      f"rendered from {out} without its texture")
         kept.append(ObjectModel(m.name, out, None, True, _extent(filled), m.source))
     if not kept:
         raise ObjectSourceError(f"field 'objects': no usable object left after objects.repair: {repair}")
     return kept, notes
+
+
+def _cached_repair(source: Path, mesh: trimesh.Trimesh, kind: str, cache_dir: Path | None) -> Path:
+    """Write a repaired copy of ``source`` once, named by the source's content, under ``cache_dir``."""
+    folder = Path(cache_dir) if cache_dir is not None else repaired_cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    key = hashlib.sha256(Path(source).read_bytes()).hexdigest()[:16]
+    out = folder / f"{Path(source).stem}-{key}-{kind}.ply"
+    if not out.is_file():
+        _atomic_write(out, mesh.export(file_type="ply"))
+    return out
 
 
 def _filter(models: list[ObjectModel], names: Iterable[str] | None, where: str) -> list[ObjectModel]:

@@ -12,7 +12,12 @@ A task file::
     {"task": "worker-1", "pid": 4242, "host": "node3", "state": "running" | "done" | "failed",
      "shards": [1, 3], "shards_done": [1], "total": 40, "done": 23, "samples": 23,
      "rate": 1.9,              # items/s since the task's first item started (Blender's start-up excluded)
-     "started": 1765790000.1, "updated": 1765790012.4, "last_error": null | "RuntimeError: ..."}
+     "started": 1765790000.1, "updated": 1765790012.4, "last_error": null | "RuntimeError: ...",
+     "stats": {...}}           # with state "done": the task's stage timings and counts (name -> number)
+
+SLURM tasks name their files per array (``task-<array>_<task>.json``), so the tasks of two arrays never share a
+file, and the submitter's :class:`Monitor` reads only its own array's (``prefix``). Writes are best effort: a
+progress file that cannot be written (a full disk) never stops a render; the shard write reports that.
 """
 
 from __future__ import annotations
@@ -36,9 +41,14 @@ def progress_dir(out: Path) -> Path:
     return Path(out) / PROGRESS_DIR
 
 
-def _write_json_atomic(path: Path, obj: dict) -> None:
+def _write_json_atomic(path: Path, obj: dict) -> bool:
+    """Write a progress file; False where it could not be written (a full disk, a folder removed meanwhile)."""
     # Rewritten every few seconds by several threads: a lost update is rewritten, so no fsync.
-    write_text_atomic(path, json.dumps(obj, sort_keys=True), per_thread=True, fsync=False)
+    try:
+        write_text_atomic(path, json.dumps(obj, sort_keys=True), per_thread=True, fsync=False)
+    except OSError:
+        return False
+    return True
 
 
 class TaskProgress:
@@ -78,9 +88,11 @@ class TaskProgress:
         self.state["state"], self.state["last_error"] = "failed", text.strip().splitlines()[-1] if text.strip() else text
         self.write()
 
-    def finish(self) -> None:
-        """Mark the task done."""
+    def finish(self, stats: dict | None = None) -> None:
+        """Mark the task done, with its stage timings and counts (``name -> number``) if given."""
         self.state["state"] = "done"
+        if stats is not None:
+            self.state["stats"] = {str(k): float(v) for k, v in stats.items()}
         self.write()
 
     def write(self, force: bool = True) -> None:
@@ -103,20 +115,23 @@ def clear(out: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def read_tasks(out: Path) -> list[dict]:
-    """The task files under ``out/progress`` (the aggregate excluded), sorted by task name.
+def read_tasks(out: Path, prefix: str = "") -> list[dict]:
+    """The task files under ``out/progress`` whose names start with ``prefix`` (the aggregate excluded), sorted
+    by task name.
 
-    A file that cannot be read or parsed is skipped: the writers replace files atomically, so this only
-    happens for foreign files.
+    A file that cannot be read or parsed, or is not a task file, is skipped: the writers replace files
+    atomically, so this only happens for foreign files.
     """
     tasks = []
-    for p in sorted(progress_dir(out).glob("*.json")):
+    for p in sorted(progress_dir(out).glob(f"{prefix}*.json")):
         if p.name == TOTAL_FILE:
             continue
         try:
-            tasks.append(json.loads(p.read_text()))
-        except (OSError, json.JSONDecodeError):
+            task = json.loads(p.read_text())
+        except (OSError, ValueError):
             continue
+        if isinstance(task, dict) and isinstance(task.get("task"), str):
+            tasks.append(task)
     return tasks
 
 
@@ -141,43 +156,73 @@ def aggregate(tasks: list[dict], total: int | None = None, now: float | None = N
             "tasks": len(tasks), "updated": now}
 
 
-def read_progress(out: Path, total: int | None = None) -> dict:
-    """:func:`aggregate` of the task files under ``out``."""
-    return aggregate(read_tasks(out), total)
+def read_progress(out: Path, total: int | None = None, prefix: str = "") -> dict:
+    """:func:`aggregate` of the task files under ``out`` (those whose names start with ``prefix``)."""
+    return aggregate(read_tasks(out, prefix), total)
 
 
 class Monitor:
     """Follows the task files of a run: one total bar (tqdm, unless ``bar`` is False) and ``total.json``.
 
     Call :meth:`update` from a wait loop, or use it as a context manager to poll from a background thread
-    while the calling thread renders or waits.
+    while the calling thread renders or waits. ``prefix``: follow only the task files whose names start with it
+    (one SLURM array's). :meth:`set_status` shows a status (a queue's pending and running tasks) after the bar.
+    While a poller runs, the bar is redrawn every ``tick_s`` even without progress, so its clock moves while a
+    queue is pending or a long render runs (default: every second on a terminal, every minute into a log file).
     """
 
-    def __init__(self, out: Path, total: int, bar: bool = True, desc: str = "rendering", interval_s: float = 0.5):
+    def __init__(self, out: Path, total: int, bar: bool = True, desc: str = "rendering", interval_s: float = 0.5,
+                 prefix: str = "", tick_s: float | None = None):
         from tqdm import tqdm
 
-        self.out, self.total, self.interval_s = Path(out), int(total), interval_s
+        self.out, self.total, self.interval_s, self.prefix = Path(out), int(total), interval_s, prefix
         progress_dir(out).mkdir(parents=True, exist_ok=True)
         self.bar = tqdm(total=self.total, unit="item", desc=desc, disable=not bar, dynamic_ncols=True, file=sys.stderr)
+        if tick_s is None:
+            tick_s = 1.0 if getattr(sys.stderr, "isatty", lambda: False)() else 60.0
+        self.tick_s = tick_s
         self.last: dict = {}
+        self.status = ""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
+        self._drawn = time.monotonic()
+
+    def _postfix(self) -> str:
+        error = f"last error: {self.last['last_error'][:60]}" if self.last.get("last_error") else ""
+        return "; ".join(p for p in (self.status, error) if p)
+
+    def set_status(self, text: str) -> None:
+        """Show ``text`` after the bar (redrawn now)."""
+        with self._lock:
+            self.status = text
+            self.bar.set_postfix_str(self._postfix(), refresh=True)
+            self._drawn = time.monotonic()
 
     def update(self) -> dict:
         """Read the task files, advance the bar, write ``total.json``; returns the aggregate."""
         with self._lock:
-            self.last = read_progress(self.out, self.total)
+            self.last = read_progress(self.out, self.total, self.prefix)
+            self.last["status"] = self.status
+            if self.last["last_error"]:
+                self.bar.set_postfix_str(self._postfix(), refresh=False)
             if self.last["done"] > self.bar.n:  # no redraw without progress: a log file gets one line per change
                 self.bar.update(self.last["done"] - self.bar.n)
-            if self.last["last_error"]:
-                self.bar.set_postfix_str(f"last error: {self.last['last_error'][:60]}", refresh=False)
+                self._drawn = time.monotonic()
             _write_json_atomic(progress_dir(self.out) / TOTAL_FILE, self.last)
             return self.last
+
+    def tick(self) -> None:
+        """Redraw the bar if it has not been drawn for ``tick_s``, so its clock shows the time passing."""
+        with self._lock:
+            if time.monotonic() - self._drawn >= self.tick_s:
+                self.bar.refresh()
+                self._drawn = time.monotonic()
 
     def _poll(self) -> None:
         while not self._stop.wait(self.interval_s):
             self.update()
+            self.tick()
 
     def __enter__(self) -> "Monitor":
         self.update()

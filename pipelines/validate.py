@@ -11,6 +11,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec import files
 from xsection_toolkit.dataset_spec import shards as spec
+from xsection_toolkit.pipelines.dataset_preview import shard_clipped_fraction
 
 #: A sample whose mask has more than this fraction of pixels with thickness 0 is reported: thickness is
 #: resampled over object pixels only, so a closed, aligned object has thickness on all of its mask (open
@@ -25,6 +26,16 @@ OCCLUSION_TOLERANCE = 0.1
 #: Median disagreement allowed between layer 0 and depth (entry) / depth + thickness (exit) on the mask, metres
 #: (they are the same render resampled by the same rule; depth noise, when configured, stays well below it).
 LAYER_TOLERANCE_M = 0.005
+#: Per pixel, layer 0's length (exit - entry) and thickness are the same noise-free render resampled by the same
+#: weights, so this percentile of their disagreement on the mask must stay within LAYER_TOLERANCE_M (only crop
+#: pixels where resampling falls back to the nearest stack may differ).
+LAYER_PERCENTILE = 99.0
+#: RGB exposure (warnings, not problems: a real camera's frames may be bright): the dataset's median fraction of
+#: crop pixels at 255 in some channel, and the share of crops more than MAX_CLIPPED_CROP clipped, above which
+#: the crops are reported as burnt out (pipelines/dataset_preview.py, clipped_fraction; BENCHMARKS.md, exposure).
+MAX_CLIPPED_MEDIAN = 0.02
+MAX_CLIPPED_CROP = 0.20
+MAX_CLIPPED_CROPS_SHARE = 0.05
 
 
 @dataclass
@@ -56,6 +67,7 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
     cw, ch = manifest["crop_width"], manifest["crop_height"]
     n_objects = len(manifest["object_names"])
     listed = set()
+    clipped: list[tuple[str, np.ndarray]] = []  # (shard, (N,) clipped fraction of its crops)
     holder: dict = {}  # sample_index, and "items <attribute>", -> the shard that holds it
     for entry in manifest["shards"]:
         path = root / spec.SHARD_DIR / entry["file"]
@@ -96,11 +108,13 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
             if len(report.problems) == before and n > 0:  # per-sample checks need well-formed fields
                 _check_samples(h5, manifest.get("source"), where, report)
                 _check_optional(h5, where, report)
+                clipped.append((where, shard_clipped_fraction(h5)))
             if "split" in h5:
                 splits = h5["split"][()]
                 counts = spec.split_counts(splits)
                 if counts != entry["splits"]:
                     report.problems.append(f"{where}: split counts {counts}, manifest says {entry['splits']}")
+    _check_exposure(clipped, root, report)
     listed_total = sum(e["num_samples"] for e in manifest["shards"])
     if "num_samples" in manifest and manifest["num_samples"] != listed_total:
         report.problems.append(f"{root / spec.MANIFEST}: num_samples={manifest['num_samples']}, "
@@ -119,6 +133,26 @@ def validate_dataset(root: Path, checksums: bool = True) -> Report:
         report.warnings.append(f"{root / spec.MANIFEST}: dataset incomplete "
                                f"({manifest['num_samples']} of {manifest.get('planned_samples')} samples)")
     return report
+
+
+def _check_exposure(clipped: list[tuple[str, np.ndarray]], root: Path, report: Report) -> None:
+    """Warn when the crops' RGB is burnt out: the median clipped fraction over the dataset above
+    ``MAX_CLIPPED_MEDIAN``, or more than ``MAX_CLIPPED_CROPS_SHARE`` of the crops over ``MAX_CLIPPED_CROP``."""
+    if not clipped:
+        return
+    fractions = np.concatenate([f for _, f in clipped])
+    if not fractions.size:
+        return
+    median = float(np.median(fractions))
+    if median > MAX_CLIPPED_MEDIAN:
+        report.warnings.append(f"{root}: 'rgb': median {median:.1%} of a crop's pixels at 255 (over "
+                               f"{MAX_CLIPPED_MEDIAN:.0%}): the exposure burns out (lights.exposure, lights.key)")
+    over = fractions > MAX_CLIPPED_CROP
+    if over.mean() > MAX_CLIPPED_CROPS_SHARE:
+        worst = [f"{where} row {int(np.argmax(f))} ({f.max():.0%})" for where, f in clipped if f.size and
+                 f.max() > MAX_CLIPPED_CROP][:3]
+        report.warnings.append(f"{root}: 'rgb': {int(over.sum())} of {over.size} crops have more than "
+                               f"{MAX_CLIPPED_CROP:.0%} of their pixels at 255 (worst: {', '.join(worst)})")
 
 
 def _check_identity(h5, index: int | None, config_hash: str | None, holder: dict, where: str,
@@ -292,17 +326,29 @@ def _check_layers(layers: np.ndarray, mask: np.ndarray, depth: np.ndarray, thick
     if bad.any():
         report.problems.append(f"{where}: 'layers' no interval on more than {MAX_THICKNESS_GAP:.0%} of the mask in "
                                f"samples {_rows(bad)} (worst {missing[bad].max():.0%})")
-    off = np.zeros(len(mask))
+    off, length_off = np.zeros(len(mask)), np.zeros(len(mask))
     for i in np.flatnonzero(~bad & (area > 0)):
         on = has0[i] & (depth[i] > 0) & (thickness[i] > 0)
         if on.any():
             off[i] = max(np.median(np.abs(entry[i, 0][on] - depth[i][on])),
                          np.median(np.abs(exit_[i, 0][on] - (depth[i][on] + thickness[i][on]))))
+        solid = has0[i] & (thickness[i] > 0)
+        if solid.any():
+            # Noise-free on both sides (depth noise aside), so per pixel: a mesh whose first exit is not the
+            # solid's leaves a quarter of the mask off while the median stays 0.
+            length = exit_[i, 0][solid] - entry[i, 0][solid]
+            length_off[i] = np.percentile(np.abs(length - thickness[i][solid]), LAYER_PERCENTILE)
     wrong = off > LAYER_TOLERANCE_M
     if wrong.any():
         report.problems.append(f"{where}: 'layers' layer 0 differs from 'depth' / 'depth' + 'thickness' on the "
                                f"mask by more than {LAYER_TOLERANCE_M * 1000:g} mm (median) in samples "
                                f"{_rows(wrong)} (worst {off.max() * 1000:.1f} mm)")
+    wrong = length_off > LAYER_TOLERANCE_M
+    if wrong.any():
+        report.problems.append(f"{where}: 'layers' layer 0 length (exit - entry) differs from 'thickness' by more "
+                               f"than {LAYER_TOLERANCE_M * 1000:g} mm on more than {100 - LAYER_PERCENTILE:g} % of "
+                               f"the mask ({LAYER_PERCENTILE:g}th percentile) in samples {_rows(wrong)} (worst "
+                               f"{length_off.max() * 1000:.1f} mm)")
 
 
 def cli_add_arguments(p) -> None:

@@ -519,3 +519,107 @@ def test_a_killed_worker_fails_the_run_instead_of_hanging_and_the_rerun_finishes
     assert r.returncode == 0, r.stderr
     result = validate_dataset(out)
     assert result.ok and result.samples == 12, result.problems
+
+
+# -- the output folder, the cluster tools and the counts: messages naming the flag or the path ------------------
+
+
+@pytest.mark.parametrize("flag, value", [("--workers", "0"), ("--workers", "-3"), ("--slurm-tasks", "0"),
+                                         ("--slurm-cpus", "0")])
+def test_counts_that_cannot_run_are_refused_not_clamped(tmp_path, flag, value):
+    out = tmp_path / "out"
+    slurm_flags = ["--slurm"] if flag.startswith("--slurm") else []
+    r = xsection("dataset", "--config", str(write_config(tmp_path)), "--out", str(out), flag, value, *slurm_flags,
+                 "--quiet")
+    assert r.returncode == 2 and r.stderr.strip() == f"error: {flag} {value}: must be at least 1", r.stderr
+    assert not out.exists()
+
+
+def test_a_file_given_as_out_is_named(tmp_path):
+    out = tmp_path / "data.h5"
+    out.write_text("a file")
+    r = xsection("dataset", "--config", str(write_config(tmp_path)), "--out", str(out), "--quiet")
+    assert r.returncode == 1 and r.stderr.strip() == f"error: --out {out}: is a file, not a folder; give a folder for the dataset", r.stderr
+    r = xsection("dataset", "--config", str(write_config(tmp_path)), "--out", str(out / "sub"), "--quiet")
+    assert r.returncode == 1 and f"error: --out {out / 'sub'}: " in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+class _Mount:
+    """A small tmpfs mounted for a test (as root); a folder whose size or writability the test sets."""
+
+    def __init__(self, path: Path, options: str):
+        self.path = path
+        path.mkdir(parents=True, exist_ok=True)
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True)
+        if r.returncode != 0:
+            import conftest
+
+            conftest.missing("a tmpfs mount", r.stderr.strip() or "mount failed (needs root)")
+
+    def remount(self, options: str) -> None:
+        subprocess.run(["mount", "-o", f"remount,{options}", str(self.path)], check=True)
+
+    def close(self) -> None:
+        subprocess.run(["umount", str(self.path)], check=False)
+
+
+@pytest.fixture
+def mount(tmp_path):
+    made: list[_Mount] = []
+
+    def make(name: str, options: str) -> _Mount:
+        made.append(_Mount(tmp_path / name, options))
+        return made[-1]
+
+    yield make
+    for m in reversed(made):
+        m.close()
+
+
+def test_a_read_only_out_is_named(tmp_path, mount):
+    ro = mount("ro", "size=1m")
+    (ro.path / "existing").mkdir()
+    ro.remount("ro")
+    cfg = str(write_config(tmp_path))
+    r = xsection("dataset", "--config", cfg, "--out", str(ro.path / "new"), "--quiet")
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip() == f"error: --out {ro.path / 'new'}: cannot create the folder: read-only file system", r.stderr
+    r = xsection("dataset", "--config", cfg, "--out", str(ro.path / "existing"), "--quiet")
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip() == f"error: --out {ro.path / 'existing'}: cannot write into the folder: read-only file system", r.stderr
+
+
+def test_a_full_disk_during_the_shard_writes_is_named_and_leaves_only_complete_shards(tmp_path, mount):
+    # 4 shards of about 0.13 MB each (0.4 MB asked for each: uncompressed, and the margin) into 0.6 MB: the
+    # first fits, a later one does not.
+    disk = mount("small", "size=600k")
+    cfg = write_config(tmp_path, views_per_object=4)
+    out = disk.path / "data"
+    r = xsection("dataset", "--config", str(cfg), "--out", str(out), "--quiet")
+    assert r.returncode == 1, r.stderr  # not a crash (HDF5 on a full disk can end the interpreter with SIGSEGV)
+    assert "Traceback" not in r.stderr and "h5py" not in r.stderr, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"error: {out / 'shards'}/shard-0000") and "no space left on the device" in last, last
+    assert "complete shards are kept" in last and "rerun the same command" in last
+    job = synthetic.job(load_config(cfg))()
+    written = sorted(out.glob("shards/shard-*.h5"))
+    assert 1 <= len(written) < 4, written
+    from xsection_toolkit.pipelines import engine
+
+    for p in written:
+        assert engine.stale_reason(job, out, int(p.stem.split("-")[1])) is None, p
+    assert not [p for p in out.rglob("*") if ".tmp-" in p.name], "temporary files left"
+    assert not (out / "xsection.lock").exists()
+
+
+def test_no_slurm_client_on_path_is_named(tmp_path):
+    import os
+
+    out = tmp_path / "out"
+    env = {**os.environ, "PATH": str(tmp_path / "empty-bin")}
+    r = subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(write_config(tmp_path)),
+                        "--out", str(out), "--slurm", "--quiet"], capture_output=True, text=True, env=env)
+    assert r.returncode == 1, r.stderr
+    assert r.stderr.strip() == ("error: --slurm: sbatch, squeue, scancel not on PATH: this machine has no SLURM client; "
+                                "run on the cluster's login node, or drop --slurm to render here"), r.stderr
+    assert not out.exists()

@@ -78,8 +78,7 @@ def test_rgbd_blend_layer_and_linear_output():
     with torch.no_grad():
         model.decoder[-1].conv2.bias.fill_(-1.0)
         assert (model(torch.randn(1, 4, 96, 128)) < 0).any()
-    with pytest.raises(ValueError, match="multiple of 32"):
-        model(torch.randn(1, 4, 90, 128))
+        assert model(torch.randn(1, 4, 90, 128)).shape == (1, 1, 90, 128)  # padded to 96 x 128 and cut back
 
 
 def test_pretrained_never_downloads(tmp_path, monkeypatch):

@@ -204,6 +204,16 @@ def test_object_id_beyond_the_manifest_objects(ds):
     assert problems_after(ds) == [f"{shard(ds)}: 'object_id' 3 but the manifest lists 1 objects"]
 
 
+def test_object_id_equal_to_the_number_of_objects(ds):
+    """Ids run 0 .. n_objects - 1: the first id past the end is the bound an off-by-one check lets through."""
+    n_objects = len(manifest(ds)["object_names"])
+    data = read(shard(ds), "object_id")
+    data[ROW] = n_objects
+    replace_dataset(shard(ds), "object_id", data)
+    reseal(ds)
+    assert problems_after(ds) == [f"{shard(ds)}: 'object_id' {n_objects} but the manifest lists {n_objects} objects"]
+
+
 def test_split_counts_differ_from_the_manifest(ds):
     data = read(shard(ds), "split")
     data[:] = 0
@@ -486,3 +496,22 @@ def test_optional_field_ranges(cds):
     replace_dataset(shard(cds, 0), "occluded_fraction", occ)
     reseal(cds)
     assert f"{shard(cds, 0)}: 'occluded_fraction' above 1.0 in samples [1] (max 1.5)" in problems_after(cds)
+
+
+def test_layer_zero_longer_than_thickness_on_a_quarter_of_the_mask(cds):
+    """Overlapping shells: layer 0 runs to the union's exit, thickness stops at the first inner back face, on a
+    quarter of the mask; the median of the disagreement stays 0, its 99th percentile does not."""
+    layers = read(shard(cds, 0), "layers")
+    thickness = read(shard(cds, 0), "thickness")
+    mask = read(shard(cds, 0), "mask") > 0
+    row = 3
+    v, u = np.nonzero(mask[row] & (thickness[row] > 0))
+    quarter = np.arange(len(v)) % 4 == 0
+    layers[row, 0, 1, v[quarter], u[quarter]] += 0.03
+    assert 0.24 < quarter.mean() < 0.26
+    replace_dataset(shard(cds, 0), "layers", layers)
+    reseal(cds)
+    got = problems_after(cds)
+    assert got == [f"{shard(cds, 0)}: 'layers' layer 0 length (exit - entry) differs from 'thickness' by more than "
+                   f"{validator.LAYER_TOLERANCE_M * 1000:g} mm on more than 1 % of the mask (99th percentile) in "
+                   f"samples [{row}] (worst 30.0 mm)"], got

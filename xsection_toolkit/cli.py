@@ -7,11 +7,31 @@ import sys
 from pathlib import Path
 
 
+def write_render(out: Path, arrays: dict) -> None:
+    """Write ``render-scene``'s arrays to ``out`` (``.npz`` or ``.h5``) under a temporary name with this process's
+    id, then rename it: runs writing the same ``--out`` at once each leave a whole file, the last one wins."""
+    import numpy as np
+
+    from xsection_toolkit.dataset_spec.files import atomic_write
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(out, keep_suffix=True) as tmp:  # savez appends ".npz" to a name without it
+        if out.suffix == ".npz":
+            np.savez_compressed(tmp, **arrays)
+        else:
+            import h5py
+
+            with h5py.File(tmp, "w") as h5:
+                for k, v in arrays.items():
+                    v = np.asarray(v)
+                    h5.create_dataset(k, data=v, compression="lzf" if v.ndim >= 2 and v.size > 64 else None)
+
+
 def _render_scene(args) -> int:
     import numpy as np
 
     from xsection_toolkit.blender_addon.renderer import BlenderRenderer
-    from xsection_toolkit.dataset_spec.files import atomic_write
     from xsection_toolkit.dataset_spec.preview import render_previews
     from xsection_toolkit.dataset_spec.scene import SceneError, load_scene
 
@@ -27,21 +47,15 @@ def _render_scene(args) -> int:
         if args.layers < 1:
             raise SceneError(f"--layers {args.layers}: must be at least 1")
         scene.render.layers = args.layers
-    with BlenderRenderer(threads=args.threads) as renderer:
+    from xsection_toolkit.pipelines.interrupts import deferred
+
+    # Cycles swallows a signal that arrives inside its render; deferred() raises it once the render is back.
+    with deferred(), BlenderRenderer(threads=args.threads) as renderer:
         result = renderer.render(scene, passes=tuple(args.passes) if args.passes else None)
     arrays = result.full_frame() if args.full_frame else result.arrays()
     extra = {"K": scene.camera.K, "world_from_camera": np.asarray(scene.world_from_camera),
              "crop": np.array(result.crop if not args.full_frame else (0, 0, *result.full_size))}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(out, keep_suffix=True) as tmp:  # savez appends ".npz" to a name without it
-        if out.suffix == ".npz":
-            np.savez_compressed(tmp, **arrays, **extra)
-        else:
-            import h5py
-
-            with h5py.File(tmp, "w") as h5:
-                for k, v in {**arrays, **extra}.items():
-                    h5.create_dataset(k, data=v, compression="lzf" if v.ndim >= 2 and v.size > 64 else None)
+    write_render(out, {**arrays, **extra})
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {out} ({', '.join(sorted(arrays))}) in {result.stats['total_s']:.2f} s")
@@ -101,13 +115,47 @@ COMMANDS = {
     "view": ("xsection_toolkit.pipelines.view:cli", "write a PNG per sample (RGB, depth, mask, thickness, ...) with colour bars in mm"),
     "scenes": ("xsection_toolkit.pipelines.scenes:cli", "render full-frame multi-object scenes on a support plane in the BOP layout (rgb, depth, masks, COCO, thickness)"),
     "tabletop": ("xsection_toolkit.pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
-    "train": ("xsection_toolkit.trainer.cli:train", "train the X-Section network on shards"),
+    "train": ("xsection_toolkit.cli:train", "train the X-Section network on shards"),
     "eval": ("xsection_toolkit.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
     "predict": ("xsection_toolkit.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
     "fuse": ("xsection_toolkit.experiments.fusion_eval:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
     "reconstruct": ("xsection_toolkit.experiments.reconstruct:reconstruct", "reconstruct a recording's objects (TUM RGB-D or a tabletop sequence) with thickness fusion: mesh, volume, report"),
     "demo": ("xsection_toolkit.experiments.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
 }
+
+
+def train_add_arguments(p: argparse.ArgumentParser) -> None:
+    """``xsection train``: the trainer's flags, and the validation of its datasets that runs first."""
+    from xsection_toolkit.trainer.cli import train_add_arguments as add
+
+    add(p)
+    p.add_argument("--no-validate", action="store_true", help="skip `xsection validate` of the --data and "
+                   "--val-data folders before training (it reads every shard once, checksums included)")
+
+
+def train_run(args: argparse.Namespace) -> int:
+    """``xsection train``, refused on a dataset that ``xsection validate`` rejects (the trainer, a layer below the
+    pipelines, cannot run the validator itself)."""
+    from xsection_toolkit.dataset_spec.webdataset import is_webdataset
+    from xsection_toolkit.pipelines.validate import validate_dataset
+    from xsection_toolkit.trainer.cli import train_config_from_args
+    from xsection_toolkit.trainer.cli import train_run as run
+
+    if not args.no_validate:
+        config = train_config_from_args(args)
+        roots = dict.fromkeys(str(r) for r in [*(config.data or []), *(config.val_data or [])])
+        for root in roots:
+            if is_webdataset(Path(root)):
+                continue  # an export: its tars carry no shard checksums to verify
+            report = validate_dataset(Path(root))
+            if not report.ok:
+                for problem in report.problems[:10]:
+                    print(f"problem: {problem}", file=sys.stderr)
+                print(f"error: xsection train: {root}: the dataset fails validation ({len(report.problems)} "
+                      f"problems); nothing was trained (`xsection validate {root}` lists them all; --no-validate "
+                      f"trains anyway)", file=sys.stderr)
+                return 2
+    return run(args)
 
 
 def _add_lazy(sub, name: str, target: str, help_text: str) -> None:
@@ -131,8 +179,22 @@ def _add_lazy(sub, name: str, target: str, help_text: str) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``xsection`` command with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    from xsection_toolkit.pipelines import interrupts
+
+    # SIGINT and SIGTERM end every command with a message and 128 + the signal, never a traceback
+    # (pipelines/interrupts.py; the shard engine defers them to safe points while Blender renders).
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)
+    try:
+        with interrupts.installed():
+            return _run_command(argv, command)
+    except KeyboardInterrupt as exc:
+        stopped = exc if isinstance(exc, interrupts.Interrupted) else interrupts.Interrupted(2)
+        print(f"\nxsection {command or ''}: {stopped}".rstrip(), file=sys.stderr)
+        return stopped.status
+
+
+def _run_command(argv: list[str], command: str | None) -> int:
     args = build_parser(only=command if command in COMMANDS else "").parse_args(argv)
     from xsection_toolkit.dataset_spec.scene import SceneError
     from xsection_toolkit.dataset_spec.shards import SpecError
@@ -142,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     except (SceneError, SpecError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the environment (a full disk, no permission): strerror and the path, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

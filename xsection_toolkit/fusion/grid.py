@@ -79,7 +79,8 @@ class VoxelGrid:
         n = np.where(np.abs(q - np.round(q)) < 1e-6 * np.maximum(1.0, q), np.round(q), np.ceil(q))
         shape = tuple(int(max(1, v)) for v in n)
         if math.prod(shape) > MAX_VOXELS:
-            raise ValueError(f"voxel_size: {vs} m over these bounds gives {shape} voxels, more than {MAX_VOXELS}")
+            raise ValueError(f"voxel_size (--voxel-size): {vs} m over these bounds gives {shape} voxels, more than "
+                             f"{MAX_VOXELS}")
         return cls(bmin, vs, shape)
 
     @property

@@ -89,6 +89,7 @@ Speed
 from __future__ import annotations
 
 import math
+import os
 import time
 import warnings
 from dataclasses import dataclass
@@ -175,6 +176,11 @@ class TSDFVolume:
     def __init__(self, bounds_min, bounds_max, voxel_size, truncation, *, carve_behind=False, device="auto",
                  warn_outside=0.9, threads=None):
         self.grid = VoxelGrid.from_bounds(bounds_min, bounds_max, voxel_size)
+        need, have = math.prod(self.grid.shape) * BYTES_PER_VOXEL, _physical_memory()
+        if have and need > have:
+            raise ValueError(f"voxel_size (--voxel-size): {self.grid.voxel_size:g} m gives {self.grid.shape} voxels, "
+                             f"{need / 2**30:.1f} GiB for the volume, more than this machine's "
+                             f"{have / 2**30:.1f} GiB of memory; use larger voxels or smaller bounds")
         tau = float(truncation)
         if not (math.isfinite(tau) and tau > 0):
             raise ValueError(f"truncation: must be a finite number > 0 (metres), got {truncation!r}")
@@ -491,15 +497,21 @@ class TSDFVolume:
         """Read a volume written by :meth:`save` (raises ``ValueError`` naming the file and field if malformed)."""
         path = Path(path)
         kind = _file_kind(path)
-        if kind == "npz":
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        else:
-            import h5py
+        try:
+            if kind == "npz":
+                with np.load(path, allow_pickle=False) as z:
+                    data = {k: z[k] for k in z.files}
+            else:
+                import h5py
 
-            with h5py.File(path, "r") as h:
-                data = {k: h[k][()] for k in ("tsdf", "weight") if k in h}
-                data.update({k: h.attrs[k] for k in h.attrs})
+                with h5py.File(path, "r") as h:
+                    data = {k: h[k][()] for k in ("tsdf", "weight") if k in h}
+                    data.update({k: h.attrs[k] for k in h.attrs})
+        except FileNotFoundError:
+            raise
+        except Exception as exc:  # zipfile, zlib, HDF5 and EOF errors of a truncated or foreign file
+            raise ValueError(f"{path}: not a readable {FILE_FORMAT} file (truncated or foreign: "
+                             f"{type(exc).__name__}: {exc})") from None
         for key in ("format", "version", "tsdf", "weight", "bounds_min", "bounds_max", "voxel_size", "truncation"):
             if key not in data:
                 raise ValueError(f"{path}: missing field {key!r} (not an {FILE_FORMAT} file)")
@@ -573,6 +585,18 @@ def _finite_nonnegative(a: np.ndarray) -> bool:
         return True
     lo, hi = a.min(), a.max()
     return bool(np.isfinite(lo) and np.isfinite(hi) and lo >= 0)
+
+
+#: Bytes a volume holds per voxel: its two float32 sums (sum(w phi), sum(w)) and the float32 TSDF formed when read.
+BYTES_PER_VOXEL = 12
+
+
+def _physical_memory() -> int:
+    """Bytes of physical memory of this machine (0 where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 0
 
 
 def _file_kind(path: Path) -> str:

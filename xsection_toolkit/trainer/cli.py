@@ -14,6 +14,17 @@ from pathlib import Path
 
 
 # -- train ----------------------------------------------------------------------------------------------------
+def _positive_int(text: str) -> int:
+    """An argparse type: an integer of at least 1 (argparse names the flag in its error)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def train_add_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``xsection train``; every flag left out keeps the config file's value, else the paper default."""
     from xsection_toolkit.trainer.train import TrainConfig
@@ -168,7 +179,7 @@ def evaluate_add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline", type=float, metavar="M", help="baseline thickness in metres (default: the train-split "
                    "object mean stored in the checkpoint)")
     p.add_argument("--baseline-data", nargs="+", metavar="DIR", help="compute the baseline from these folders' train split")
-    p.add_argument("--batch-size", type=int, default=50, help="crops per batch (default 50)")
+    p.add_argument("--batch-size", type=_positive_int, default=50, help="crops per batch (default 50)")
     p.add_argument("--workers", type=int, default=2, help="DataLoader workers (default 2)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda, cuda:N (default auto)")
     p.add_argument("--max-batches", type=int, metavar="N", help="evaluate only the first N batches")

@@ -60,6 +60,20 @@ class _Shard:
         return ds
 
 
+def _unreadable_shard(root: Path, manifest: dict) -> str:
+    """The message for the first shard of ``root`` that h5py cannot open, naming it."""
+    import h5py
+
+    for path in spec.shard_paths(root, manifest):
+        try:
+            with h5py.File(path, "r") as h5:
+                h5["split"][()]
+        except (OSError, KeyError) as exc:
+            return (f"{path}: not a readable shard (truncated or corrupt: {exc}); `xsection validate {root}` lists "
+                    f"every problem")
+    return f"{root}: a shard could not be read; `xsection validate {root}` lists every problem"
+
+
 class ShardDataset(Dataset):
     """Samples of one split of one or more dataset folders, as network-ready tensors.
 
@@ -107,7 +121,11 @@ class ShardDataset(Dataset):
             manifest = spec.read_manifest(r)
             sizes.add((int(manifest["crop_width"]), int(manifest["crop_height"])))
             margins.append(_crop_margin(manifest))
-            for path, row in spec.sample_locations(r, split):
+            try:
+                locations = spec.sample_locations(r, split)
+            except OSError:  # h5py's message does not name the file: find the one that fails
+                raise spec.SpecError(_unreadable_shard(r, manifest)) from None
+            for path, row in locations:
                 if not self.paths or self.paths[-1] != path:
                     self.paths.append(path)
                 shard_of.append(len(self.paths) - 1)

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from xsection_toolkit.dataset_spec.crop import CROP_SIZE
+from xsection_toolkit.dataset_spec.crop import network_padding
 from xsection_toolkit.trainer.preprocess import SCALE_UNIT_PX, base_inputs, is_scaled, num_channels
 
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048}
@@ -127,8 +127,9 @@ class XSectionNet(nn.Module):
     decoder : ``"plain"`` (the paper's, no skips) or ``"unet"`` (encoder-decoder skip connections)
     uncertainty : None, ``"laplace"`` or ``"gaussian"``: add the per-pixel log-scale output channel
 
-    ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, H and W multiples of 32
-    (the crop size ``CROP_SIZE`` by default; the code is (N, width, H/32, W/32)). ``forward_all`` also returns the log scale
+    ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, any H and W (the crop size
+    ``CROP_SIZE`` by default; the code is (N, width, H/32, W/32)); sides that are not multiples of 32 are padded
+    with edge values up to the next ones (``dataset_spec.crop.network_padding``) and the output cut back. ``forward_all`` also returns the log scale
     (N, 1, H, W) (None without an uncertainty head); ``predict`` the thickness and its std in metres.
     """
 
@@ -185,8 +186,14 @@ class XSectionNet(nn.Module):
 
     def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(thickness (N, 1, H, W) m, log scale (N, 1, H, W) or None without an uncertainty head)."""
-        if x.shape[-2] % 32 or x.shape[-1] % 32:
-            raise ValueError(f"XSectionNet: input size {tuple(x.shape[-2:])} must be a multiple of 32 (e.g. {CROP_SIZE[1]}x{CROP_SIZE[0]})")
+        left, right, top, bottom = network_padding((x.shape[-1], x.shape[-2]))
+        if left or right or top or bottom:
+            # Edge values, not zeros: a zero border would read as a hole ring around the crop. The output is
+            # cut back to the crop, so training and prediction see the same network on every crop size.
+            h, w = x.shape[-2:]
+            t, log_scale = self.forward_all(F.pad(x, (left, right, top, bottom), mode="replicate"))
+            cut = (..., slice(top, top + h), slice(left, left + w))
+            return t[cut], None if log_scale is None else log_scale[cut]
         if self.scaled:
             metres_per_unit = x[:, -1:, :1, :1] * (SCALE_UNIT_PX / 1000.0)  # (N, 1, 1, 1), from mm per pixel
             t, log_scale = self._forward_image(x[:, :-1])

@@ -178,8 +178,14 @@ def load_frame(path: str | os.PathLike) -> dict:
     """A frame ``.npz`` in the render-scene output format: ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m,
     ``instance`` (H, W) int (0 = background), ``K`` (3, 3). Only ``depth`` and ``instance`` are required here."""
     path = Path(path)
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: frame not found")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as exc:  # zipfile, zlib, EOF and format errors of a truncated or foreign file
+        raise ValueError(f"{path}: not a readable frame .npz (truncated, or not written by render-scene: "
+                         f"{type(exc).__name__}: {exc})") from None
     for key in ("depth", "instance"):
         if key not in data:
             raise ValueError(f"{path}: missing field '{key}' (have {sorted(data)})")

@@ -146,11 +146,13 @@ def write_toy_dataset(root: str | Path, num_shards: int = 2, per_shard: int = 20
             records.append(_sample_record(crop, index, sample_seed, code, width, height))
         name = spec.shard_name(s)
         attrs = {"source": "synthetic", "config_hash": spec.config_hash({"toy": seed}), "tool_version": "toy",
-                 "blender_version": "none (analytic)", "shard_index": s, "object_names": '["ellipsoid"]'}
+                 "blender_version": "none (analytic)", "shard_index": s, "object_names": '["ellipsoid"]',
+                 "num_items": per_shard}  # one crop per item, as the shard engine records it
         digest = spec.write_shard(root / spec.SHARD_DIR / name, records, attrs, width, height)
         entries.append({"file": name, "num_samples": per_shard, "sha256": digest,
                         "splits": spec.split_counts(np.array([rec["split"] for rec in records]))})
     manifest = {"spec_version": spec.SPEC_VERSION, "shards": entries, "object_names": ["ellipsoid"],
-                "crop_width": width, "crop_height": height, "source": "synthetic (analytic ellipsoids)"}
+                "crop_width": width, "crop_height": height, "source": "synthetic (analytic ellipsoids)",
+                "num_samples": num_shards * per_shard}
     spec.write_json_atomic(root / spec.MANIFEST, manifest)
     return root

@@ -42,6 +42,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -125,6 +126,17 @@ class TrainConfig:
             if isinstance(d.get(key), (str, os.PathLike)):
                 d[key] = [str(d[key])]
         return cls(**d)
+
+    #: Counts that must be at least 1 when given: a batch of 0 crops would allocate nothing and never step.
+    POSITIVE: ClassVar[tuple[str, ...]] = ("epochs", "batch_size", "steps_per_epoch", "max_steps", "val_batches",
+                                           "read_block")
+
+    def __post_init__(self):
+        for name in self.POSITIVE:
+            value = getattr(self, name, None)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"train config: field '{name}' (--{name.replace('_', '-')}): must be an integer "
+                                 f"of at least 1, got {value!r}")
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "TrainConfig":
