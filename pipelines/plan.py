@@ -34,11 +34,12 @@ class SamplePlan:
     world_from_camera : (4, 4) float64
         Rigid camera pose, OpenCV axes, metres.
     lights : list of dict
-        Scene-JSON light records (see :class:`~xsection_toolkit.dataset_spec.scene.LightSpec`).
+        Scene-JSON light records (see :class:`~xsection_toolkit.dataset_spec.scene.LightSpec`), their intensities
+        (W) already exposed for the sample (``lights.exposure``, :func:`expose`).
     material : dict
         Per-object appearance (``hue_shift``, ``value_scale``, ``roughness``, ``metallic``).
     world_strength : float
-        Strength of the uniform world light.
+        Strength of the uniform world light (exposed with the lights).
     background_id : int
         Index into the background source, -1 without backgrounds.
     render_seed : int
@@ -86,8 +87,10 @@ def shard_indices(config: dict, num_objects: int, shard: int) -> range:
 
 def is_validation(config: dict, object_id: int, view: int) -> bool:
     """Exactly ``round(fraction * views)`` views of each object are validation views (split by view)."""
+    from xsection_toolkit.dataset_spec.config import validation_views
+
     views = config["views_per_object"]
-    n_val = int(round(config["validation_fraction"] * views))
+    n_val = validation_views(config)
     order = np.random.default_rng([config["seed"], STREAM_SPLIT, object_id]).permutation(views)
     return bool(np.flatnonzero(order == view)[0] < n_val)
 
@@ -138,7 +141,9 @@ def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int
 
     ``attempt`` > 0 draws a fresh view for the same sample (used when a view shows too little of the object).
     ``held_out``: object ids whose views all go to split ``test_objects`` (:func:`held_out_objects`); the
-    other draws do not depend on it.
+    other draws do not depend on it. With ``lights.exposure: auto`` the drawn lights and world are scaled by
+    :func:`expose` to a key drawn in ``lights.key`` (the drawn watts alone put a white surface facing an area
+    light of the default range at up to 15x the display's white); the other draws are those of ``none``.
     """
     views = config["views_per_object"]
     object_id, view = divmod(index, views)
@@ -187,8 +192,48 @@ def plan_sample(config: dict, index: int, num_objects: int, num_backgrounds: int
     background_id = int(rng.integers(0, num_backgrounds)) if num_backgrounds > 0 else -1
     split = ("test_objects" if object_id in held_out else
              "val" if is_validation(config, object_id, view) else "train")
+    world_strength = _uniform(rng, light_cfg["world_strength"])
+    render_seed = int(rng.integers(0, 2**16))
+    if light_cfg["exposure"] == "auto":  # drawn last: the other draws stay those of exposure "none"
+        lights, world_strength = expose(lights, world_strength, _uniform(rng, light_cfg["key"]))
     return SamplePlan(index, object_id, view, seed, split, world_from_object, world_from_camera, lights, material,
-                      _uniform(rng, light_cfg["world_strength"]), background_id, int(rng.integers(0, 2**16)), attempt)
+                      world_strength, background_id, render_seed, attempt)
+
+
+#: Radiant intensity towards the light's target per watt, W/sr (Cycles: a point or spot light of power P emits
+#: P / 4 pi per steradian, a one-sided area light P / pi along its normal); a sun's power is its irradiance.
+INTENSITY_PER_W = {"point": 1 / (4 * np.pi), "spot": 1 / (4 * np.pi), "area": 1 / np.pi}
+
+
+def white_radiance(lights: list[dict], world_strength: float, point=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(3,) float64 linear RGB radiance of a white Lambertian surface at ``point`` (m) that faces every light
+    at once and sees the whole uniform white world: an upper bound on any diffuse surface there.
+
+    Irradiance from a light of power P at distance d is ``INTENSITY_PER_W[type] * P / d^2`` (a sun: P), a
+    Lambertian surface of albedo 1 reflects ``E / pi``, and a world of strength s adds s.
+    """
+    out = np.full(3, float(world_strength))
+    point = np.asarray(point, np.float64)
+    for li in lights:
+        if li["type"] == "sun":
+            irradiance = li["intensity"]
+        else:
+            d2 = max(float(np.sum((np.asarray(li["position"]) - point) ** 2)), 1e-6)
+            irradiance = INTENSITY_PER_W[li["type"]] * li["intensity"] / d2
+        out += np.asarray(li["color"], np.float64) * irradiance / np.pi
+    return out
+
+
+def expose(lights: list[dict], world_strength: float, key: float) -> tuple[list[dict], float]:
+    """The lights and world strength scaled together so that :func:`white_radiance` at the target (the world
+    origin) peaks at ``key`` in its brightest channel (linear; 1 is the display's white).
+
+    Scaling every emitter by one factor keeps what the draw randomised (the lights' number, colours, positions,
+    balance and the world's share) and sets only the exposure, as a camera's would.
+    """
+    peak = float(white_radiance(lights, world_strength).max())
+    f = key / peak if peak > 0 else 1.0
+    return [{**li, "intensity": li["intensity"] * f} for li in lights], world_strength * f
 
 
 @dataclass

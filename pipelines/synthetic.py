@@ -49,6 +49,9 @@ def _hashed_config(config: dict) -> dict:
         out.pop("clutter", None)
     if out.get("render", {}).get("layers", 1) == 1:
         out.get("render", {}).pop("layers", None)
+    if out.get("lights", {}).get("exposure") == "none":  # the drawn watts as they are: the pixels of before
+        out["lights"].pop("exposure")
+        out["lights"].pop("key", None)
     if out.get("render", {}).get("sampling_pattern", "tabulated_sobol") == "tabulated_sobol":
         out.get("render", {}).pop("sampling_pattern", None)
     if out.get("render", {}).get("rgb_grid", "frame") == "frame":
