@@ -35,7 +35,7 @@ $(STAMP): pyproject.toml
 	@bash scripts/system-deps.sh
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[train,dev,bench]'
+	$(BIN)/pip install --quiet -e '.[train,dev,bench,recordings]'
 	@touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,8 +1,11 @@
-"""RGB-D recordings as one frame type: TUM RGB-D folders and the toolkit's own rendered sequences.
+"""RGB-D recordings as one frame type: TUM RGB-D folders, BOP scenes, Voxlets tabletop scenes and the toolkit's
+own rendered sequences (YCB-Video videos are read in the pipelines layer, :mod:`xsection_toolkit.pipelines.ycbv_recording`,
+and plugged in through ``open_recording(readers=...)``).
 
 A recording is read into a :class:`Recording`: the frame stems in order, a loader for each :class:`Frame`, the
-frames the reader dropped (with the reason) and, for a rendered sequence, its ground truth (object meshes and
-poses). Frames are loaded one at a time, so a long recording never sits in memory.
+frames the reader dropped (with the reason) and, where the recording has it, its ground truth (object meshes and
+poses, or a voxel grid). Frames are loaded one at a time, so a long recording never sits in memory. A frame's
+stem is its colour image's file stem, the name masks and thickness predictions are looked up by.
 
 TUM RGB-D layout (Sturm et al. 2012)::
 
@@ -19,8 +22,41 @@ Lines starting with ``#`` are comments. Each depth image is paired with the colo
 between the two motion-capture samples around it (translation linearly, rotation by slerp), never extrapolated and
 never across a gap longer than ``max_pose_gap_s``. Depth images without a colour image or a pose are dropped and
 listed in :attr:`Recording.skipped`. Intrinsics are not stored in the folder: pass them (:func:`parse_intrinsics`;
-``fr1``, ``fr2``, ``fr3`` and ``ros`` name the benchmark's published values). A frame's stem is its colour image's
-file stem, the name masks and thickness predictions are looked up by.
+``fr1``, ``fr2``, ``fr3`` and ``ros`` name the benchmark's published values).
+
+BOP scene (the bop_toolkit's format; what ``xsection scenes`` writes, :mod:`xsection_toolkit.dataset_spec.bop`
+holds its names and its reader): ``scene_camera.json`` (per image ``cam_K``, ``depth_scale`` = millimetres per
+depth PNG unit, and, where given, ``cam_R_w2c`` / ``cam_t_w2c`` (mm) world-to-camera), ``scene_gt.json`` (per
+image the objects, ``cam_R_m2c`` / ``cam_t_m2c`` (mm) model-to-camera, ``obj_id``), ``rgb/<im:06d>.png``,
+``depth/<im:06d>.png``, ``mask_visib/<im:06d>_<k:06d>.png`` (the visible mask of gt entry ``k``). The recording
+folder is a scene folder or a dataset root holding exactly one ``<split>/<scene>/``. Depth in metres is
+``PNG * depth_scale / 1000``; ``world_from_camera`` is the inverse of ``[cam_R_w2c | cam_t_w2c / 1000]``, and
+None (no pose: the frame is kept, and ``xsection reconstruct`` skips and counts it unless a pose is estimated)
+where ``scene_camera.json`` gives no world pose. Labels: gt entry ``k`` is instance ``k + 1`` (a later entry wins
+where visible masks overlap, as other generators' ``mask_visib`` may); a frame whose ``mask_visib`` files are
+missing has ``labels`` None and :attr:`Frame.labels_missing` naming the file. Ground truth: with
+``DATASET/models/obj_<id:06d>.ply`` (mm) and a world pose, every gt entry of the first posed image at
+``world_from_camera @ camera_from_model``.
+
+Voxlets tabletop scene (Firman et al. 2016)::
+
+    SCENE/
+      tsdf.dat           # the ground-truth TSDF: raw float16, little-endian, C order over ``shape`` (i slowest)
+      tsdf_meta.yaml     # shape [ni, nj, nk], R (9 numbers, row-major), T (3, m), voxelsize (m); optional
+                         # floor_height (voxel slices k < floor_height hold the support, outside the evaluation)
+      poses/<n>.yaml     # one per frame (or one poses.yaml holding the list): id, image (the depth PNG, relative
+                         # to SCENE), depth_scaling, pose (4x4 camera-to-world, m), intrinsics (3x3), optional rgb
+                         # and mask paths
+      images/<id>.png          # 16-bit depth: metres = value * depth_scaling / 65536, 0 = no measurement
+      images/colour_<id>.png   # 8-bit colour (the default when a frame gives no ``rgb``)
+      images/mask_<id>.png     # 8-bit foreground mask (255 = object; the default when a frame gives no ``mask``)
+
+Voxel ``(i, j, k)`` has its centre at ``R @ ((i, j, k) + 0.5) * voxelsize + T`` in the world. The recording's
+world frame is the grid's own frame (``world_from_camera = inverse([R | T]) @ pose``): the grid's minimum corner is
+the origin and its axes are the world axes, so a reconstruction on ``origin 0``, ``voxelsize`` lies on the ground
+truth's voxels. Ground-truth occupancy is ``tsdf < 0`` (NaN voxels count as occupied, as the dataset's own loader
+reads them) inside the evaluation region ``k >= floor_height``. Instances are the 8-connected components of the
+foreground mask.
 
 The toolkit's own sequence (``xsection tabletop``, :mod:`xsection_toolkit.dataset_spec.sequence`): ``depth`` (with
 the configured noise), ``K``, ``world_from_camera``, ``rgb`` where rendered, and ``instance`` as labels with the
@@ -37,8 +73,8 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from xsection_toolkit.dataset_spec import sequence
-from xsection_toolkit.dataset_spec.camera import check_intrinsics
+from xsection_toolkit.dataset_spec import bop, sequence
+from xsection_toolkit.dataset_spec.camera import CameraError, check_intrinsics, check_rigid, invert_rigid
 
 TUM_DEPTH_SCALE = 5000.0  # depth PNG units per metre
 #: Published colour intrinsics (fx, fy, cx, cy) of the TUM RGB-D sensors at 640x480; ``ros``: the ROS default.
@@ -47,7 +83,11 @@ TUM_INTRINSICS = {"fr1": (517.3, 516.5, 318.6, 255.3), "fr2": (520.9, 521.0, 325
 DEFAULT_TOLERANCE_S = 0.02  # the benchmark's own association default
 # Motion capture runs at 100 Hz; a longer hole in it is a dropout, across which a pose would be invented.
 DEFAULT_MAX_POSE_GAP_S = 0.1
-LAYOUTS = ("tum", "sequence")
+LAYOUTS = ("tum", "bop", "ycbv", "voxlets", "sequence")
+VOXLETS_TSDF, VOXLETS_META = "tsdf.dat", "tsdf_meta.yaml"
+VOXLETS_DEPTH_DIVISOR = 65536.0  # depth_m = PNG * depth_scaling / 2**16 (the dataset's own reading)
+#: Largest ground-truth grid read (voxels): bounds the allocation a hostile tsdf_meta.yaml could ask for.
+MAX_VOXELS = 512 ** 3
 
 
 class RecordingError(ValueError):
@@ -74,6 +114,11 @@ class Frame:
         Instance labels (0 = background) where the recording has them.
     timestamp : float or None
         Seconds (TUM: the depth image's time).
+    labels_missing : str or None
+        Why a recording with labels has none for this frame (the missing file), else None.
+
+    ``world_from_camera is None`` means "no pose": the frame is skipped and counted by ``xsection reconstruct``
+    unless its pose-estimation stage fills it in.
     """
 
     stem: str
@@ -83,6 +128,7 @@ class Frame:
     world_from_camera: np.ndarray | None
     labels: np.ndarray | None = None
     timestamp: float | None = None
+    labels_missing: str | None = None
 
 
 @dataclass
@@ -94,7 +140,7 @@ class Recording:
     path : Path
         The recording folder.
     layout : str
-        ``"tum"`` or ``"sequence"``.
+        One of :data:`LAYOUTS`.
     stems : list of str
         Frame stems in time order (frames the reader kept).
     loader : callable
@@ -105,7 +151,10 @@ class Recording:
     has_labels : bool
         Whether frames carry instance labels.
     ground_truth : dict or None
-        For a rendered sequence: ``{"objects": [{"name", "mesh", "world_from_object", "instance"}, ...]}``.
+        Meshes: ``{"objects": [{"name", "mesh" (path), "world_from_object" (4, 4) m, "instance", "mesh_scale"
+        (metres per mesh unit, 1 where absent)}, ...]}`` (a rendered sequence, BOP, YCB-Video); or a voxel grid
+        (Voxlets): ``{"voxels": {"occupied" (ni, nj, nk) bool, "region" (ni, nj, nk) bool, "origin" (3,) m,
+        "voxel_size" m, "source" (path)}}`` on the lattice ``origin + (index + 0.5) * voxel_size``.
     """
 
     path: Path
@@ -288,7 +337,7 @@ def _slerp(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
 
 
 def detect_layout(path: Path) -> str:
-    """``"tum"`` or ``"sequence"`` for a recording folder; RecordingError naming what was looked for otherwise."""
+    """One of :data:`LAYOUTS` for a recording folder; RecordingError naming what was looked for otherwise."""
     path = Path(path)
     if not path.is_dir():
         raise RecordingError(f"{path}: no such recording folder")
@@ -296,31 +345,48 @@ def detect_layout(path: Path) -> str:
         return "tum"
     if (path / sequence.DESCRIPTION).is_file() and (path / sequence.FRAMES_DIR).is_dir():
         return "sequence"
-    hint = ""
-    if (path / "scene_camera.json").is_file() or (path / "scene_gt.json").is_file():
-        hint = " (it looks like a BOP scene: format 'bop' is not supported yet)"
-    raise RecordingError(f"{path}: not a known recording layout: expected rgb.txt and depth.txt (TUM RGB-D) or "
-                         f"{sequence.DESCRIPTION} and {sequence.FRAMES_DIR}/ (xsection tabletop){hint}")
+    if (path / bop.SCENE_CAMERA).is_file() or _bop_scenes_under(path):
+        return "bop"
+    if (path / VOXLETS_TSDF).is_file() or (path / VOXLETS_META).is_file():
+        return "voxlets"
+    if (path / "classes.txt").is_file() and (path / "data").is_dir() or any(path.glob("[0-9]*-meta.mat")):
+        return "ycbv"
+    raise RecordingError(f"{path}: not a known recording layout: expected rgb.txt and depth.txt (TUM RGB-D), "
+                         f"{bop.SCENE_CAMERA} (a BOP scene, or a BOP root with one <split>/<scene>/), "
+                         f"{VOXLETS_TSDF} and {VOXLETS_META} (a Voxlets scene), <frame>-meta.mat or classes.txt and "
+                         f"data/ (YCB-Video) or {sequence.DESCRIPTION} and {sequence.FRAMES_DIR}/ (xsection tabletop)")
 
 
 def open_recording(path: Path, layout: str = "auto", K: np.ndarray | None = None,
-                   tolerance_s: float = DEFAULT_TOLERANCE_S, max_pose_gap_s: float = DEFAULT_MAX_POSE_GAP_S
-                   ) -> Recording:
+                   tolerance_s: float = DEFAULT_TOLERANCE_S, max_pose_gap_s: float = DEFAULT_MAX_POSE_GAP_S,
+                   readers: dict | None = None, poses_required: bool = True) -> Recording:
     """Open a recording folder as ``layout`` (``"auto"`` detects it); ``K`` (3, 3) overrides stored intrinsics and
-    is required for TUM."""
+    is required for TUM. ``readers``: layout -> ``reader(path, K) -> Recording`` for layouts read above this layer
+    (``"ycbv"``). ``poses_required=False``: a TUM folder without ``groundtruth.txt`` opens with no poses (every
+    ``world_from_camera`` None), for a caller that estimates them."""
     path = Path(path)
     if layout == "auto":
         layout = detect_layout(path)
+    if layout in (readers or {}):
+        return readers[layout](path, K)
     if layout == "tum":
-        return open_tum(path, K, tolerance_s, max_pose_gap_s)
+        return open_tum(path, K, tolerance_s, max_pose_gap_s, poses_required)
     if layout == "sequence":
         return open_sequence(path, K)
-    raise RecordingError(f"--format {layout}: not supported yet (supported: auto, {', '.join(LAYOUTS)})")
+    if layout == "bop":
+        return open_bop(path, K)
+    if layout == "voxlets":
+        return open_voxlets(path, K)
+    if layout in LAYOUTS:
+        raise RecordingError(f"--format {layout}: its reader lives in the pipelines layer; open it through "
+                             "xsection reconstruct")
+    raise RecordingError(f"--format {layout}: unknown layout (known: auto, {', '.join(LAYOUTS)})")
 
 
 def open_tum(path: Path, K: np.ndarray | None, tolerance_s: float = DEFAULT_TOLERANCE_S,
-             max_pose_gap_s: float = DEFAULT_MAX_POSE_GAP_S) -> Recording:
-    """A TUM RGB-D folder (module docstring) as a :class:`Recording`; ``K`` (3, 3) is required."""
+             max_pose_gap_s: float = DEFAULT_MAX_POSE_GAP_S, poses_required: bool = True) -> Recording:
+    """A TUM RGB-D folder (module docstring) as a :class:`Recording`; ``K`` (3, 3) is required. Without
+    ``groundtruth.txt`` it is an error, or, with ``poses_required=False``, every frame has no pose (None)."""
     path = Path(path)
     for name in ("rgb.txt", "depth.txt"):
         if not (path / name).is_file():
@@ -329,16 +395,16 @@ def open_tum(path: Path, K: np.ndarray | None, tolerance_s: float = DEFAULT_TOLE
         raise RecordingError(f"{path}: a TUM RGB-D folder does not store intrinsics; pass --intrinsics "
                              "fr1|fr2|fr3|ros|fx,fy,cx,cy|FILE")
     gt_path = path / "groundtruth.txt"
-    if not gt_path.is_file():
+    has_gt = gt_path.is_file()
+    if not has_gt and poses_required:
         raise RecordingError(f"{gt_path}: missing; reconstruction needs camera poses ('timestamp tx ty tz qx qy qz "
-                             "qw', camera-to-world); recordings without poses are not supported yet (pose "
-                             "estimation comes later)")
+                             "qw', camera-to-world), or estimate them: xsection reconstruct --poses estimate")
     rgb, depth = read_list(path / "rgb.txt"), read_list(path / "depth.txt")
     for name, rows in (("depth.txt", depth), ("rgb.txt", rgb)):
         if not rows:
             raise RecordingError(f"{path / name}: no images listed (empty recording)")
-    gt_t, gt_T = read_groundtruth(gt_path)
-    if not len(gt_t):
+    gt_t, gt_T = read_groundtruth(gt_path) if has_gt else (np.zeros(0), np.zeros((0, 4, 4)))
+    if has_gt and not len(gt_t):
         raise RecordingError(f"{gt_path}: no poses (empty file); reconstruction needs camera poses")
     for name, rows in (("rgb.txt", rgb), ("depth.txt", depth)):
         for _, f in rows:
@@ -351,12 +417,14 @@ def open_tum(path: Path, K: np.ndarray | None, tolerance_s: float = DEFAULT_TOLE
         raise RecordingError(f"{path / 'depth.txt'}: no depth timestamp has an rgb.txt timestamp within "
                              f"{tolerance_s} s (depth {depth[0][0]:.6f}-{depth[-1][0]:.6f} s, rgb "
                              f"{rgb[0][0]:.6f}-{rgb[-1][0]:.6f} s); check the files or the tolerance")
-    poses = interpolate_poses(gt_t, gt_T, [t for t, _ in depth], max_pose_gap_s)
+    poses = interpolate_poses(gt_t, gt_T, [t for t, _ in depth], max_pose_gap_s) if has_gt else None
     kept, skipped = [], []
     for i, (t, f) in enumerate(depth):
         if i not in pairs:
             skipped.append({"stem": Path(f).stem, "reason": "no_rgb",
                             "detail": f"{f}: no rgb.txt image within {tolerance_s} s"})
+        elif poses is None:  # no groundtruth.txt: kept without a pose, to be estimated
+            kept.append((Path(rgb[pairs[i]][1]).stem, path / rgb[pairs[i]][1], path / f, t, None))
         elif poses[i] is None:
             skipped.append({"stem": Path(rgb[pairs[i]][1]).stem, "reason": "no_pose",
                             "detail": f"{f}: no groundtruth.txt pose at {t:.6f} s (outside {gt_t[0]:.3f}-"
@@ -378,7 +446,7 @@ def open_tum(path: Path, K: np.ndarray | None, tolerance_s: float = DEFAULT_TOLE
             raise RecordingError(f"{rgb_path}: size {c.shape[1]}x{c.shape[0]} differs from its depth image "
                                  f"{depth_path.name} ({d.shape[1]}x{d.shape[0]})")
         check_intrinsics(K, d.shape[1], d.shape[0], where=f"--intrinsics for {depth_path}")
-        return Frame(stem, c[..., ::-1].copy(), d, K.copy(), T.copy(), None, t)
+        return Frame(stem, c[..., ::-1].copy(), d, K.copy(), None if T is None else T.copy(), None, t)
 
     return Recording(path, "tum", [k[0] for k in kept], load, skipped, has_labels=False)
 
@@ -423,3 +491,322 @@ def open_sequence(path: Path, K: np.ndarray | None = None) -> Recording:
     objects = description.get("objects") or []
     truth = {"objects": objects} if objects else None
     return Recording(path, "sequence", [p.stem for p in files], load, [], has_labels=True, ground_truth=truth)
+
+
+# --- BOP scenes -------------------------------------------------------------------------------------------------
+
+
+def _bop_scenes_under(root: Path) -> list[Path]:
+    """Scene folders ``root/<split>/<scene>/`` holding a ``scene_camera.json`` (a BOP dataset root)."""
+    return sorted(p.parent for p in Path(root).glob(f"*/*/{bop.SCENE_CAMERA}"))
+
+
+def _load_json(path: Path, what: str):
+    import json
+
+    if not path.is_file():
+        raise RecordingError(f"{path}: missing ({what})")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RecordingError(f"{path}: not JSON ({exc})") from None
+
+
+def _finite_numbers(value, n: int, where: str) -> np.ndarray:
+    """(n,) float64 of a JSON list of ``n`` finite numbers (nested lists flattened); RecordingError otherwise."""
+    try:
+        a = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise RecordingError(f"{where}: expected {n} numbers, got {value!r}"[:300]) from None
+    if a.size != n or not np.all(np.isfinite(a)):
+        raise RecordingError(f"{where}: expected {n} finite numbers, got {a.size} ({value!r})"[:300])
+    return a
+
+
+def _check_bop_records(scene: Path) -> tuple[dict, dict]:
+    """``scene_camera.json`` and ``scene_gt.json`` of a scene, every field the reader uses checked (the message
+    names the file, the image id and the field)."""
+    cam_path, gt_path = scene / bop.SCENE_CAMERA, scene / bop.SCENE_GT
+    cameras = _load_json(cam_path, "per-image cam_K and depth_scale")
+    gts = _load_json(gt_path, "per-image object poses and obj_id")
+    if not isinstance(cameras, dict) or not cameras:
+        raise RecordingError(f"{cam_path}: no images (empty recording)")
+    if not isinstance(gts, dict):
+        raise RecordingError(f"{gt_path}: expected an object of image id -> list of objects")
+    for key, cam in cameras.items():
+        where = f"{cam_path}: image {key}"
+        if not str(key).isdigit():
+            raise RecordingError(f"{cam_path}: image id {key!r} is not a non-negative integer")
+        if not isinstance(cam, dict):
+            raise RecordingError(f"{where}: expected an object with cam_K and depth_scale")
+        if "cam_K" not in cam:
+            raise RecordingError(f"{where}: field 'cam_K' missing (intrinsics, 9 numbers row-major)")
+        _finite_numbers(cam["cam_K"], 9, f"{where}: field 'cam_K'")
+        if "depth_scale" not in cam:
+            raise RecordingError(f"{where}: field 'depth_scale' missing (millimetres per depth PNG unit); the depth "
+                                 "cannot be read without it")
+        scale = _finite_numbers(cam["depth_scale"], 1, f"{where}: field 'depth_scale'")[0]
+        if not scale > 0:
+            raise RecordingError(f"{where}: field 'depth_scale' must be positive (mm per unit), got {scale}")
+        has_r, has_t = "cam_R_w2c" in cam, "cam_t_w2c" in cam
+        if has_r != has_t:
+            raise RecordingError(f"{where}: field '{'cam_t_w2c' if has_r else 'cam_R_w2c'}' missing (the world pose "
+                                 "needs both cam_R_w2c and cam_t_w2c)")
+        if has_r:
+            T = np.eye(4)
+            T[:3, :3] = _finite_numbers(cam["cam_R_w2c"], 9, f"{where}: field 'cam_R_w2c'").reshape(3, 3)
+            T[:3, 3] = _finite_numbers(cam["cam_t_w2c"], 3, f"{where}: field 'cam_t_w2c'")
+            try:
+                check_rigid(T, f"{where}: field 'cam_R_w2c'")
+            except CameraError as exc:
+                raise RecordingError(str(exc)) from None
+        entries = gts.get(key, [])
+        if not isinstance(entries, list):
+            raise RecordingError(f"{gt_path}: image {key}: expected a list of objects")
+        for k, g in enumerate(entries):
+            for name, n in (("cam_R_m2c", 9), ("cam_t_m2c", 3), ("obj_id", 1)):
+                if not isinstance(g, dict) or name not in g:
+                    raise RecordingError(f"{gt_path}: image {key}: object {k}: field '{name}' missing")
+                _finite_numbers(g[name], n, f"{gt_path}: image {key}: object {k}: field '{name}'")
+    return cameras, gts
+
+
+def open_bop(path: Path, K: np.ndarray | None = None) -> Recording:
+    """A BOP scene folder, or a BOP dataset root with one scene (module docstring), as a :class:`Recording`;
+    ``K`` (3, 3) overrides ``cam_K``."""
+    path = Path(path)
+    scene = path
+    if not (path / bop.SCENE_CAMERA).is_file():
+        scenes = _bop_scenes_under(path)
+        if not scenes:
+            raise RecordingError(f"{path / bop.SCENE_CAMERA}: missing (not a BOP scene, and no <split>/<scene>/"
+                                 f"{bop.SCENE_CAMERA} below it)")
+        if len(scenes) > 1:
+            names = ", ".join(str(s.relative_to(path)) for s in scenes[:8])
+            raise RecordingError(f"{path}: a BOP root with {len(scenes)} scenes ({names}{', ...' if len(scenes) > 8 else ''}); "
+                                 "pass one scene folder")
+        scene = scenes[0]
+    _check_bop_records(scene)
+    try:
+        images = bop.read_scene(scene)
+    except bop.BopError as exc:
+        raise RecordingError(str(exc)) from None
+    has_labels = (scene / bop.MASK_VISIB_DIR).is_dir()
+    for im in images:
+        depth_path = scene / bop.DEPTH_DIR / bop.image_name(im.im_id)
+        if not depth_path.is_file():
+            raise RecordingError(f"{depth_path}: missing (depth of image {im.im_id} in {bop.SCENE_CAMERA})")
+    override = None if K is None else np.asarray(K, np.float64)
+
+    def load(i: int) -> Frame:
+        im = images[i]
+        rgb_path = scene / bop.RGB_DIR / bop.image_name(im.im_id)
+        try:
+            depth_m = (im.depth_mm() / 1000.0).astype(np.float32)
+            rgb = im.rgb() if rgb_path.is_file() else None
+        except bop.BopError as exc:
+            raise RecordingError(str(exc)) from None
+        if rgb is not None and rgb.shape[:2] != depth_m.shape:
+            raise RecordingError(f"{rgb_path}: size {rgb.shape[1]}x{rgb.shape[0]} differs from its depth image "
+                                 f"({depth_m.shape[1]}x{depth_m.shape[0]})")
+        Ki = im.K if override is None else override
+        check_intrinsics(Ki, depth_m.shape[1], depth_m.shape[0], where=f"{scene / bop.SCENE_CAMERA}: image "
+                         f"{im.im_id}: field 'cam_K'")
+        labels, missing = None, None
+        if has_labels:
+            labels, missing = _bop_labels(scene, im, depth_m.shape)
+        pose = None if im.world_from_camera is None else im.world_from_camera.copy()
+        return Frame(Path(bop.image_name(im.im_id)).stem, rgb, depth_m, np.array(Ki, np.float64), pose, labels,
+                     None, missing)
+
+    return Recording(scene, "bop", [Path(bop.image_name(im.im_id)).stem for im in images], load, [],
+                     has_labels=has_labels, ground_truth=_bop_ground_truth(scene, images))
+
+
+def _bop_labels(scene: Path, im, shape) -> tuple[np.ndarray | None, str | None]:
+    """(labels (H, W) int32 with gt entry k as k + 1, None) or (None, what is missing)."""
+    labels = np.zeros(shape, np.int32)
+    for k in range(len(im.obj_ids)):
+        path = scene / bop.MASK_VISIB_DIR / bop.mask_name(im.im_id, k)
+        if not path.is_file():
+            return None, f"{path}: missing (visible mask of gt entry {k}, obj_id {int(im.obj_ids[k])})"
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2 or raw.shape != tuple(shape):
+            got = "unreadable" if raw is None else f"shape {raw.shape}"
+            raise RecordingError(f"{path}: a visible mask must be a single-channel image of the depth's size "
+                                 f"{tuple(shape)}, got {got}")
+        labels[raw > 127] = k + 1
+    return labels, None
+
+
+def _bop_ground_truth(scene: Path, images) -> dict | None:
+    """Every gt entry of the first image with a world pose, in the world (models in mm); None without models or
+    world poses."""
+    root = scene.parent.parent
+    posed = [im for im in images if im.world_from_camera is not None and len(im.obj_ids)]
+    if not posed:
+        return None
+    first = posed[0]
+    objects = []
+    for k, (obj_id, T) in enumerate(zip(first.obj_ids, first.camera_from_model)):
+        mesh = bop.model_path(root, int(obj_id))
+        if not mesh.is_file():
+            return None
+        objects.append({"name": f"obj_{int(obj_id):06d} (gt {k})", "mesh": str(mesh), "instance": k + 1,
+                        "world_from_object": (first.world_from_camera @ T).tolist(), "mesh_scale": 0.001})
+    return {"objects": objects, "from_image": first.im_id}
+
+
+# --- Voxlets tabletop scenes ----------------------------------------------------------------------------------
+
+
+def _load_yaml(path: Path):
+    import yaml
+
+    if not path.is_file():
+        raise RecordingError(f"{path}: missing")
+    try:
+        return yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise RecordingError(f"{path}: not YAML ({str(exc).splitlines()[0]})") from None
+
+
+def read_voxlets_grid(scene: Path) -> dict:
+    """The ground truth of a Voxlets scene: ``tsdf`` (ni, nj, nk) float32 m (as stored, NaN kept),
+    ``grid_from_world`` (4, 4) (the inverse of ``[R | T]``), ``voxel_size`` m, ``floor_height`` (voxel slices)."""
+    scene = Path(scene)
+    meta_path, dat_path = scene / VOXLETS_META, scene / VOXLETS_TSDF
+    meta = _load_yaml(meta_path)
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{meta_path}: expected a mapping with shape, R, T and voxelsize")
+    for name in ("shape", "R", "T", "voxelsize"):
+        if name not in meta:
+            raise RecordingError(f"{meta_path}: field '{name}' missing")
+    shape = _finite_numbers(meta["shape"], 3, f"{meta_path}: field 'shape'")
+    if np.any(shape < 1) or np.any(shape != np.round(shape)):
+        raise RecordingError(f"{meta_path}: field 'shape' must be 3 positive integers, got {meta['shape']}")
+    shape = tuple(int(v) for v in shape)
+    if math.prod(shape) > MAX_VOXELS:
+        raise RecordingError(f"{meta_path}: field 'shape' {list(shape)} has {math.prod(shape)} voxels, over the "
+                             f"{MAX_VOXELS} this reader allocates")
+    vs = float(_finite_numbers(meta["voxelsize"], 1, f"{meta_path}: field 'voxelsize'")[0])
+    if not 0 < vs < 1:
+        raise RecordingError(f"{meta_path}: field 'voxelsize' must be in metres, 0 < voxelsize < 1, got {vs}")
+    G = np.eye(4)
+    G[:3, :3] = _finite_numbers(meta["R"], 9, f"{meta_path}: field 'R'").reshape(3, 3)
+    G[:3, 3] = _finite_numbers(meta["T"], 3, f"{meta_path}: field 'T'")
+    try:
+        check_rigid(G, f"{meta_path}: field 'R'")
+    except CameraError as exc:
+        raise RecordingError(str(exc)) from None
+    floor = meta.get("floor_height", 0)
+    if isinstance(floor, bool) or not isinstance(floor, int) or not 0 <= floor <= shape[2]:
+        raise RecordingError(f"{meta_path}: field 'floor_height' must be an integer 0..{shape[2]} (voxels), got {floor!r}")
+    if not dat_path.is_file():
+        raise RecordingError(f"{dat_path}: missing (the ground-truth TSDF)")
+    want = math.prod(shape) * 2
+    got = dat_path.stat().st_size
+    if got != want:
+        raise RecordingError(f"{dat_path}: {got} bytes, but float16 over field 'shape' {list(shape)} of {meta_path.name} "
+                             f"is {want} bytes")
+    tsdf = np.fromfile(dat_path, dtype="<f2").reshape(shape).astype(np.float32)
+    return {"tsdf": tsdf, "grid_from_world": invert_rigid(G, f"{meta_path}: R, T"), "voxel_size": vs,
+            "floor_height": int(floor)}
+
+
+def _voxlets_frames(scene: Path) -> list[tuple[Path, dict]]:
+    """``(yaml path, record)`` of every frame, in file order (``poses/*.yaml`` sorted, or ``poses.yaml``'s list)."""
+    files = sorted((scene / "poses").glob("*.yaml")) if (scene / "poses").is_dir() else []
+    if files:
+        return [(f, _load_yaml(f)) for f in files]
+    if (scene / "poses.yaml").is_file():
+        records = _load_yaml(scene / "poses.yaml")
+        if not isinstance(records, list):
+            raise RecordingError(f"{scene / 'poses.yaml'}: expected a list of frames")
+        return [(scene / "poses.yaml", r) for r in records]
+    raise RecordingError(f"{scene}: no frames (empty recording): expected poses/<frame>.yaml or poses.yaml")
+
+
+def open_voxlets(path: Path, K: np.ndarray | None = None) -> Recording:
+    """A Voxlets scene folder (module docstring) as a :class:`Recording` in the grid's frame, with labels and the
+    voxel ground truth; ``K`` (3, 3) overrides the frames' intrinsics."""
+    scene = Path(path)
+    grid = read_voxlets_grid(scene)
+    frames = []
+    for n, (f, rec) in enumerate(_voxlets_frames(scene)):
+        where = f"{f}" if f.name != "poses.yaml" else f"{f}: frame {n}"
+        if not isinstance(rec, dict):
+            raise RecordingError(f"{where}: expected a mapping with image, depth_scaling, pose and intrinsics")
+        for name in ("image", "depth_scaling", "pose", "intrinsics"):
+            if name not in rec:
+                raise RecordingError(f"{where}: field '{name}' missing"
+                                     + (" (depth PNG units -> metres: value * depth_scaling / 65536)"
+                                        if name == "depth_scaling" else ""))
+        scaling = float(_finite_numbers(rec["depth_scaling"], 1, f"{where}: field 'depth_scaling'")[0])
+        if not scaling > 0:
+            raise RecordingError(f"{where}: field 'depth_scaling' must be positive, got {scaling}")
+        pose = _finite_numbers(rec["pose"], 16, f"{where}: field 'pose'").reshape(4, 4)
+        try:
+            check_rigid(pose, f"{where}: field 'pose'")
+        except CameraError as exc:
+            raise RecordingError(str(exc)) from None
+        Ki = _finite_numbers(rec["intrinsics"], 9, f"{where}: field 'intrinsics'").reshape(3, 3)
+        image = str(rec["image"])
+        fid = str(rec.get("id", Path(image).stem))
+        depth_path = _inside(scene, image, f"{where}: field 'image'")
+        if not depth_path.is_file():
+            raise RecordingError(f"{where}: field 'image': {depth_path} does not exist")
+        rgb_rel = str(rec["rgb"]) if "rgb" in rec else image.replace("/", "/colour_")
+        rgb_path = _inside(scene, rgb_rel, f"{where}: field 'rgb'")
+        if "rgb" in rec and not rgb_path.is_file():
+            raise RecordingError(f"{where}: field 'rgb': {rgb_path} does not exist")
+        mask_path = _inside(scene, str(rec.get("mask", f"images/mask_{fid}.png")), f"{where}: field 'mask'")
+        stem = rgb_path.stem if rgb_path.is_file() else depth_path.stem
+        frames.append((stem, depth_path, rgb_path if rgb_path.is_file() else None, mask_path, scaling,
+                       grid["grid_from_world"] @ pose, Ki if K is None else np.asarray(K, np.float64)))
+    if not frames:
+        raise RecordingError(f"{scene}: no frames (empty recording)")
+    stems = [f[0] for f in frames]
+    if len(set(stems)) != len(stems):
+        raise RecordingError(f"{scene}: two frames share an image stem; masks and predictions are paired by it")
+
+    def load(i: int) -> Frame:
+        stem, depth_path, rgb_path, mask_path, scaling, T, Ki = frames[i]
+        raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2 or raw.dtype != np.uint16:
+            got = "unreadable" if raw is None else f"{raw.dtype} with shape {raw.shape}"
+            raise RecordingError(f"{depth_path}: depth must be a single-channel 16-bit PNG, got {got}")
+        depth = (raw.astype(np.float64) * scaling / VOXLETS_DEPTH_DIVISOR).astype(np.float32)
+        rgb = None
+        if rgb_path is not None:
+            c = cv2.imread(str(rgb_path), cv2.IMREAD_COLOR)
+            if c is None or c.shape[:2] != depth.shape:
+                raise RecordingError(f"{rgb_path}: unreadable or not the depth image's size {depth.shape}")
+            rgb = c[..., ::-1].copy()
+        check_intrinsics(Ki, depth.shape[1], depth.shape[0], where=f"intrinsics of {stem}")
+        labels, missing = None, None
+        if mask_path.is_file():
+            m = cv2.imread(str(mask_path), cv2.IMREAD_UNCHANGED)
+            if m is None or m.shape[:2] != depth.shape:
+                raise RecordingError(f"{mask_path}: unreadable or not the depth image's size {depth.shape}")
+            fg = (m if m.ndim == 2 else m[..., 0]) > 127
+            labels = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)[1].astype(np.int32)
+        else:
+            missing = f"{mask_path}: missing (foreground mask of frame {stem})"
+        return Frame(stem, rgb, depth, np.array(Ki, np.float64), T.copy(), labels, None, missing)
+
+    tsdf = grid["tsdf"]
+    occupied = np.isnan(tsdf) | (tsdf < 0)
+    region = np.zeros(tsdf.shape, bool)
+    region[:, :, grid["floor_height"]:] = True
+    truth = {"voxels": {"occupied": occupied, "region": region, "origin": np.zeros(3), "voxel_size": grid["voxel_size"],
+                        "source": str(scene / VOXLETS_TSDF)}}
+    return Recording(scene, "voxlets", stems, load, [], has_labels=True, ground_truth=truth)
+
+
+def _inside(scene: Path, relative: str, where: str) -> Path:
+    """``scene / relative``, refused when it leaves the scene folder (a hostile path in a frame's YAML)."""
+    p = (scene / relative).resolve()
+    if not p.is_relative_to(scene.resolve()):
+        raise RecordingError(f"{where}: {relative!r} points outside the scene folder {scene}")
+    return p

@@ -174,7 +174,7 @@ def test_bad_inputs_give_clear_errors_naming_the_file_or_field(tmp_path, capsys)
         rec.open_recording(tmp_path / "tum")
     assert main(["reconstruct", str(tmp_path / "tum"), "--out", str(tmp_path / "o2"), "--format", "bop",
                  "--no-thickness"]) == 2
-    assert "--format bop: not supported yet" in capsys.readouterr().err
+    assert "scene_camera.json: missing (not a BOP scene" in capsys.readouterr().err
     with pytest.raises(ReconstructError, match="no instance labels.*--masks DIR"):
         reconstruct(tmp_path / "tum", tmp_path / "o3", intrinsics=K64_ARG, no_thickness=True, progress=False)
 
@@ -284,3 +284,44 @@ def test_the_sequence_itself_reports_ground_truth_metrics(tabletop, tmp_path):
     # DF fits its bounds to what it saw; the truth is voxelised on a grid grown to hold the objects' backs too.
     assert 0 < m["iou"] < 1 and m["surface_distance_median_m"] < 0.004
     assert not m["objects_inside_grid"] and m["gt_grid_shape"] != report["settings"]["grid_shape"]
+
+
+# --- thickness from a checkpoint ---------------------------------------------------------------------------------
+
+
+@pytest.mark.torch
+@pytest.mark.slow  # building two ResNet-18s (the test's and the loader's) takes over ten seconds on 2 shared cores
+def test_checkpoint_predicts_thickness_files_and_the_report_says_so(tmp_path):
+    from conftest import require
+
+    torch = require("torch", "pip install -e '.[train]'")
+    require("torchvision", "pip install -e '.[train]'")
+    import dataclasses
+
+    from bop_recording_fixture import write_bop_scene
+
+    from xsection_toolkit.trainer import checkpoint as ckpt_io
+    from xsection_toolkit.trainer.model import XSectionNet
+    from xsection_toolkit.trainer.train import TrainConfig
+
+    torch.manual_seed(0)
+    model = XSectionNet("resnet18", "ds", pretrained=None)  # untrained: the test is the plumbing, not the accuracy
+    last = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d) and m.out_channels == 1][-1]
+    with torch.no_grad():  # a constant positive output, so that a pasted prediction is visible
+        last.weight.zero_()
+        last.bias.fill_(0.5)
+    config = TrainConfig(data=[str(tmp_path / "d")], backbone="resnet18", inputs="ds")
+    ckpt = tmp_path / "tiny.pt"
+    ckpt_io.save(ckpt, {"model": model.state_dict(), "model_config": model.config(),
+                        "config": dataclasses.asdict(config), "crop_margin": 1.0})
+    fx = write_bop_scene(tmp_path / "bop", n_views=2)
+    out = tmp_path / "out"
+    report = reconstruct(fx["scene"], out, checkpoint=ckpt, voxel_size=0.01, progress=False)
+    assert report["thickness"] == f"checkpoint {ckpt}" and report["frames"]["used"] == 2
+    assert sorted(p.stem for p in (out / "thickness").glob("*.npz")) == report["frames"]["used_stems"]
+    for stem in report["frames"]["used_stems"]:
+        with np.load(out / "thickness" / f"{stem}.npz") as z:
+            mask = z["instance"] > 0
+            assert z["ids"].tolist() == [1, 2] and z["thickness"].dtype == np.float32
+            assert np.all(z["thickness"][~mask] == 0) and np.any(z["thickness"][mask] > 0)
+    assert report["metrics"]["method"] == "thickness" and "iou" in report["metrics"]["df"]

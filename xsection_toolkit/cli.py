@@ -117,9 +117,11 @@ COMMANDS = {
     "tabletop": ("xsection_toolkit.pipelines.tabletop:cli", "render a tabletop sequence (objects on a table, camera orbit, ground truth per frame)"),
     "train": ("xsection_toolkit.cli:train", "train the X-Section network on shards"),
     "eval": ("xsection_toolkit.trainer.cli:evaluate", "2-D evaluation (the paper's Table 1) of a checkpoint"),
+    "train-detector": ("xsection_toolkit.trainer.detector:train_detector", "fine-tune Mask R-CNN class-agnostic on BOP scene renders (xsection scenes) and report held-out mask AP"),
     "predict": ("xsection_toolkit.trainer.cli:predict", "predict full-frame thickness maps from frames and instance masks"),
     "fuse": ("xsection_toolkit.experiments.fusion_eval:fuse", "fuse a tabletop sequence or YCB-Video videos with DF, GT and predicted thickness; the paper's Table 3 and Figure 8"),
-    "reconstruct": ("xsection_toolkit.experiments.reconstruct:reconstruct", "reconstruct a recording's objects (TUM RGB-D or a tabletop sequence) with thickness fusion: mesh, volume, report"),
+    "reconstruct": ("xsection_toolkit.experiments.reconstruct:reconstruct", "reconstruct a recording's objects (TUM RGB-D, BOP scene, YCB-Video video, Voxlets scene or a tabletop sequence) with thickness fusion: mesh, volume, report"),
+    "eval-voxlets": ("xsection_toolkit.experiments.eval_voxlets:eval_voxlets", "the paper's Table 4 on Voxlets tabletop scenes: DF and thickness fusion per scene and in total, with the published figures"),
     "demo": ("xsection_toolkit.experiments.demo", "the whole loop on the embedded default: dataset, training, tabletop sequence, fusion report"),
 }
 

@@ -1,7 +1,8 @@
 """Reconstruct the objects of an RGB-D recording with the paper's thickness-enhanced TSDF fusion.
 
-``xsection reconstruct RECORDING --out DIR`` reads a TUM RGB-D folder or a sequence of ``xsection tabletop``
-(:mod:`xsection_toolkit.dataset_spec.recordings`), keeps each frame's object pixels (instance masks), fuses their
+``xsection reconstruct RECORDING --out DIR`` reads a TUM RGB-D folder, a BOP scene, a YCB-Video video, a Voxlets
+scene or a sequence of ``xsection tabletop`` (:mod:`xsection_toolkit.dataset_spec.recordings`,
+:mod:`xsection_toolkit.pipelines.ycbv_recording`), keeps each frame's object pixels (instance masks), fuses their
 depth with per-pixel thickness (``--predictions``, ``--checkpoint``) or depth only (``--no-thickness``: DF) into one
 TSDF volume in the world frame, and writes:
 
@@ -12,9 +13,11 @@ TSDF volume in the world frame, and writes:
 - ``thickness/<stem>.npz`` per fused frame (not with ``--no-thickness``): ``thickness`` (H, W) float32 m (0 off the
   masks), ``instance`` (H, W) int32 (the mask used), ``ids`` (M,) int32 (its instances);
 - ``report.json``: frames used and skipped (with the reason), settings, wall time per stage, and, where the
-  recording has ground truth (a rendered sequence), IoU / precision / recall of the occupancy against the solid
-  voxelisation of its objects on the same grid (as ``xsection fuse`` computes them) and the distance of the mesh's
-  vertices to the true surfaces;
+  recording has ground truth, IoU / precision / recall of the occupancy (``metrics``): against the solid
+  voxelisation of its objects on the same grid (a rendered sequence, BOP with models and world poses, YCB-Video
+  with models; as ``xsection fuse`` computes them) with the distance of the mesh's vertices to the true surfaces,
+  or on the ground truth's own voxels inside its evaluation region (Voxlets). With thickness, ``metrics["df"]``
+  holds the same figures for depth-only fusion (DF) of the same frames on the same grid;
 - ``preview.png``: a few frames with their masks and thickness, and the mesh from above, the front and the side.
 
 Everything is written into a temporary folder beside ``DIR`` that replaces it at the end, so ``DIR`` is complete
@@ -22,6 +25,9 @@ or absent. Masks (``--masks DIR``): one single-channel 8- or 16-bit PNG per fram
 frame's RGB image stem; 0 is background, every other value one instance. Predictions (``--predictions DIR``): one
 ``<stem>.npz`` per frame with ``thickness`` (H, W) float32 m, as ``xsection predict`` writes (``thickness_sigma``,
 where present, is used as in ``xsection fuse``). Both are paired with frames by stem, never by position.
+``--masks maskrcnn``: instances of Mask R-CNN on the colour images (:mod:`xsection_toolkit.trainer.detector`,
+weights from ``--detector-weights``). Poses (``--poses``): where the recording has none they are estimated by RGB-D
+odometry (:mod:`xsection_toolkit.fusion.odometry`), and ``report.json``'s ``poses`` says so and how.
 """
 
 from __future__ import annotations
@@ -45,6 +51,7 @@ BOUNDS_PERCENTILES = (0.5, 99.5)  # robust to stray depth (flying pixels at mask
 POINTS_PER_FRAME = 20000  # subsample for the bounds fit: percentiles need no more
 PREVIEW_FRAMES = 3
 WORK_DIR = "thickness"
+POSE_MODES = ("auto", "estimate", "recording")
 
 
 class ReconstructError(ValueError):
@@ -57,14 +64,16 @@ def reconstruct(recording: Path, out: Path, layout: str = "auto", intrinsics: st
                 voxel_size: float = 0.004, truncation_voxels: float = 2.0, bounds=None, rule: str = "paper",
                 strict: bool = False, tolerance_s: float = recordings.DEFAULT_TOLERANCE_S,
                 max_pose_gap_s: float = recordings.DEFAULT_MAX_POSE_GAP_S, overwrite: bool = False,
-                progress: bool = True) -> dict:
+                progress: bool = True, poses: str = "auto", detector_weights: Path | None = None,
+                score_threshold: float = 0.5) -> dict:
     """Fuse ``recording`` into ``out`` (module docstring); returns the report (as written to ``report.json``).
 
     Parameters
     ----------
     recording, out : Path
         The recording folder; the output folder (replaced only with ``overwrite``).
-    layout : ``"auto"``, ``"tum"`` or ``"sequence"``.
+    layout : ``"auto"`` or one of ``recordings.LAYOUTS`` (``"tum"``, ``"bop"``, ``"ycbv"``, ``"voxlets"``,
+        ``"sequence"``).
     intrinsics : str or None
         :func:`~xsection_toolkit.dataset_spec.recordings.parse_intrinsics` spec; required for TUM.
     masks : ``"labels"`` (the recording's instance labels) or a folder of ``<stem>.png``.
@@ -80,6 +89,12 @@ def reconstruct(recording: Path, out: Path, layout: str = "auto", intrinsics: st
     rule : ``"paper"`` or ``"inside"``: the occupancy rule of :meth:`TSDFVolume.occupancy`.
     strict : bool
         A frame without a mask or prediction file is an error instead of skipped.
+    poses : ``"auto"`` (estimate them when the recording's first selected frame has none), ``"estimate"``
+        (always: :mod:`xsection_toolkit.fusion.odometry`; anchored at the recording's first pose where it has one)
+        or ``"recording"`` (the recording's own; frames without one are skipped).
+    detector_weights, score_threshold
+        With ``masks="maskrcnn"``: the Mask R-CNN weights file (:mod:`xsection_toolkit.trainer.detector`) and the
+        detection score above which an instance is kept.
     """
     timings = {}
     t0 = time.perf_counter()
@@ -92,24 +107,35 @@ def reconstruct(recording: Path, out: Path, layout: str = "auto", intrinsics: st
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ReconstructError(f"--out {out}: exists and is not empty; pass --overwrite to replace it")
     K = recordings.parse_intrinsics(intrinsics) if intrinsics else None
-    rec = recordings.open_recording(recording, layout, K, tolerance_s, max_pose_gap_s)
-    mask_dir = None if masks == "labels" else Path(masks)
+    if poses not in POSE_MODES:
+        raise ReconstructError(f"--poses {poses}: expected one of {', '.join(POSE_MODES)}")
+    rec = recordings.open_recording(recording, layout, K, tolerance_s, max_pose_gap_s,
+                                    poses_required=poses == "recording", readers={"ycbv": _open_ycbv})
+    mask_dir = None if masks == "labels" else _detector(detector_weights, score_threshold, device) \
+        if masks == "maskrcnn" else Path(masks)
     if mask_dir is None and not rec.has_labels:
         raise ReconstructError(f"{recording}: a {rec.layout} recording has no instance labels; pass --masks DIR (one "
                                "8- or 16-bit PNG per frame named <rgb stem>.png, 0 = background)")
-    if mask_dir is not None and not mask_dir.is_dir():
+    if isinstance(mask_dir, Path) and not mask_dir.is_dir():
         raise ReconstructError(f"--masks {mask_dir}: no such folder")
     if predictions is not None and not Path(predictions).is_dir():
         raise ReconstructError(f"--predictions {predictions}: no such folder")
     selected = list(range(0, len(rec), stride))[:frames]
     timings["open_s"] = time.perf_counter() - t0
+    pose_info = {"source": "recording"}
+    if selected and (poses == "estimate" or poses == "auto" and rec.frame(selected[0]).world_from_camera is None):
+        from xsection_toolkit.fusion.odometry import with_estimated_poses
+
+        t = time.perf_counter()
+        rec, pose_info = with_estimated_poses(rec, selected, poses, progress=progress)
+        timings["poses_s"] = time.perf_counter() - t
 
     tmp = temporary_path(out)
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / WORK_DIR).mkdir(parents=True)
     try:
         report = _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_size, truncation_voxels,
-                      bounds, rule, strict, progress, timings, masks)
+                      bounds, rule, strict, progress, timings, masks, pose_info)
         if no_thickness:
             shutil.rmtree(tmp / WORK_DIR)
         _replace(tmp, out)
@@ -119,7 +145,7 @@ def reconstruct(recording: Path, out: Path, layout: str = "auto", intrinsics: st
 
 
 def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_size, truncation_voxels, bounds,
-         rule, strict, progress, timings, masks_arg) -> dict:
+         rule, strict, progress, timings, masks_arg, pose_info=None) -> dict:
     from tqdm import tqdm
 
     skipped = [dict(s) for s in rec.skipped]
@@ -130,7 +156,9 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
     for i in tqdm(selected, unit="frame", desc="masks+thickness", disable=not progress, file=sys.stderr):
         frame = rec.frame(i)
         if frame.world_from_camera is None:
-            skipped.append({"stem": frame.stem, "reason": "no_pose", "detail": "no camera pose"})
+            why = {s["stem"]: s for s in (pose_info or {}).get("skipped", [])}.get(frame.stem)
+            skipped.append({"stem": frame.stem, "reason": "no_pose",
+                            "detail": f"pose estimation: {why['reason']}: {why['detail']}" if why else "no camera pose"})
             continue
         labels, why = _labels(frame, mask_dir, strict)
         if labels is None:
@@ -160,6 +188,10 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
     tau = truncation_voxels * voxel_size
     bmin, bmax = _bounds(points, tau) if bounds is None else (np.array(bounds[:3], float), np.array(bounds[3:], float))
     vol = TSDFVolume(bmin, bmax, voxel_size, tau, warn_outside=1.01 if bounds is None else 0.9)
+    # With ground truth and thickness, DF on the same frames and grid too: the report compares the two.
+    with_thickness = predictions is not None or checkpoint is not None
+    df_vol = TSDFVolume(bmin, bmax, voxel_size, tau, warn_outside=1.01 if bounds is None else 0.9) \
+        if rec.ground_truth and with_thickness else None
     t = time.perf_counter()
     for i in tqdm(used, unit="frame", desc="fusing", disable=not progress, file=sys.stderr):
         frame = rec.frame(i)
@@ -169,6 +201,8 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
             sigma = z["thickness_sigma"] if "thickness_sigma" in z.files else None
         vol.integrate(frame.depth_m, frame.K, frame.world_from_camera, thickness_m=thick, mask=labels > 0,
                       thickness_sigma_m=sigma)
+        if df_vol is not None:
+            df_vol.integrate(frame.depth_m, frame.K, frame.world_from_camera, mask=labels > 0)
     timings["fuse_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -188,6 +222,10 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
     timings["write_volume_s"] = time.perf_counter() - t
     t = time.perf_counter()
     metrics = _metrics(rec.ground_truth, vol, occupancy, mesh) if rec.ground_truth else None
+    if metrics is not None:
+        metrics["method"] = "thickness" if with_thickness else "df"
+        if df_vol is not None:
+            metrics["df"] = _metrics(rec.ground_truth, df_vol, df_vol.occupancy(rule), None)
     timings["metrics_s"] = time.perf_counter() - t
     t = time.perf_counter()
     _preview(tmp / "preview.png", previews, mesh)
@@ -200,7 +238,7 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
         "frames": {"in_recording": len(rec) + len(rec.skipped), "selected": len(selected), "used": len(used),
                    "used_stems": [rec.stems[i] for i in used], "skipped": skipped,
                    "skipped_by_reason": dict(counts)},
-        "masks": masks_arg, "thickness": source,
+        "masks": masks_arg, "thickness": source, "poses": pose_info,
         "settings": {"voxel_size_m": vol.grid.voxel_size, "truncation_m": tau, "rule": rule,
                      "bounds_min_m": vol.grid.bounds_min.tolist(), "bounds_max_m": vol.grid.bounds_max.tolist(),
                      "bounds": "fitted" if bounds is None else "given", "grid_shape": list(vol.grid.shape)},
@@ -212,8 +250,18 @@ def _run(rec, selected, tmp, mask_dir, predictions, checkpoint, device, voxel_si
 
 
 def _labels(frame, mask_dir, strict):
-    """(labels (H, W) int32 or None, skip record): the frame's instance mask from its labels or ``mask_dir``."""
+    """(labels (H, W) int32 or None, skip record): the frame's instance mask from its labels or ``mask_dir`` (a
+    folder, or a detector: a callable of the frame)."""
+    if callable(mask_dir):
+        if frame.rgb is None:
+            raise ReconstructError(f"frame {frame.stem}: --masks maskrcnn needs colour images; this frame has none")
+        labels = mask_dir(frame.rgb).astype(np.int32)
+        return (labels, None) if np.any(labels > 0) else (None, {"reason": "empty_mask", "detail": "no detection"})
     if mask_dir is None:
+        if frame.labels is None and frame.labels_missing:  # the recording's mask file of this frame is missing
+            if strict:
+                raise ReconstructError(f"{frame.labels_missing} (--strict)")
+            return None, {"reason": "no_mask", "detail": frame.labels_missing}
         if frame.labels is None:
             raise ReconstructError(f"frame {frame.stem}: no instance labels in the recording; pass --masks DIR")
         labels = frame.labels.astype(np.int32)
@@ -265,6 +313,17 @@ def _thickness(frame, mask, labels, predictions, predict, strict):
     return t, None if s is None else np.where(mask, s, 0).astype(np.float32), None
 
 
+def _detector(weights, score_threshold, device):
+    """``segment(rgb) -> (H, W) uint16`` instances of Mask R-CNN with ``weights`` (torch loaded here)."""
+    if not 0.0 <= float(score_threshold) < 1.0:
+        raise ReconstructError(f"--score-threshold {score_threshold}: must lie in [0, 1)")
+    from xsection_toolkit.trainer.detector import load_detector, segmenter
+    from xsection_toolkit.trainer.train import pick_device
+
+    device = pick_device(device)
+    return segmenter(load_detector(weights, device), device, score_threshold)
+
+
 def _predictor(checkpoint, device):
     """``predict(frame, labels) -> (thickness, sigma or None)`` with a trainer checkpoint (torch loaded here)."""
     from xsection_toolkit.trainer.checkpoint import load_model
@@ -309,13 +368,17 @@ def _bounds(points, tau) -> tuple[np.ndarray, np.ndarray]:
 
 def _metrics(truth, vol, occupancy, mesh) -> dict:
     """IoU / precision / recall against the objects' solid voxelisation on ``vol``'s grid, and the mesh's
-    vertex-to-surface distances (metres)."""
+    vertex-to-surface distances (metres); or, for a voxel ground truth (Voxlets), :func:`_voxel_metrics`."""
     import trimesh
 
+    if "voxels" in truth:
+        return _voxel_metrics(truth["voxels"], vol, occupancy)
     meshes, poses, names = [], [], []
     for o in truth["objects"]:
         m = trimesh.load(o["mesh"], force="mesh")
         m.merge_vertices(merge_tex=True, merge_norm=True)  # UV seams split vertices; solidity is geometric
+        if o.get("mesh_scale", 1.0) != 1.0:  # BOP models are in millimetres
+            m.apply_scale(float(o["mesh_scale"]))
         meshes.append(m)
         poses.append(np.asarray(o["world_from_object"], np.float64))
         names.append(o["name"])
@@ -339,6 +402,34 @@ def _metrics(truth, vol, occupancy, mesh) -> dict:
         out["surface_distance_median_m"] = float(np.median(dist))
         out["surface_distance_p90_m"] = float(np.percentile(dist, 90))
     return out
+
+
+def _voxel_metrics(truth: dict, vol, occupancy: np.ndarray) -> dict:
+    """IoU / precision / recall on the ground truth's own voxels: every voxel of ``truth["region"]`` is
+    predicted occupied when its centre lies in an occupied voxel of ``occupancy`` (``vol``'s grid; outside it:
+    free). The same voxels as the truth's when ``vol`` shares its lattice (origin and voxel size)."""
+    occupied, region = truth["occupied"], truth["region"]
+    idx = np.nonzero(region)
+    centres = np.asarray(truth["origin"], np.float64) + (np.stack(idx, axis=1) + 0.5) * float(truth["voxel_size"])
+    inside = vol.grid.contains(centres)
+    pred = np.zeros(len(centres), bool)
+    at = vol.grid.index_of(centres[inside])
+    pred[inside] = occupancy[at[:, 0], at[:, 1], at[:, 2]]
+    out = dict(occupancy_metrics(pred, occupied[idx]).__dict__)
+    same = vol.grid.voxel_size == float(truth["voxel_size"]) and np.allclose(
+        (vol.grid.origin - np.asarray(truth["origin"])) / vol.grid.voxel_size,
+        np.round((vol.grid.origin - np.asarray(truth["origin"])) / vol.grid.voxel_size), atol=1e-6)
+    out.update(gt_occupied_voxels=int(occupied[idx].sum()), gt_region_voxels=int(len(centres)),
+               gt_grid_shape=list(occupied.shape), same_lattice=bool(same), gt_source=truth.get("source"),
+               gt_voxels_outside_grid=int((~inside).sum()))
+    return out
+
+
+def _open_ycbv(path: Path, K):
+    """The YCB-Video reader (pipelines layer) for ``open_recording(readers=...)``."""
+    from xsection_toolkit.pipelines.ycbv_recording import open_ycbv
+
+    return open_ycbv(path, K)
 
 
 def _grown_grid(grid: VoxelGrid, points: np.ndarray) -> tuple[VoxelGrid, np.ndarray]:
@@ -410,14 +501,17 @@ def _replace(tmp: Path, out: Path) -> None:
 
 def reconstruct_add_arguments(p) -> None:
     """Add the ``xsection reconstruct`` options to the argparse parser ``p``."""
-    p.add_argument("recording", help="recording folder: TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt) or a "
-                   "sequence of xsection tabletop")
+    p.add_argument("recording", help="recording folder: TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt), a BOP "
+                   "scene, a YCB-Video video, a Voxlets scene or a sequence of xsection tabletop")
     p.add_argument("--out", required=True, help="output folder (mesh.ply, volume.npz, thickness/, report.json, "
                    "preview.png); written complete or not at all")
-    p.add_argument("--format", default="auto", help="auto (default), tum or sequence")
+    p.add_argument("--format", default="auto", choices=("auto", *recordings.LAYOUTS),
+                   help="recording layout: auto (default: detected), tum, bop (a scene or a root with one scene), "
+                   "ycbv (a video folder ROOT/data/NNNN), voxlets (a scene with tsdf.dat) or sequence")
     p.add_argument("--intrinsics", help="fr1, fr2, fr3, ros (TUM's published values), fx,fy,cx,cy or a file of 4 "
                    "or 9 numbers; required for TUM, overrides a sequence's own K")
-    p.add_argument("--masks", default="labels", help="'labels' (the recording's instance labels; default) or a folder "
+    p.add_argument("--masks", default="labels", help="'labels' (the recording's instance labels; default), "
+                   "'maskrcnn' (Mask R-CNN on the colour images, class-agnostic; --detector-weights) or a folder "
                    "of <rgb stem>.png, single-channel 8- or 16-bit, 0 = background, each other value one instance")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--predictions", metavar="DIR", help="thickness per frame: DIR/<rgb stem>.npz with 'thickness' "
@@ -425,7 +519,15 @@ def reconstruct_add_arguments(p) -> None:
     src.add_argument("--checkpoint", metavar="CKPT", help="predict thickness on the masked instances with a trainer "
                      "checkpoint")
     src.add_argument("--no-thickness", action="store_true", help="depth only (DF)")
-    p.add_argument("--device", default="cpu", help="with --checkpoint: auto, cpu, cuda (default cpu)")
+    p.add_argument("--detector-weights", metavar="PATH", help="with --masks maskrcnn: Mask R-CNN weights (torchvision's "
+                   "COCO file maskrcnn_resnet50_fpn_v2_coco-73cbd019.pth or xsection train-detector's output; "
+                   "default: that COCO file in torch's hub cache, <torch hub dir>/checkpoints/)")
+    p.add_argument("--score-threshold", type=float, default=0.5, help="with --masks maskrcnn: keep detections "
+                   "scoring above this, any class (default 0.5)")
+    p.add_argument("--poses", choices=POSE_MODES, default="auto", help="camera poses: 'recording' (its own), "
+                   "'estimate' (RGB-D odometry, Open3D), 'auto' (default: estimate when the recording has none)")
+    p.add_argument("--device", default="cpu", help="with --checkpoint or --masks maskrcnn: auto, cpu, cuda "
+                   "(default cpu)")
     p.add_argument("--strict", action="store_true", help="a frame without a mask or prediction file is an error")
     p.add_argument("--frames", type=int, help="at most N frames (after --stride)")
     p.add_argument("--stride", type=int, default=1, help="every K-th frame (default 1)")
@@ -449,7 +551,9 @@ def reconstruct_run(args) -> int:
                          Path(args.predictions) if args.predictions else None, args.no_thickness,
                          Path(args.checkpoint) if args.checkpoint else None, args.device, args.frames, args.stride,
                          args.voxel_size, args.truncation_voxels, args.bounds, args.rule, args.strict, args.tolerance,
-                         args.max_pose_gap, args.overwrite, progress=not args.quiet)
+                         args.max_pose_gap, args.overwrite, progress=not args.quiet, poses=args.poses,
+                         detector_weights=Path(args.detector_weights) if args.detector_weights else None,
+                         score_threshold=args.score_threshold)
     f = report["frames"]
     print(f"fused {f['used']} of {f['in_recording']} frames into {args.out} (skipped: "
           f"{f['skipped_by_reason'] or 'none'}); thickness: {report['thickness']}")
@@ -457,4 +561,8 @@ def reconstruct_run(args) -> int:
         m = report["metrics"]
         print(f"IoU {m['iou']:.3f}, precision {m['precision']:.3f}, recall {m['recall']:.3f} (rule "
               f"{report['settings']['rule']})")
+        if m.get("df"):
+            d = m["df"]
+            print(f"DF on the same frames: IoU {d['iou']:.3f}, precision {d['precision']:.3f}, recall "
+                  f"{d['recall']:.3f}")
     return 0
