@@ -75,6 +75,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec import bop, sequence
 from xsection_toolkit.dataset_spec.camera import CameraError, check_intrinsics, check_rigid, invert_rigid
+from xsection_toolkit.dataset_spec.npz import read_npz
 
 TUM_DEPTH_SCALE = 5000.0  # depth PNG units per metre
 #: Published colour intrinsics (fx, fy, cx, cy) of the TUM RGB-D sensors at 640x480; ``ros``: the ROS default.
@@ -473,11 +474,7 @@ def open_sequence(path: Path, K: np.ndarray | None = None) -> Recording:
 
     def load(i: int) -> Frame:
         p = files[i]
-        with np.load(p) as z:
-            data = {k: z[k] for k in z.files}
-        for key in ("depth", "K", "world_from_camera"):
-            if key not in data:
-                raise RecordingError(f"{p}: missing field '{key}' (have {sorted(data)})")
+        data = read_npz(p, ("depth", "K", "world_from_camera"), what="frame")
         labels = None
         if "instance" in data:
             labels = data["instance"].astype(np.int32)

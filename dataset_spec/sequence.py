@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
+from xsection_toolkit.dataset_spec.npz import read_npz
 
 FRAMES_DIR = "frames"
 DESCRIPTION = "sequence.json"
@@ -35,8 +35,7 @@ def load_frames(folder: Path, limit: int | None = None):
     if not paths:
         raise FileNotFoundError(f"{folder}/frames: no frames (render the sequence first)")
     for p in paths:
-        with np.load(p) as z:
-            yield {k: z[k] for k in z.files}
+        yield read_npz(p, what="frame")
 
 
 def load_description(folder: Path) -> dict:

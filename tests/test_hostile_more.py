@@ -415,7 +415,7 @@ def test_a_truncated_volume_is_a_message_naming_it(tmp_path, suffix):
     assert TSDFVolume.load(path, device="cpu").grid.shape == (10, 10, 10)
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match=rf"^{path}: not a readable .* file \(truncated"):
+    with pytest.raises(ValueError, match=rf"^{path}: not a readable .* \(truncated"):
         TSDFVolume.load(path, device="cpu")
 
 

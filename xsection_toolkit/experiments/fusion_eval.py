@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import transform_points
+from xsection_toolkit.dataset_spec.npz import read_npz
 from xsection_toolkit.fusion import TSDFVolume, VoxelGrid
 from xsection_toolkit.fusion.groundtruth import voxelize_meshes
 from xsection_toolkit.fusion.metrics import FusionEvaluator, occupancy_metrics, plot_curves
@@ -208,8 +209,7 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
         raise FileNotFoundError(f"{sequence_dir}/frames: no frames (render the sequence first)")
     frame_list = []
     for p in paths:
-        with np.load(p) as z:
-            frame_list.append({k: z[k] for k in z.files})
+        frame_list.append(read_npz(p, ("depth", "K", "world_from_camera", "instance", "thickness"), what="frame"))
     pairs, pairing = pair_predictions(paths, all_paths, predictions_dir, strict) if predictions_dir else ({}, None)
     fused_pred = 0
     stored = frame_list[0]["layers"].shape[2] if frame_list and "layers" in frame_list[0] else 0
@@ -238,9 +238,12 @@ def evaluate_sequence(sequence_dir: Path, out_dir: Path, predictions_dir: Path |
                 multi_rows[k].append(occupancy_metrics(vol.occupancy(rule), gt).__dict__)
         if with_pred is not None and path.stem in pairs:
             pred_path = pairs[path.stem]
-            with np.load(pred_path) as z:
-                pred = np.where(mask, z["thickness"], 0.0).astype(np.float32)
-                sigma = z["thickness_sigma"].astype(np.float32) if "thickness_sigma" in z.files else None
+            z = read_npz(pred_path, ("thickness",), what="prediction")
+            if z["thickness"].shape != mask.shape:
+                raise ValueError(f"{pred_path}: field 'thickness' has shape {z['thickness'].shape}, the frame's "
+                                 f"{mask.shape}")
+            pred = np.where(mask, z["thickness"], 0.0).astype(np.float32)
+            sigma = z["thickness_sigma"].astype(np.float32) if "thickness_sigma" in z else None
             with_pred.add_frame(f["depth"], f["K"], f["world_from_camera"], pred, mask=mask, frame_id=i)
             if sigma is not None:
                 if with_unc is None:

@@ -45,6 +45,7 @@ import numpy as np
 from xsection_toolkit.dataset_spec import recordings
 from xsection_toolkit.dataset_spec.camera import backproject, transform_points
 from xsection_toolkit.dataset_spec.files import temporary_path
+from xsection_toolkit.dataset_spec.npz import NpzError, read_npz
 from xsection_toolkit.fusion import TSDFVolume, VoxelGrid, occupancy_metrics, voxelize_meshes
 
 BOUNDS_PERCENTILES = (0.5, 99.5)  # robust to stray depth (flying pixels at mask edges) yet keeps nearly all points
@@ -297,11 +298,11 @@ def _thickness(frame, mask, labels, predictions, predict, strict):
         if strict:
             raise ReconstructError(f"{path}: missing (thickness of frame {frame.stem}; --strict)")
         return None, None, {"reason": "no_prediction", "detail": f"{path}: missing"}
-    with np.load(path, allow_pickle=False) as z:
-        if "thickness" not in z.files:
-            raise ReconstructError(f"{path}: no field 'thickness' (have {sorted(z.files)})")
-        t = z["thickness"]
-        s = z["thickness_sigma"] if "thickness_sigma" in z.files else None
+    try:
+        z = read_npz(path, ("thickness",), what="prediction")
+    except NpzError as exc:
+        raise ReconstructError(str(exc)) from None
+    t, s = z["thickness"], z.get("thickness_sigma")
     for name, a in (("thickness", t), ("thickness_sigma", s)):
         if a is None:
             continue

@@ -99,6 +99,7 @@ import numpy as np
 
 from xsection_toolkit.dataset_spec.camera import check_intrinsics, invert_rigid, transform_points, unproject
 from xsection_toolkit.dataset_spec.files import atomic_write
+from xsection_toolkit.dataset_spec.npz import NpzError, read_npz
 from xsection_toolkit.fusion.engine import make_engine
 from xsection_toolkit.fusion.grid import VoxelGrid
 
@@ -499,17 +500,16 @@ class TSDFVolume:
         kind = _file_kind(path)
         try:
             if kind == "npz":
-                with np.load(path, allow_pickle=False) as z:
-                    data = {k: z[k] for k in z.files}
+                data = read_npz(path, what=f"{FILE_FORMAT} volume")  # bounded before it unpacks
             else:
                 import h5py
 
                 with h5py.File(path, "r") as h:
                     data = {k: h[k][()] for k in ("tsdf", "weight") if k in h}
                     data.update({k: h.attrs[k] for k in h.attrs})
-        except FileNotFoundError:
+        except (FileNotFoundError, NpzError):
             raise
-        except Exception as exc:  # zipfile, zlib, HDF5 and EOF errors of a truncated or foreign file
+        except Exception as exc:  # HDF5 and EOF errors of a truncated or foreign file
             raise ValueError(f"{path}: not a readable {FILE_FORMAT} file (truncated or foreign: "
                              f"{type(exc).__name__}: {exc})") from None
         for key in ("format", "version", "tsdf", "weight", "bounds_min", "bounds_max", "voxel_size", "truncation"):

@@ -24,6 +24,7 @@ import torch
 # The dataset pipeline's own crop and its inverse, so prediction crops exactly as the training data was cropped.
 from xsection_toolkit.dataset_spec.crop import CROP_SIZE, crop_box_4x3, crop_object, paste_back
 from xsection_toolkit.dataset_spec.files import atomic_write
+from xsection_toolkit.dataset_spec.npz import read_npz
 from xsection_toolkit.trainer.preprocess import base_inputs, inpaint_depth, is_scaled, pixel_size_m, preprocess
 
 
@@ -177,18 +178,7 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
 def load_frame(path: str | os.PathLike) -> dict:
     """A frame ``.npz`` in the render-scene output format: ``rgb`` (H, W, 3) uint8, ``depth`` (H, W) float32 m,
     ``instance`` (H, W) int (0 = background), ``K`` (3, 3). Only ``depth`` and ``instance`` are required here."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: frame not found")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except Exception as exc:  # zipfile, zlib, EOF and format errors of a truncated or foreign file
-        raise ValueError(f"{path}: not a readable frame .npz (truncated, or not written by render-scene: "
-                         f"{type(exc).__name__}: {exc})") from None
-    for key in ("depth", "instance"):
-        if key not in data:
-            raise ValueError(f"{path}: missing field '{key}' (have {sorted(data)})")
+    data = read_npz(path, ("depth", "instance"), what="frame")
     if data["depth"].ndim != 2 or data["instance"].shape != data["depth"].shape:
         raise ValueError(f"{path}: field 'instance' {data['instance'].shape} must match 'depth' {data['depth'].shape} (H, W)")
     if "rgb" in data and data["rgb"].shape != (*data["depth"].shape, 3):
