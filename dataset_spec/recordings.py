@@ -509,6 +509,19 @@ def _load_json(path: Path, what: str):
         raise RecordingError(f"{path}: not JSON ({exc})") from None
 
 
+def _rigid(fields: dict, r_key: str, t_key: str, where: str) -> np.ndarray:
+    """(4, 4) float64 rigid transform from a row-major rotation ``fields[r_key]`` (9 numbers) and translation
+    ``fields[t_key]`` (3, in the file's unit), refused naming the field unless finite and a rotation."""
+    T = np.eye(4)
+    T[:3, :3] = _finite_numbers(fields[r_key], 9, f"{where}: field '{r_key}'").reshape(3, 3)
+    T[:3, 3] = _finite_numbers(fields[t_key], 3, f"{where}: field '{t_key}'")
+    try:
+        check_rigid(T, f"{where}: field '{r_key}'")
+    except CameraError as exc:
+        raise RecordingError(str(exc)) from None
+    return T
+
+
 def _finite_numbers(value, n: int, where: str) -> np.ndarray:
     """(n,) float64 of a JSON list of ``n`` finite numbers (nested lists flattened); RecordingError otherwise."""
     try:
@@ -550,13 +563,7 @@ def _check_bop_records(scene: Path) -> tuple[dict, dict]:
             raise RecordingError(f"{where}: field '{'cam_t_w2c' if has_r else 'cam_R_w2c'}' missing (the world pose "
                                  "needs both cam_R_w2c and cam_t_w2c)")
         if has_r:
-            T = np.eye(4)
-            T[:3, :3] = _finite_numbers(cam["cam_R_w2c"], 9, f"{where}: field 'cam_R_w2c'").reshape(3, 3)
-            T[:3, 3] = _finite_numbers(cam["cam_t_w2c"], 3, f"{where}: field 'cam_t_w2c'")
-            try:
-                check_rigid(T, f"{where}: field 'cam_R_w2c'")
-            except CameraError as exc:
-                raise RecordingError(str(exc)) from None
+            _rigid(cam, "cam_R_w2c", "cam_t_w2c", where)  # checked here; bop.read_scene builds the pose
         entries = gts.get(key, [])
         if not isinstance(entries, list):
             raise RecordingError(f"{gt_path}: image {key}: expected a list of objects")
@@ -689,13 +696,7 @@ def read_voxlets_grid(scene: Path) -> dict:
     vs = float(_finite_numbers(meta["voxelsize"], 1, f"{meta_path}: field 'voxelsize'")[0])
     if not 0 < vs < 1:
         raise RecordingError(f"{meta_path}: field 'voxelsize' must be in metres, 0 < voxelsize < 1, got {vs}")
-    G = np.eye(4)
-    G[:3, :3] = _finite_numbers(meta["R"], 9, f"{meta_path}: field 'R'").reshape(3, 3)
-    G[:3, 3] = _finite_numbers(meta["T"], 3, f"{meta_path}: field 'T'")
-    try:
-        check_rigid(G, f"{meta_path}: field 'R'")
-    except CameraError as exc:
-        raise RecordingError(str(exc)) from None
+    G = _rigid(meta, "R", "T", str(meta_path))
     floor = meta.get("floor_height", 0)
     if isinstance(floor, bool) or not isinstance(floor, int) or not 0 <= floor <= shape[2]:
         raise RecordingError(f"{meta_path}: field 'floor_height' must be an integer 0..{shape[2]} (voxels), got {floor!r}")

@@ -239,6 +239,15 @@ def bop_frame_image(im, keys: list[str] | None = None) -> np.ndarray:
     return np.concatenate([header, body], axis=0)
 
 
+def _chosen(indices: list[int] | None, count: int, n: int, has: str) -> list[int]:
+    """The ``--index`` list (default: the first ``count`` of ``n``), each refused unless in 0..n-1."""
+    chosen = list(range(min(count, n))) if indices is None else list(indices)
+    bad = [i for i in chosen if not 0 <= i < n]
+    if bad:
+        raise ValueError(f"--index {bad[0]}: {has} 0..{n - 1}")
+    return chosen
+
+
 def write_bop_views(source: Path, indices: list[int] | None = None, keys: list[str] | None = None,
                     save: Path | None = None, count: int = 8) -> list[Path]:
     """One PNG per chosen image of a BOP scene or dataset folder (``indices`` in frame order; default: the first
@@ -247,10 +256,7 @@ def write_bop_views(source: Path, indices: list[int] | None = None, keys: list[s
     frames = bop_frames(source)
     if not frames:
         raise spec.SpecError(f"{source}: no images")
-    chosen = list(range(min(count, len(frames)))) if indices is None else list(indices)
-    bad = [i for i in chosen if not 0 <= i < len(frames)]
-    if bad:
-        raise ValueError(f"--index {bad[0]}: {source} has images 0..{len(frames) - 1}")
+    chosen = _chosen(indices, count, len(frames), f"{source} has images")
     root = source.parent.parent if (source / bop.SCENE_CAMERA).is_file() else source
     save = Path(save) if save else root / "previews" / "view"
     written = []
@@ -275,10 +281,7 @@ def write_views(source: Path, indices: list[int] | None = None, keys: list[str] 
     samples = sample_list(source)
     if not samples:
         raise spec.SpecError(f"{source}: no samples")
-    chosen = list(range(min(count, len(samples)))) if indices is None else list(indices)
-    bad = [i for i in chosen if not 0 <= i < len(samples)]
-    if bad:
-        raise ValueError(f"--index {bad[0]}: {source} has samples 0..{len(samples) - 1}")
+    chosen = _chosen(indices, count, len(samples), f"{source} has samples")
     root = source if source.is_dir() else source.parent.parent
     save = Path(save) if save else root / "previews" / "view"
     written = []
