@@ -589,6 +589,7 @@ def _run_pool(factory: JobFactory, out: Path, todo: list[int], workers: int, thr
                 raise interrupts.Interrupted(signum)
             return [f.result() for f in futures]
         except BrokenProcessPool as exc:
+            interrupts.await_hard_stop()  # the workers died because a second signal killed them
             left = pending_shards(factory(), out, todo)
             raise WorkerDiedError(f"a --workers process died while rendering ({exc}); shards not written: {left}; "
                                   f"complete shards are kept: rerun the same command to finish") from None

@@ -72,6 +72,7 @@ class _State:
         self.lock = threading.RLock()  # re-entrant: the handler may run while the main thread holds it
         self.generation = 0  # of the installed handlers: a watcher of an earlier install ignores what it reads
         self.self_trips = 0  # wake-up bytes written by _retrip, not by a signal
+        self.hard_stopping = False  # a second signal is ending the process (the watcher thread's _hard_stop)
 
 
 _state = _State()
@@ -80,6 +81,14 @@ _state = _State()
 def requested() -> int | None:
     """The signal that asked this process to stop, or None."""
     return _state.signum
+
+
+def await_hard_stop() -> None:
+    """Block this thread for good while a second signal ends the process (the watcher thread's hard stop kills
+    the workers, then exits with 128 + the signal): what the killed workers make another thread see, a broken
+    pool, is no outcome of its own to report first."""
+    if _state.hard_stopping:
+        threading.Event().wait()
 
 
 def check(note: str = "") -> None:
@@ -140,6 +149,7 @@ def _retrip(generation: int) -> None:
 
 
 def _hard_stop(signum: int) -> None:
+    _state.hard_stopping = True
     for stop in list(_state.hard_stops):
         try:
             stop()

@@ -91,9 +91,9 @@ LONG = {
 }
 
 
-def _start(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path, Path]:
+def _start(tmp_path: Path, *args: str, config: dict = LONG) -> tuple[subprocess.Popen, Path, Path]:
     cfg = tmp_path / "config.yaml"
-    cfg.write_text(yaml.safe_dump(LONG))
+    cfg.write_text(yaml.safe_dump(config))
     out = tmp_path / "out"
     log = tmp_path / "stderr.log"
     # A session of its own, as a terminal's foreground job is a group: killpg() is the terminal's Ctrl-C.
@@ -209,7 +209,9 @@ def test_ctrl_c_of_a_workers_run_stops_every_process(tmp_path):
 
 @pytest.mark.blender
 def test_sigterm_to_the_parent_alone_stops_its_workers_and_a_second_one_stops_at_once(tmp_path):
-    proc, out, log = _start(tmp_path, "--workers", "2")
+    # Renders of seconds each, so the second signal lands while the first waits for the current render (with
+    # LONG's, the workers sometimes finished theirs within the 0.3 s between the two signals).
+    proc, out, log = _start(tmp_path, "--workers", "2", config={**LONG, "render": {"samples": 512, "denoise": False}})
     try:
         _wait_rendering(proc, out, log, items=1)
         workers = _workers(proc.pid)
