@@ -216,10 +216,14 @@ def test_train_detector_writes_weights_that_reconstruct_loads(tmp_path):
     assert model.transform.min_size == (72,) and model.roi_heads.box_predictor.cls_score.out_features == 2
 
     # Three steps teach little; make the head call everything an object (class bias) with a full mask, so the
-    # frames below get instances, and run those weights through reconstruct.
+    # frames below get instances, and run those weights through reconstruct;
     state, meta = det.read_weights(out)
     state["roi_heads.box_predictor.cls_score.bias"] = torch.tensor([-20.0, 20.0])
     state["roi_heads.mask_predictor.mask_fcn_logits.bias"] = torch.tensor([-20.0, 20.0])
+    # and keep the proposals' boxes as they are: three steps of box regression may shrink them to nothing
+    # (so every mask is empty), depending on the CPU's summation order.
+    for name in ("weight", "bias"):
+        state[f"roi_heads.box_predictor.bbox_pred.{name}"] = torch.zeros_like(state[f"roi_heads.box_predictor.bbox_pred.{name}"])
     torch.save({**meta, "state_dict": state}, tmp_path / "eager.pt")
     depth = np.full((H, W), 0.8, np.float32)
     rgb = cv2.imread(str(tmp_path / "scenes" / "train_pbr" / "000000" / "rgb" / "000000.png"))[..., ::-1]
