@@ -375,11 +375,13 @@ def test_early_stopping_ends_a_run_that_stopped_improving(toy, tmp_path, monkeyp
 
 def test_presets_sit_below_config_and_flags(tmp_path):
     from xsection_toolkit.trainer.cli import train_add_arguments, train_config_from_args
+    from xsection_toolkit.trainer.train import PRESETS
 
     p = argparse.ArgumentParser()
     train_add_arguments(p)
     cfg = train_config_from_args(p.parse_args(["--data", "d", "--preset", "small-data", "--epochs", "3"]))
-    assert (cfg.decoder, cfg.backbone, cfg.augment, cfg.lr_schedule, cfg.epochs) == ("unet", "resnet18", True, "cosine", 3)
+    assert (cfg.decoder, cfg.backbone, cfg.lr_schedule, cfg.epochs) == ("unet", "resnet18", "cosine", 3)
+    assert cfg.augment == PRESETS["small-data"]["augment"] and cfg.augment  # the recipe's flips-only mapping
     paper = train_config_from_args(p.parse_args(["--data", "d", "--preset", "paper"]))
     assert (paper.backbone, paper.lr, paper.batch_size, paper.epochs, paper.decoder) == ("resnet50", 1e-5, 50, 40, "plain")
     f = tmp_path / "t.json"

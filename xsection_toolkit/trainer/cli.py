@@ -100,6 +100,8 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
                    "unet = encoder-decoder skip connections")
     p.add_argument("--uncertainty", choices=("laplace", "gaussian"), help="add a per-pixel log-scale head trained with "
                    "the Laplace or Gaussian negative log-likelihood (default: none)")
+    p.add_argument("--loss", choices=("l2", "l2+log"), help="training loss without an uncertainty head: l2 (the "
+                   "paper's, default) or l2+log (L2 over the squared mean thickness plus the squared log error)")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="learning-rate schedule (default constant)")
     p.add_argument("--warmup-steps", type=int, metavar="N", help="linear learning-rate warm-up steps (default 0)")
     p.add_argument("--early-stopping", type=int, metavar="E", help="stop after E epochs without a better val loss")

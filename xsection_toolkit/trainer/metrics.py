@@ -15,6 +15,8 @@ and, for the log only, at ``LOG_EPS`` = 1e-4 m (0.1 mm), so an empty prediction 
 The training loss is L2 over object pixels: ``sum(mask * (p - t)^2) / sum(mask)`` pooled over the batch. The paper
 minimises L2 between predicted and ground-truth thickness; thickness is 0 off the object by definition and the
 evaluation only looks at object pixels, so the background would only spend capacity on a trivial constant.
+``thickness_loss(kind="l2+log")`` adds the squared log error (the RMSE(log) metric's square) to the L2, made
+dimensionless by the train split's mean thickness.
 """
 
 from __future__ import annotations
@@ -33,6 +35,38 @@ def masked_l2(pred, target, mask):
     """Mean squared error over mask pixels (torch tensors (N, 1, H, W)); 0 if the batch has no object pixel."""
     m = mask.to(pred.dtype)
     return ((pred - target) ** 2 * m).sum() / m.sum().clamp_min(1.0)
+
+
+LOSSES = ("l2", "l2+log")
+
+
+def log_l2(pred, target, mask):
+    """Mean squared log error over mask pixels with ``target > 0`` (torch (N, 1, H, W), metres): the square of
+    the RMSE(log) metric, predictions clamped at :data:`LOG_EPS` as the metric clamps them (below it the term has
+    no gradient; the L2 term of :func:`thickness_loss` still pulls such a pixel up). 0 if no such pixel."""
+    import torch
+
+    m = (mask.to(pred.dtype) * (target > 0).to(pred.dtype))
+    d = torch.log(pred.clamp_min(LOG_EPS)) - torch.log(target.clamp_min(LOG_EPS))
+    return (d * d * m).sum() / m.sum().clamp_min(1.0)
+
+
+def thickness_loss(pred, target, mask, kind: str = "l2", scale_m: float = 1.0):
+    """The training loss without an uncertainty head (torch (N, 1, H, W) tensors, thickness in metres).
+
+    ``kind="l2"``: :func:`masked_l2` (m^2), the paper's. ``kind="l2+log"``: ``masked_l2 / scale_m^2 +
+    log_l2``, dimensionless, both terms about 1 for the mean-thickness predictor when ``scale_m`` is the train
+    split's mean object thickness. The L2 term alone is ruled by thick parts; the log term weighs every pixel by
+    its relative error, so the thin rims near silhouette edges, where thickness goes to zero and the mean-baseline
+    is off by orders of magnitude, are learnt within a short run too (BENCHMARKS.md, the 400-step recipe).
+    """
+    if kind == "l2":
+        return masked_l2(pred, target, mask)
+    if kind == "l2+log":
+        if not scale_m > 0:
+            raise ValueError(f"thickness_loss: scale_m must be > 0 m, got {scale_m!r}")
+        return masked_l2(pred, target, mask) / (scale_m * scale_m) + log_l2(pred, target, mask)
+    raise ValueError(f"train config: field 'loss' must be one of {LOSSES}, got {kind!r}")
 
 
 def nll_loss(pred, log_scale, target, mask, family: str):

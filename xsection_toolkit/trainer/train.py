@@ -51,7 +51,7 @@ from xsection_toolkit.dataset_spec.files import atomic_write
 from xsection_toolkit.trainer import checkpoint as ckpt_io
 from xsection_toolkit.trainer.augment import AugmentConfig
 from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_loader
-from xsection_toolkit.trainer.metrics import CalibrationMetrics, ThicknessMetrics, masked_l2, nll_loss
+from xsection_toolkit.trainer.metrics import LOSSES, CalibrationMetrics, ThicknessMetrics, nll_loss, thickness_loss
 from xsection_toolkit.trainer.model import XSectionNet
 from xsection_toolkit.trainer.plots import training_curves
 from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, SCALE_UNIT_PX
@@ -65,12 +65,20 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 # a few hundred synthetic crops trained from scratch on a CPU: a ResNet-18 with skip connections, augmentation,
 # a higher learning rate (random initialisation tolerates it; the paper's 1e-5 is for a pretrained encoder) with
 # cosine decay, and early stopping. BENCHMARKS.md has what it measured.
+# Its batch, augmentation and loss are the 400-step recipe (benchmarks/bench_recipe.py, BENCHMARKS.md "The
+# 400-step recipe", 1,056-crop learning set, --inputs ds+scale, one seed per candidate): batch 8 halves batch 16's
+# step on a shared 2-core CPU (1.2 against 2.45 s, 1 thread), so 400 steps take 5-7 minutes; flips alone beat
+# the full augmentation on all six ratios to the mean baseline (held-out views RMSE 0.86x against 0.88x, held-out
+# objects 0.93x against 1.01x), as 400 steps are only 4 epochs; the squared log error beside the L2 (loss
+# "l2+log") moved the ratios by at most 0.05 either way (abs rel 0.62x against 0.67x, RMSE 0.88x against 0.86x)
+# and is kept for the thin rims, where thickness goes to zero and L2 does not look.
 PRESETS = {
     "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
               "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
     "small-data": {"backbone": "resnet18", "decoder": "unet", "pretrained": None, "epochs": 40, "lr": 1e-3,
-                   "batch_size": 32, "weight_decay": 1e-4, "lr_schedule": "cosine", "warmup_steps": 20,
-                   "augment": True, "early_stopping": 8},
+                   "batch_size": 8, "weight_decay": 1e-4, "lr_schedule": "cosine", "warmup_steps": 20,
+                   "augment": {"box": 0.0, "depth_noise_at_1m": 0.0, "holes": 0.0, "silhouette": 0.0, "colour": 0.0},
+                   "loss": "l2+log", "early_stopping": 8},
 }
 
 
@@ -87,6 +95,7 @@ class TrainConfig:
     decoder_channels: list[int] | None = None             # five decoder widths; None: model default
     decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
     uncertainty: str | None = None                        # None, "laplace" or "gaussian": log-scale head + NLL loss
+    loss: str = "l2"                                      # "l2" (paper) or "l2+log" (metrics.thickness_loss); an uncertainty head trains its NLL
     pretrained: str | None = "imagenet"                   # "imagenet" (cache only), a .pth path, or None
     init_from: str | None = None                          # checkpoint to fine-tune from (weights only)
     epochs: int = 40
@@ -114,6 +123,17 @@ class TrainConfig:
     imagenet_norm: bool = False                           # ImageNet-normalise RGB (rgbd)
     progress: bool = True                                 # tqdm bars
 
+    #: Counts that must be at least 1 when given: a batch of 0 crops would allocate nothing and never step.
+    POSITIVE: ClassVar[tuple[str, ...]] = ("epochs", "batch_size", "steps_per_epoch", "max_steps", "val_batches",
+                                           "read_block")
+
+    def __post_init__(self):
+        for name in self.POSITIVE:
+            value = getattr(self, name, None)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"train config: field '{name}' (--{name.replace('_', '-')}): must be an integer "
+                                 f"of at least 1, got {value!r}")
+
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         """A config from a dict of field values; unknown keys are an error naming them."""
@@ -126,17 +146,6 @@ class TrainConfig:
             if isinstance(d.get(key), (str, os.PathLike)):
                 d[key] = [str(d[key])]
         return cls(**d)
-
-    #: Counts that must be at least 1 when given: a batch of 0 crops would allocate nothing and never step.
-    POSITIVE: ClassVar[tuple[str, ...]] = ("epochs", "batch_size", "steps_per_epoch", "max_steps", "val_batches",
-                                           "read_block")
-
-    def __post_init__(self):
-        for name in self.POSITIVE:
-            value = getattr(self, name, None)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"train config: field '{name}' (--{name.replace('_', '-')}): must be an integer "
-                                 f"of at least 1, got {value!r}")
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> "TrainConfig":
@@ -439,6 +448,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                          f"{config.mask_input!r}")
     config.mask_input = config.mask_input or have
     augment = AugmentConfig.from_value(config.augment)  # checks the field before any work
+    if config.loss not in LOSSES:  # (an uncertainty head trains its negative log-likelihood whatever it says)
+        raise ValueError(f"train config: field 'loss' must be one of {LOSSES}, got {config.loss!r}")
 
     model = XSectionNet(config.backbone, config.inputs, pretrained=None if (init or resume) else config.pretrained,
                         decoder_channels=config.decoder_channels, decoder=config.decoder,
@@ -545,7 +556,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 p, s = model.forward_all(x)
             # The loss itself in float32.
             loss = (nll_loss(p.float(), s.float(), t, m, config.uncertainty) if config.uncertainty
-                    else masked_l2(p.float(), t, m))
+                    else thickness_loss(p.float(), t, m, config.loss, baseline))
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
