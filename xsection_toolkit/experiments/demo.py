@@ -71,9 +71,13 @@ def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
     if not (run / "last.pt").exists() or _steps_done(run) < cfg.train_steps:
         tc = TrainConfig(data=[str(data)], out=str(run), backbone="resnet18", inputs="ds", pretrained=None,
                          epochs=10**6, max_steps=cfg.train_steps, lr=cfg.lr, batch_size=cfg.batch_size,
-                         num_workers=0, threads=cfg.threads, progress=cfg.progress, seed=0)
+                         num_workers=0, threads=cfg.threads, progress=cfg.progress, seed=0,
+                         # The squared log error beside the L2 lowers RMSE(log) and abs rel in short runs
+                         # (BENCHMARKS.md, the 400-step recipe): the thin rims are where abs rel is made.
+                         loss="l2+log")
         train(tc, resume=(run / "last.pt").exists())
-    eval2d = evaluate_checkpoint(run / "last.pt", [data], split="val", num_workers=0, out_json=out / "eval_2d.json",
+    # The checkpoint of the lowest validation loss: a short run's last step may sit on a spike.
+    eval2d = evaluate_checkpoint(run / "best.pt", [data], split="val", num_workers=0, out_json=out / "eval_2d.json",
                                  out_png=out / "eval_2d.png", progress=cfg.progress)
 
     # 3. tabletop sequence
@@ -85,7 +89,7 @@ def _run_demo(out: Path, cfg: DemoConfig, renderer) -> dict:
     # 4. predictions on every frame (objects only: the table is not an object of the training set)
     pred_dir = out / "predictions"
     pred_dir.mkdir(exist_ok=True)
-    model, _ = load_model(run / "last.pt", "cpu")
+    model, _ = load_model(run / "best.pt", "cpu")
     frames = list(load_frames(seq, cfg.frames))
     for i, f in enumerate(tqdm(frames, desc="predict", unit="frame", disable=not cfg.progress)):
         path = pred_dir / f"{i:06d}.npz"
