@@ -152,9 +152,11 @@ def test_a_task_killed_hard_ends_the_wait_with_a_message_and_a_rerun_finishes(cl
     # and says so in its progress file, or, killed before that, it ends without a result.
     assert f"task {array_id}_0: " in text, text
     if cluster == "accounting":
-        # The state comes from sacct: SLURM records a job signalled with SIGKILL as CANCELLED (by the uid that sent it).
-        assert re.search(rf"task {array_id}_0: ended (CANCELLED( by \d+)?|FAILED) (without a result|after SIGTERM)",
-                         text), text
+        # The state comes from sacct (SLURM records a job signalled with SIGKILL as CANCELLED, by the uid that sent
+        # it), unless the task's own progress file said first that SIGTERM stopped it.
+        assert (re.search(rf"task {array_id}_0: ended (CANCELLED( by \d+)?|FAILED) (without a result|after SIGTERM)",
+                          text) or f"task {array_id}_0: was stopped by SIGTERM (cancelled, preempted or out of time)"
+                in text), text
         assert "keeps no job accounting" not in text, text
     else:
         assert (f"task {array_id}_0: was stopped by SIGTERM (cancelled, preempted or out of time)" in text or

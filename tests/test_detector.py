@@ -215,15 +215,17 @@ def test_train_detector_writes_weights_that_reconstruct_loads(tmp_path):
     model = det.load_detector(out)
     assert model.transform.min_size == (72,) and model.roi_heads.box_predictor.cls_score.out_features == 2
 
-    # Three steps teach little; make the head call everything an object (class bias) with a full mask, so the
-    # frames below get instances, and run those weights through reconstruct;
+    # Three steps teach little, and what they teach depends on the CPU's summation order and thread count (with
+    # one thread every box and score can vanish). So make the heads ignore the trained features: every proposal an
+    # object (class bias) with a full mask (mask bias), the anchors' and proposals' boxes kept as they are, and run
+    # those weights through reconstruct.
     state, meta = det.read_weights(out)
-    state["roi_heads.box_predictor.cls_score.bias"] = torch.tensor([-20.0, 20.0])
-    state["roi_heads.mask_predictor.mask_fcn_logits.bias"] = torch.tensor([-20.0, 20.0])
-    # and keep the proposals' boxes as they are: three steps of box regression may shrink them to nothing
-    # (so every mask is empty), depending on the CPU's summation order.
-    for name in ("weight", "bias"):
-        state[f"roi_heads.box_predictor.bbox_pred.{name}"] = torch.zeros_like(state[f"roi_heads.box_predictor.bbox_pred.{name}"])
+    for head in ("roi_heads.box_predictor.cls_score", "roi_heads.mask_predictor.mask_fcn_logits"):
+        state[f"{head}.weight"] = torch.zeros_like(state[f"{head}.weight"])
+        state[f"{head}.bias"] = torch.tensor([-20.0, 20.0])
+    for head in ("rpn.head.bbox_pred", "roi_heads.box_predictor.bbox_pred"):
+        for name in ("weight", "bias"):
+            state[f"{head}.{name}"] = torch.zeros_like(state[f"{head}.{name}"])
     torch.save({**meta, "state_dict": state}, tmp_path / "eager.pt")
     depth = np.full((H, W), 0.8, np.float32)
     rgb = cv2.imread(str(tmp_path / "scenes" / "train_pbr" / "000000" / "rgb" / "000000.png"))[..., ::-1]
