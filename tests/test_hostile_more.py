@@ -288,6 +288,7 @@ for _ in range(4):
 """
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 @pytest.mark.parametrize("suffix", ["npz", "h5"])
 def test_two_render_scene_writes_on_one_out_leave_a_whole_file(tmp_path, suffix):
     import subprocess

@@ -69,6 +69,7 @@ def test_a_lock_is_taken_by_exactly_one_of_many_at_once(tmp_path):
     assert len(won) == 1 and len(refused) == 7
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_of_processes_racing_for_a_lock_one_wins(tmp_path):
     """The same across processes (what two runs are), released only by its holder."""
     go = tmp_path / "go"
@@ -128,6 +129,7 @@ def test_a_foreign_file_in_the_lock_place_is_refused(tmp_path):
         runlock.OutputLock(tmp_path).acquire()
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_a_second_local_run_on_the_folder_is_refused_by_the_cli(tmp_path):
     """The command line's answer when another run holds --out: exit 1, the holder named, nothing touched."""
     out = tmp_path / "out"
@@ -189,6 +191,7 @@ def test_the_slurm_wait_never_unpickles_the_result_files(tmp_path, monkeypatch):
     assert not hasattr(engine, "_read_result")
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_a_lost_task_is_reported_while_the_others_still_run(tmp_path, monkeypatch):
     """Without accounting a task gone from the queue without a result is lost after the grace period, said at
     once, and the wait goes on for the task still running; the status counts pending, running and lost."""

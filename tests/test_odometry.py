@@ -67,6 +67,7 @@ def test_odometry_follows_a_textured_orbit_in_opencv_axes():
     assert np.linalg.norm(result.poses[10][:3, 3] - truth[10][:3, 3]) < 0.01
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_frame_to_keyframe_drifts_less_than_frame_to_frame():
     rgbs, depths, _, truth = tabletop(20, step_deg=5.0)
     frames = list(zip(rgbs, depths, [K] * 20))
@@ -107,6 +108,7 @@ def test_a_frame_without_depth_is_skipped_with_its_reason():
 # --- in xsection reconstruct ----------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_a_recording_without_poses_gets_estimated_ones_and_its_surface_lies_within_two_voxels(tmp_path):
     stems, truth = write_recording(tmp_path, n=16, groundtruth=False, blank=(5,))
     report = reconstruct(tmp_path / "tum", tmp_path / "out", intrinsics=K_ARG, masks=str(tmp_path / "masks"),
@@ -128,6 +130,7 @@ def test_a_recording_without_poses_gets_estimated_ones_and_its_surface_lies_with
                     no_thickness=True, poses="recording", progress=False)
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_a_recording_with_poses_uses_them_unless_told_to_estimate(tmp_path):
     write_recording(tmp_path, n=12)
     common = dict(intrinsics=K_ARG, masks=str(tmp_path / "masks"), no_thickness=True, voxel_size=VOXEL, progress=False)

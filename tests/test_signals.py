@@ -66,6 +66,7 @@ def test_an_ignored_sigint_stays_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
+@pytest.mark.slow  # processes or odometry: seconds each, in make test, not the fast tier
 def test_monitor_clock_ticks_without_progress_and_shows_the_queue_status(tmp_path, capsys):
     """The SLURM wait's bar: its clock moves while nothing finishes, and it shows pending / running / lost."""
     with progress.Monitor(tmp_path, total=4, bar=True, desc="SLURM 7", interval_s=0.1, tick_s=0.2) as mon:
