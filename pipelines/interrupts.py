@@ -149,15 +149,17 @@ def _retrip(generation: int) -> None:
 
 
 def _hard_stop(signum: int) -> None:
-    _state.hard_stopping = True
-    for stop in list(_state.hard_stops):
-        try:
-            stop()
-        except Exception:  # noqa: BLE001 - the process ends either way; one failed clean-up must not keep it up
-            pass
-    if _state.announce:
-        print(f"\n{signal.Signals(signum).name} again: stopped at once", file=sys.stderr, flush=True)
-    os._exit(exit_status(signum))
+    _state.hard_stopping = True  # from here on another thread may wait for the exit below (await_hard_stop)
+    try:
+        for stop in list(_state.hard_stops):
+            try:
+                stop()
+            except Exception:  # noqa: BLE001 - the process ends either way; one failed clean-up must not keep it up
+                pass
+        if _state.announce:
+            print(f"\n{signal.Signals(signum).name} again: stopped at once", file=sys.stderr, flush=True)
+    finally:  # even if stderr is gone: nothing may keep the process up after this
+        os._exit(exit_status(signum))
 
 
 def _watch(read_fd: int, generation: int) -> None:
