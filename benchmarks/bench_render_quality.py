@@ -94,6 +94,19 @@ VARIANTS: dict[str, dict] = {
     "crop-grid-spp-24": {"rgb_grid": "crop", "samples": 24},
     "crop-grid-spp-32": {"rgb_grid": "crop", "samples": 32},
     "crop-grid-spp-48": {"rgb_grid": "crop", "samples": 48},
+    # Samples on the crop grid only (larger-box crops: ``render.grid_sample_factor`` x samples), the frame-grid
+    # crops at the config's samples; "grid-spp-16" is the crop grid before the factor.
+    "grid-spp-16": {"grid_samples": 16},
+    "grid-spp-20": {"grid_samples": 20},
+    "grid-spp-24": {"grid_samples": 24},
+    "grid-spp-32": {"grid_samples": 32},
+    "grid-spp-40": {"grid_samples": 40},
+    "grid-spp-48": {"grid_samples": 48},
+    "grid-spp-64": {"grid_samples": 64},
+    # ... with adaptive sampling (Cycles stops converged pixels early) or the guides' prefilter, on both grids.
+    "grid-spp-64-adaptive-0.02": {"grid_samples": 64, "adaptive_threshold": 0.02},
+    "grid-spp-48-adaptive-0.03": {"grid_samples": 48, "adaptive_threshold": 0.03},
+    "grid-spp-32-prefilter-accurate": {"grid_samples": 32, "denoise_prefilter": "accurate"},
 }
 #: Variant keys that choose the route, not RenderSettings fields.
 ROUTE_KEYS = ("rgb_grid",)
@@ -164,6 +177,8 @@ def reference(renderer, ds, index: int, scene) -> tuple[np.ndarray, np.ndarray]:
 
 def _with(scene, overrides: dict):
     settings = {k: v for k, v in overrides.items() if k not in ROUTE_KEYS}
+    if "samples" in settings:  # a variant's (or reference's) samples hold on both grids, unless it names the grid's
+        settings.setdefault("grid_samples", None)
     return dataclasses.replace(scene, render=dataclasses.replace(scene.render, **settings))
 
 
@@ -276,18 +291,27 @@ def main_crop_space(args) -> None:
             f"Variants interleaved crop by crop; time = the RGB pass and its resampling.", "",
             f"Larger-box crops are also scored against a route-free reference: {SUPER}x{SUPER} finer than the crop "
             f"at {SUPER_SAMPLES} spp, box-averaged per crop pixel (`CropView.supersampled`).", "",
-            "| variant | settings | ms per crop (median) | time vs first | PSNR vs frame ref (dB) | PSNR vs crop ref "
-            "(dB) | larger-box crops: vs crop ref | larger-box crops: vs route-free ref | SSIM vs frame ref |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "Per route, two measures over all crops: **residual noise**, against the variant's own route at "
+            f"{REF_SAMPLES} spp (the frame ref for `rgb_grid: frame`, the crop ref otherwise), and the error against "
+            "one **common** reference (the route-free one on the larger-box crops, the frame ref, which both routes "
+            "render alike, on the others).", "",
+            "| variant | settings | ms per crop (median) | time vs first | **residual noise: vs own route's ref** | "
+            "**vs common ref** | PSNR vs frame ref (dB) | PSNR vs crop ref (dB) | larger-box crops: vs crop ref | "
+            "larger-box crops: vs route-free ref | SSIM vs frame ref |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    common = [(supers[i] if i in supers else refs[i][0], m) for i, m in enumerate(masks)]
     for v in args.variants:
         psnr_f, ssim_f = quality(images[v], [(r[0], m) for r, m in zip(refs, masks)])
         psnr_c, _ = quality(images[v], [(r[1], m) for r, m in zip(refs, masks)])
         psnr_g, _ = quality([images[v][i] for i in grid], [(refs[i][1], masks[i]) for i in grid])
         psnr_s, _ = quality([images[v][i] for i in grid], [(supers[i], masks[i]) for i in grid])
+        psnr_common, _ = quality(images[v], common)
+        frame_route = VARIANTS[v].get("rgb_grid", ds.config["render"]["rgb_grid"]) == "frame"
+        psnr_own = psnr_f if frame_route else psnr_c
         ratio = sum(seconds[v]) / sum(seconds[first])
         rows.append(f"| {v} | {json.dumps(VARIANTS[v]) if VARIANTS[v] else 'config defaults'} | "
-                    f"{1000 * statistics.median(seconds[v]):.0f} | {ratio:.2f} | {psnr_f:.2f} | {psnr_c:.2f} | "
-                    f"{psnr_g:.2f} | {psnr_s:.2f} | {ssim_f:.4f} |")
+                    f"{1000 * statistics.median(seconds[v]):.0f} | {ratio:.2f} | **{psnr_own:.2f}** | "
+                    f"**{psnr_common:.2f}** | {psnr_f:.2f} | {psnr_c:.2f} | {psnr_g:.2f} | {psnr_s:.2f} | {ssim_f:.4f} |")
         print(rows[-1], flush=True)
     write_result(args.name, "Render quality of stored RGB crops against 512-spp references (default config)", rows)
 

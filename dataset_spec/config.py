@@ -47,7 +47,7 @@ DEFAULTS: dict[str, Any] = {
     "render": {"samples": 16, "denoise": True, "region": "crop", "threads": None, "device": "auto",
                "max_bounces": 4, "adaptive_threshold": 0.0, "light_tree": True, "denoise_quality": "high",
                "denoise_prefilter": "none", "denoise_guides": "albedo_normal", "sampling_pattern": "blue_noise",
-               "rgb_grid": "crop", "layers": 1},
+               "rgb_grid": "crop", "grid_sample_factor": 3, "layers": 1},
     "samples_per_shard": 64,
     "validation_fraction": 0.1,
     # Whole objects held out (split "test_objects"): names, or a fraction drawn from the seed; none by default.

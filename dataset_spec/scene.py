@@ -144,6 +144,10 @@ class RenderSettings:
     denoise_guides: str = "albedo_normal"  # OIDN guides: none | albedo | albedo_normal
     # Blue noise: the same time per sample, +0.2 dB object PSNR at 16 spp (BENCHMARKS.md, sampling pattern)
     sampling_pattern: str = "blue_noise"  # Cycles' sample sequence: auto | tabulated_sobol | blue_noise
+    # Samples of an RGB pass moved onto a crop's coarser grid (pipelines/sample.crop_grid_scene, which resolves
+    # it into ``samples``); None: ``samples``. Such a crop pixel covers several frame pixels, whose samples the
+    # frame route averages; BENCHMARKS.md measures the residual noise of both routes.
+    grid_samples: int | None = None
 
 #: RenderSettings fields a scene file may set by name, with nothing but a type to check.
 SAMPLING_FIELDS = ("max_bounces", "adaptive_threshold", "light_tree", "denoise_quality", "denoise_prefilter",

@@ -259,7 +259,9 @@ def crop_grid_scene(ds: SyntheticDataset, scene: Scene, region: tuple, box, size
     K_grid, grid_size, (a0, b0, a1, b1) = crop.crop_grid_camera(ds.K, ds.width, ds.height, box, size)
     ra0, rb0, ra1, rb1 = crop.region_in_crop(region, box, size)  # the silhouette is in both: they meet
     settings = dataclasses.replace(scene.render, rgb_camera=PinholeCamera(K_grid, *grid_size),
-                                   rgb_crop=(a0 + ra0, b0 + rb0, a0 + ra1, b0 + rb1), **CROP_GRID_FILTER)
+                                   rgb_crop=(a0 + ra0, b0 + rb0, a0 + ra1, b0 + rb1),
+                                   samples=scene.render.grid_samples or scene.render.samples, grid_samples=None,
+                                   **CROP_GRID_FILTER)
     return dataclasses.replace(scene, render=settings), (a0, b0, a1, b1)
 
 
@@ -367,6 +369,7 @@ def record(ds: SyntheticDataset, view: View, box: tuple, comp: Composite, timing
     if comp.rgb_crop is not None:  # rendered on the crop's pixels, not resampled from the frame's
         sample["rgb"] = comp.rgb_crop
         params["rgb_grid"] = "crop"
+        params["rgb_samples"] = view.scene.render.grid_samples or view.scene.render.samples
     timings["crop"] += time.perf_counter() - t
     return sample
 

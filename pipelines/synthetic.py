@@ -56,6 +56,9 @@ def _hashed_config(config: dict) -> dict:
         out.get("render", {}).pop("sampling_pattern", None)
     if out.get("render", {}).get("rgb_grid", "frame") == "frame":
         out.get("render", {}).pop("rgb_grid", None)
+        out.get("render", {}).pop("grid_sample_factor", None)  # only the crop grid reads it
+    if out.get("render", {}).get("grid_sample_factor", 1) == 1:  # the crop grid at `samples`, as before the key
+        out.get("render", {}).pop("grid_sample_factor", None)
     # No sensor model renders what came before the section; a model hashes with its defaults filled, so a
     # change of a default makes new datasets.
     if out.get("sensor", {}).get("model", "none") == "none":
@@ -163,7 +166,8 @@ class SyntheticDataset:
         passes = PASSES + (("amodal",) if placement is not None else ()) + (("layers",) if r["layers"] > 1 else ())
         settings = RenderSettings(samples=r["samples"], seed=p.render_seed, denoise=r["denoise"], crop=region,
                                   world_color=(1.0, 1.0, 1.0), world_strength=p.world_strength, passes=passes,
-                                  layers=r["layers"], **{k: r[k] for k in SAMPLING_FIELDS})
+                                  layers=r["layers"], grid_samples=round(r["grid_sample_factor"] * r["samples"]),
+                                  **{k: r[k] for k in SAMPLING_FIELDS})
         lights = [LightSpec(np.array(li["position"]), li["type"], tuple(li["color"]), li["intensity"], li["radius"],
                             np.array(li["target"])) for li in p.lights]
         objects = [ObjectSpec(model.mesh_path, world_from_object, model.name, model.texture_path, p.material)]

@@ -143,6 +143,8 @@ def test_rgb_on_the_crop_grid_agrees_with_the_frame_route(small_dataset, rendere
         larger = a["crop_box"][2] - a["crop_box"][0] > 128
         routes.append(larger)
         assert a["params"].get("rgb_grid") == ("crop" if larger else None)
+        # The crop grid's samples: render.grid_sample_factor (default 3) x samples, recorded with the sample.
+        assert a["params"].get("rgb_samples") == (48 if larger else None)
         assert filtered == ("BOX", 1.0) or not larger
         if not larger:
             np.testing.assert_array_equal(a["rgb"], b["rgb"])
@@ -158,6 +160,16 @@ def test_rgb_on_the_crop_grid_agrees_with_the_frame_route(small_dataset, rendere
     keyless = {**framed, "render": {k: v for k, v in framed["render"].items() if k != "rgb_grid"}}
     assert spec.config_hash(synthetic._hashed_config(framed)) == spec.config_hash(synthetic._hashed_config(keyless))
     assert spec.config_hash(synthetic._hashed_config(sharp)) != spec.config_hash(synthetic._hashed_config(framed))
+    # The grid's samples: a factor 1 renders (and hashes) as the crop grid did before the key; the frame grid
+    # never reads it.
+    once = json.loads(json.dumps(sharp))
+    once["render"]["grid_sample_factor"] = 1
+    before = {**sharp, "render": {k: v for k, v in sharp["render"].items() if k != "grid_sample_factor"}}
+    h = lambda c: spec.config_hash(synthetic._hashed_config(c))  # noqa: E731
+    assert h(once) == h(before) != h(sharp)
+    framed_once = {**framed, "render": {**framed["render"], "grid_sample_factor": 1}}
+    assert h(framed_once) == h(framed)
+    assert synthetic.SyntheticDataset(once).scene(ds_grid.plan(0)).render.grid_samples == 16
 
 
 def test_a_crop_over_a_background_window_is_the_crop_over_the_whole_frame(renderer):
