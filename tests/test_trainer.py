@@ -179,6 +179,45 @@ def test_inpaint_fills_holes():
     assert abs(x[0][11, 11] / DEPTH_SCALE - (depth[11, 11] - depth.mean())) < 0.005
 
 
+def test_inpaint_fills_an_object_hole_from_the_object_and_a_wall_hole_from_the_wall():
+    """A sensor's holes at an object's rim: filled from both sides they would take the wall's depth, 1 m away."""
+    depth = np.full((40, 48), 2.0, np.float32)        # a wall at 2 m
+    mask = np.zeros((40, 48), bool)
+    mask[10:30, 12:36] = True
+    depth[10:30, 12:36] = 1.0 + 0.01 * np.arange(24, dtype=np.float32)[None, :]  # an object at 1.00-1.23 m
+    holed = depth.copy()
+    holed[10:30, 12:15] = 0                           # its left rim, against the wall
+    holed[12:16, 38:42] = 0                           # a hole in the wall beside it
+    filled = inpaint_depth(holed, mask)
+    rim = filled[10:30, 12:15]
+    assert rim.min() > 0.99 and rim.max() < 1.05      # the object's depth, not the wall's
+    np.testing.assert_allclose(filled[12:16, 38:42], 2.0, atol=1e-3)
+    np.testing.assert_array_equal(filled[holed > 0], holed[holed > 0])
+    blind = inpaint_depth(holed)                      # no mask: the rim takes the wall's depth in part
+    assert blind[10:30, 12].mean() > 1.2
+    # Through preprocess (the eval path): the object's centred relief stays within its own range.
+    x = preprocess(holed, mask.astype(np.uint8), inpaint=True)
+    assert np.abs(x[0][mask]).max() / DEPTH_SCALE < 0.13
+    # A region without one valid pixel keeps its holes; shapes must agree.
+    none_left = holed.copy()
+    none_left[mask] = 0
+    assert (inpaint_depth(none_left, mask)[mask] == 0).all()
+    with pytest.raises(ValueError, match="mask has shape"):
+        inpaint_depth(holed, mask[:-1])
+    # Object ids: two touching objects, 0.5 m apart, each filled from its own depth; a wall pixel inside an
+    # object's silhouette (a sensor's lateral error) is filled as a hole of that object.
+    two = np.full((40, 48), 2.0, np.float32)
+    ids = np.zeros((40, 48), np.int32)
+    ids[10:30, 8:24], ids[10:30, 24:40] = 3, 7
+    two[ids == 3], two[ids == 7] = 1.0, 1.5
+    two[18:22, 22:26] = 0                             # a hole across their boundary
+    two[12, 30] = 2.0                                 # the wall's depth on object 7
+    filled = inpaint_depth(two, ids)
+    np.testing.assert_allclose(filled[18:22, 22:24], 1.0, atol=1e-3)
+    np.testing.assert_allclose(filled[18:22, 24:26], 1.5, atol=1e-3)
+    assert abs(filled[12, 30] - 1.5) < 1e-3
+
+
 # -- data --------------------------------------------------------------------------------------------------
 def test_dataset_items_and_splits(toy):
     ds = ShardDataset(toy["mixed"], "train")

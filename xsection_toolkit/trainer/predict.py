@@ -5,8 +5,8 @@ For each object: its mask's bounding box is expanded to 4:3 with the dataset pip
 cropped and resized to the crop size (``CROP_SIZE``) exactly as the shards were made (``crop_object``: RGB bilinear, depth per region and
 hole-aware, mask by coverage), preprocessed with the training code path, and the predicted crop is mapped back
 with the crop's inverse (``paste_back``, interpolating over the crop's mask only), restricted to the object's mask. Where masks overlap, the object whose median depth is nearer wins. Depth holes are inpainted (Telea) once on
-the full frame before cropping (``inpaint=True``): inpainting after a bilinear resize would start from values
-already blended with the zeros of the holes.
+the full frame before cropping (``inpaint=True``), each object's holes from its own depth and the rest from the
+rest: inpainting after a bilinear resize would start from values already blended with the zeros of the holes.
 """
 
 from __future__ import annotations
@@ -122,7 +122,13 @@ def predict_frame(model, rgb: np.ndarray | None, depth: np.ndarray, masks: Mappi
     if is_scaled(getattr(model, "inputs", "ds")) and K is None:
         raise ValueError(f"predict_frame: the model's inputs {model.inputs!r} are scale-free; give the frame's "
                          f"intrinsics K (each crop's pixel size comes from its box and K)")
-    filled = inpaint_depth(depth) if inpaint else depth
+    # Each object's holes from its own pixels, the rest from the rest (preprocess.inpaint_depth); shapes are
+    # checked below, where a wrong one is an error.
+    labels = np.zeros((H, W), np.int64)
+    for n, m in enumerate(masks.values(), 1):
+        if np.shape(m) == (H, W):
+            labels[np.asarray(m, bool)] = n
+    filled = inpaint_depth(depth, labels) if inpaint else depth
     ids, crops_d, crops_m, crops_in, crops_c, crop_boxes, keys = [], [], [], [], [], {}, []
     for i, m in masks.items():
         m = np.asarray(m, bool)
