@@ -217,6 +217,35 @@ def test_unet_shapes_and_config_round_trip(backbone):
         XSectionNet("resnet18", decoder="skip")
 
 
+@pytest.mark.parametrize("decoder", ["plain", "unet"])
+def test_crop_gain_starts_as_no_gain_and_scales_each_crop_by_one_factor(decoder):
+    torch.manual_seed(0)
+    base = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder=decoder, uncertainty="laplace").eval()
+    torch.manual_seed(0)
+    model = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder=decoder, uncertainty="laplace",
+                        crop_gain=True).eval()
+    x = torch.randn(2, 3, 96, 128)
+    x[:, -1] = torch.tensor([1.2, 2.5])[:, None, None]  # mm per crop pixel
+    with torch.no_grad():
+        t0, s0 = base.forward_all(x)
+        t1, s1 = model.forward_all(x)  # the gain starts at exp(0): the same network
+        assert torch.equal(t0, t1) and torch.equal(s0, s1)
+        # A gain that reads the code: crop 0 and crop 1 get their own factor, one per crop, on every pixel.
+        model.gain.weight.normal_(std=0.05)
+        code = model.encode(x[:, :-1]) if decoder == "plain" else None
+        t2, s2 = model.forward_all(x)
+    ratio = t2 / t1
+    assert torch.allclose(ratio, ratio[:, :, :1, :1].expand_as(ratio), rtol=1e-4)
+    assert not torch.allclose(ratio[0, 0, 0, 0], ratio[1, 0, 0, 0])
+    assert torch.allclose(s2 - s1, torch.log(ratio), atol=1e-4)  # the log scale moves with the thickness
+    if code is not None:
+        expected = torch.exp(model.gain(code.mean(dim=(2, 3))).clamp(-10, 10))
+        assert torch.allclose(ratio[:, 0, 0, 0], expected[:, 0], rtol=1e-4)
+    assert model.config()["crop_gain"] is True and "crop_gain" not in base.config()
+    again = XSectionNet(pretrained=None, **model.config())
+    again.load_state_dict(model.state_dict())
+
+
 def _local_share(decoder: str) -> float:
     """Share of |d out(40, 60) / d input| within 2 px of (40, 60)."""
     torch.manual_seed(0)

@@ -100,6 +100,9 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
                    "unet = encoder-decoder skip connections")
     p.add_argument("--uncertainty", choices=("laplace", "gaussian"), help="add a per-pixel log-scale head trained with "
                    "the Laplace or Gaussian negative log-likelihood (default: none)")
+    p.add_argument("--crop-gain", dest="crop_gain", action="store_const", const=True, help="one learnt gain per "
+                   "crop from the code's global average, multiplying the decoder's thickness (off by default)")
+    p.add_argument("--no-crop-gain", dest="crop_gain", action="store_const", const=False, help="no per-crop gain")
     p.add_argument("--loss", choices=("l2", "l2+log"), help="training loss without an uncertainty head: l2 (the "
                    "paper's, default) or l2+log (L2 over the squared mean thickness plus the squared log error)")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="learning-rate schedule (default constant)")

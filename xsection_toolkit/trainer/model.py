@@ -16,6 +16,11 @@ Two options beside the paper's network (defaults keep it exactly):
   scale ``s`` (Laplace: ``b = exp(s)``; Gaussian: ``sigma = exp(s)``), trained with the negative log-likelihood
   (``metrics.nll_loss``). :meth:`XSectionNet.predict` returns the thickness and its standard deviation in metres
   (Laplace: ``sqrt(2) b``), ``forward`` the thickness alone.
+- ``crop_gain=True``: one gain per crop. A linear layer on the code's global average predicts a log gain ``g``
+  and the decoder's thickness is multiplied by ``exp(g)`` (the log scale of an uncertainty head gains ``g``).
+  Most of a short run's error is one factor per crop (the object's overall thickness: a thin-walled bowl against a
+  solid can), which a U-Net decoder otherwise has to carry from the 3x4 code through five blocks of local
+  convolutions; the gain gives it one direct path. It starts at 0 (gain 1), so the network begins as without it.
 
 The paper does not give the decoder widths. The default halves the channels from ``width / 4`` each block
 (ResNet-50: 512, 256, 128, 64, 32): starting at the full 2048 would make the decoder ~7 GFLOP per crop, seven times
@@ -135,7 +140,7 @@ class XSectionNet(nn.Module):
 
     def __init__(self, backbone: str = "resnet50", inputs: str = "ds", pretrained: str | os.PathLike | None = None,
                  decoder_channels: tuple[int, ...] | None = None, decoder: str = "plain",
-                 uncertainty: str | None = None):
+                 uncertainty: str | None = None, crop_gain: bool = False):
         super().__init__()
         import torchvision.models as tvm
 
@@ -146,7 +151,7 @@ class XSectionNet(nn.Module):
         if uncertainty not in UNCERTAINTY:
             raise ValueError(f"uncertainty must be one of {UNCERTAINTY}, got {uncertainty!r}")
         self.backbone, self.inputs = backbone, inputs
-        self.decoder_kind, self.uncertainty = decoder, uncertainty
+        self.decoder_kind, self.uncertainty, self.crop_gain = decoder, uncertainty, bool(crop_gain)
         self.width = BACKBONES[backbone]
         self.decoder_channels = tuple(decoder_channels or default_decoder_channels(self.width))
         if len(self.decoder_channels) != 5:
@@ -163,6 +168,10 @@ class XSectionNet(nn.Module):
         blocks = [UpBlock(chans[i], chans[i + 1], c_skip=skips[i]) for i in range(4)]
         blocks.append(UpBlock(chans[4], chans[5], c_last=2 if uncertainty else 1, linear_out=True, c_skip=skips[4]))
         self.decoder = nn.Sequential(*blocks)
+        if self.crop_gain:
+            self.gain = nn.Linear(self.width, 1)
+            nn.init.zeros_(self.gain.weight)
+            nn.init.zeros_(self.gain.bias)
         if uncertainty:
             # Start the log scale near a few millimetres, the order of the thickness errors, so the first steps
             # of the likelihood neither ignore nor explode on the residuals.
@@ -178,6 +187,8 @@ class XSectionNet(nn.Module):
             out["decoder"] = self.decoder_kind
         if self.uncertainty:
             out["uncertainty"] = self.uncertainty
+        if self.crop_gain:
+            out["crop_gain"] = True
         return out
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
@@ -202,7 +213,8 @@ class XSectionNet(nn.Module):
 
     def _forward_image(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         if self.decoder_kind == "plain":
-            y = self.decoder(self.encode(x))
+            code = self.encode(x)
+            y = self.decoder(code)
         else:
             h = self.blend(x)
             feats = [h]
@@ -210,10 +222,15 @@ class XSectionNet(nn.Module):
                 h = layer(h)
                 if i in (2, 4, 5, 6):  # after the stem's ReLU, layer1, layer2, layer3
                     feats.append(h)
-            y = h
+            code = y = h
             for block, skip in zip(self.decoder, reversed(feats)):
                 y = block(y, skip)
-        return (y[:, :1], y[:, 1:2]) if self.uncertainty else (y, None)
+        t, log_scale = (y[:, :1], y[:, 1:2]) if self.uncertainty else (y, None)
+        if self.crop_gain:
+            g = self.gain(code.mean(dim=(2, 3)))[:, :, None, None].clamp(-10.0, 10.0)  # (N, 1, 1, 1) log gain
+            t = t * torch.exp(g)
+            log_scale = None if log_scale is None else log_scale + g
+        return t, log_scale
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Thickness (B, 1, H, W) of a batch (the scale head, if any, is in :meth:`forward_all`)."""

@@ -95,6 +95,7 @@ class TrainConfig:
     decoder_channels: list[int] | None = None             # five decoder widths; None: model default
     decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
     uncertainty: str | None = None                        # None, "laplace" or "gaussian": log-scale head + NLL loss
+    crop_gain: bool | None = None                         # one learnt gain per crop (model.py); None: off or init_from's
     loss: str = "l2"                                      # "l2" (paper) or "l2+log" (metrics.thickness_loss); an uncertainty head trains its NLL
     pretrained: str | None = "imagenet"                   # "imagenet" (cache only), a .pth path, or None
     init_from: str | None = None                          # checkpoint to fine-tune from (weights only)
@@ -433,7 +434,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     init = ckpt_io.load(config.init_from) if (config.init_from and not resume) else None
     arch = dict(init["model_config"]) if init else {}
-    for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain")):
+    for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain"), ("crop_gain", False)):
         want = getattr(config, key)
         have = arch.get(key, default)
         if init and want is not None and want != have:
@@ -453,7 +454,7 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     model = XSectionNet(config.backbone, config.inputs, pretrained=None if (init or resume) else config.pretrained,
                         decoder_channels=config.decoder_channels, decoder=config.decoder,
-                        uncertainty=config.uncertainty)
+                        uncertainty=config.uncertainty, crop_gain=bool(config.crop_gain))
     if init:
         # A fine-tuning run may add an uncertainty head to a checkpoint without one: the head's extra output
         # channel then starts from this model's fresh initialisation.
