@@ -55,7 +55,6 @@ def ratios(split_eval: dict) -> dict:
 
 
 def run_one(data: Path, out: Path, overrides: dict, seed: int, max_steps: int) -> dict:
-    from xsection_toolkit.trainer.evaluate import evaluate_checkpoint
     from xsection_toolkit.trainer.train import PRESETS, TrainConfig, train
 
     cfg = TrainConfig.from_dict({**PRESETS["small-data"], "inputs": "ds+scale", "max_steps": max_steps,
@@ -63,11 +62,17 @@ def run_one(data: Path, out: Path, overrides: dict, seed: int, max_steps: int) -
                                  "progress": False})
     t0 = time.time()
     summary = train(cfg, overwrite=True)
-    wall = time.time() - t0
+    return evaluate_run(data, out, overrides, seed, max_steps, summary["step"], time.time() - t0)
+
+
+def evaluate_run(data: Path, out: Path, overrides: dict, seed: int, max_steps: int, steps: int, wall: float) -> dict:
+    """Evaluate ``out/best.pt`` on both held-out splits; writes and returns ``out/recipe.json``."""
+    from xsection_toolkit.trainer.evaluate import evaluate_checkpoint
+
     evals = {s: evaluate_checkpoint(out / "best.pt", [str(data)], split=s, num_workers=0, progress=False,
                                     out_json=out / f"eval-{s}.json") for s in SPLITS}
-    result = {"overrides": overrides, "seed": seed, "max_steps": max_steps, "steps": summary["step"],
-              "wall_s": wall, "s_per_step": wall / max(summary["step"], 1),
+    result = {"overrides": overrides, "seed": seed, "max_steps": max_steps, "steps": steps,
+              "wall_s": wall, "s_per_step": wall / max(steps, 1),
               "metrics": {s: list(e["columns"].values())[1] for s, e in evals.items()},
               "baseline": {s: e["columns"]["Baseline"] for s, e in evals.items()},
               "ratios": {s: ratios(e) for s, e in evals.items()}}
@@ -104,9 +109,16 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--max-steps", type=int, default=400)
     ap.add_argument("--table", action="store_true", help="train nothing: print the table of the runs under --out")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="train nothing: evaluate the best.pt of each named run again (after an evaluation change)")
     args = ap.parse_args()
     out = Path(args.out)
-    if not args.table:
+    if args.evaluate_only:
+        for seed in args.seeds:
+            run = out / f"{args.name}-s{seed}"
+            old = json.loads((run / "recipe.json").read_text())
+            evaluate_run(Path(args.data), run, old["overrides"], seed, old["max_steps"], old["steps"], old["wall_s"])
+    elif not args.table:
         overrides = parse_set(args.set)
         for seed in args.seeds:
             r = run_one(Path(args.data), out / f"{args.name}-s{seed}", overrides, seed, args.max_steps)

@@ -67,7 +67,7 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 # cosine decay, and early stopping. BENCHMARKS.md has what it measured.
 # Its batch, augmentation and loss are the 400-step recipe (benchmarks/bench_recipe.py, BENCHMARKS.md "The
 # 400-step recipe", 1,056-crop learning set, --inputs ds+scale): batch 16 beat batch 8 on every held-out-view
-# ratio over three seeds each (RMSE 0.79x against 0.84x the mean baseline, RMSE(log) 0.76x against 0.83x) at
+# ratio over three seeds each (RMSE 0.79x against 0.85x the mean baseline, RMSE(log) 0.76x against 0.83x) at
 # 1.7x the time per step (400 steps in 8-13 minutes on a shared 2-core CPU, 1 thread); flips alone beat
 # the full augmentation on all six ratios to the mean baseline (held-out views RMSE 0.86x against 0.88x, held-out
 # objects 0.93x against 1.01x), as 400 steps are only 4 epochs; the squared log error beside the L2 (loss
