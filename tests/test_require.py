@@ -25,6 +25,7 @@ def test_present_module_is_returned():
     assert conftest.require("numpy").__name__ == "numpy"
 
 
+@pytest.mark.slow  # starts a pytest process (6 s): make test only
 def test_any_skip_fails_under_require_all(tmp_path):
     """The hooks turn a skip from anywhere (a marker, a stray importorskip at module level) into a failure."""
     (tmp_path / "conftest.py").write_text(Path(conftest.__file__).read_text())

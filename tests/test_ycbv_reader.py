@@ -280,6 +280,7 @@ def test_select_frames_even_spread(stub_root):
         ds.select_frames(1, 2, mode="image_set")
 
 
+@pytest.mark.slow  # writes the fixture a second time (3.5 s): make test only
 def test_fixture_is_deterministic(stub_root, tmp_path):
     again = write_fixture(tmp_path, videos=(1, 48, 60), frames_per_video=5, depth_fn=splat_depth)
     for key, T in stub_root[1]["camera_from_object"].items():
