@@ -9,8 +9,15 @@ import importlib
 import inspect
 import os
 import re
+import signal
 
 import pytest
+
+# A session started as a background job of a non-interactive shell (`cmd &` in a script) inherits SIGINT ignored,
+# and so would every process it starts: the signal tests, which send Ctrl-C to runs, would see it do nothing.
+# Python's own handler is set back (children then start with the default disposition); a real Ctrl-C still works.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 REQUIRE_ALL = os.environ.get("XSECTION_REQUIRE_ALL") == "1"
 if REQUIRE_ALL:
