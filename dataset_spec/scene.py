@@ -149,6 +149,13 @@ class RenderSettings:
     # frame route averages; BENCHMARKS.md measures the residual noise of both routes.
     grid_samples: int | None = None
 
+    @property
+    def samples_on_grid(self) -> int:
+        """Samples per pixel of this RGB pass when it is moved onto a crop's grid: ``grid_samples``, else
+        ``samples``."""
+        return self.grid_samples or self.samples
+
+
 #: RenderSettings fields a scene file may set by name, with nothing but a type to check.
 SAMPLING_FIELDS = ("max_bounces", "adaptive_threshold", "light_tree", "denoise_quality", "denoise_prefilter",
                    "denoise_guides", "sampling_pattern")

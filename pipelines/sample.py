@@ -260,7 +260,7 @@ def crop_grid_scene(ds: SyntheticDataset, scene: Scene, region: tuple, box, size
     ra0, rb0, ra1, rb1 = crop.region_in_crop(region, box, size)  # the silhouette is in both: they meet
     settings = dataclasses.replace(scene.render, rgb_camera=PinholeCamera(K_grid, *grid_size),
                                    rgb_crop=(a0 + ra0, b0 + rb0, a0 + ra1, b0 + rb1),
-                                   samples=scene.render.grid_samples or scene.render.samples, grid_samples=None,
+                                   samples=scene.render.samples_on_grid, grid_samples=None,
                                    **CROP_GRID_FILTER)
     return dataclasses.replace(scene, render=settings), (a0, b0, a1, b1)
 
@@ -369,7 +369,7 @@ def record(ds: SyntheticDataset, view: View, box: tuple, comp: Composite, timing
     if comp.rgb_crop is not None:  # rendered on the crop's pixels, not resampled from the frame's
         sample["rgb"] = comp.rgb_crop
         params["rgb_grid"] = "crop"
-        params["rgb_samples"] = view.scene.render.grid_samples or view.scene.render.samples
+        params["rgb_samples"] = view.scene.render.samples_on_grid
     timings["crop"] += time.perf_counter() - t
     return sample
 
