@@ -134,9 +134,9 @@ def inpaint_depth(depth: np.ndarray, mask: np.ndarray | None = None, radius: flo
     labels = np.asarray(mask)
     if labels.shape != depth.shape:
         raise ValueError(f"inpaint_depth: mask has shape {labels.shape}, depth has {depth.shape}")
-    labels = labels.astype(np.int64) if labels.dtype != bool else labels.astype(np.uint8)
-    regions = [labels == k for k in np.unique(labels)]
-    for region, k in zip(regions, np.unique(labels)):
+    ids = np.unique(labels)  # bool, uint8 or integer ids alike: 0 (False) is the rest
+    regions = [labels == k for k in ids]
+    for region, k in zip(regions, ids):
         on_object = depth[region & ~holes]
         if k != 0 and on_object.size:
             median = np.median(on_object)
