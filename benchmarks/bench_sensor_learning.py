@@ -45,10 +45,11 @@ def render(config: Path, out: Path, sensor: str | None) -> None:
     if sensor:
         cfg["sensor"] = {"model": sensor}
         cfg["name"] = f"{cfg.get('name', 'dataset')}-{sensor}"
-    with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=False) as f:
-        yaml.safe_dump(cfg, f)
-    subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", f.name, "--out", str(out),
-                    "--quiet"], check=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "config.yaml"
+        path.write_text(yaml.safe_dump(cfg))
+        subprocess.run([sys.executable, "-m", "xsection_toolkit.cli", "dataset", "--config", str(path), "--out",
+                        str(out), "--quiet"], check=True)
 
 
 def same_scenes(clean: Path, noisy: Path) -> float:
