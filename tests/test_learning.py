@@ -246,6 +246,103 @@ def test_crop_gain_starts_as_no_gain_and_scales_each_crop_by_one_factor(decoder)
     again.load_state_dict(model.state_dict())
 
 
+
+# -- the object head ------------------------------------------------------------------------------------------
+def _relabel(root, names, object_ids):
+    """Give the toy folder ``root`` the object list ``names`` and its samples ``object_ids`` (h5py, in place)."""
+    import h5py
+
+    manifest_path = root / spec.MANIFEST
+    manifest = json.loads(manifest_path.read_text())
+    manifest["object_names"] = names
+    manifest_path.write_text(json.dumps(manifest))
+    start = 0
+    for entry in manifest["shards"]:
+        with h5py.File(root / spec.SHARD_DIR / entry["file"], "r+") as h5:
+            n = len(h5["object_id"])
+            h5["object_id"][...] = np.asarray(object_ids[start:start + n], dtype=h5["object_id"].dtype)
+            start += n
+    return root
+
+
+def test_object_labels_name_one_object_alike_across_folders(tmp_path):
+    a = write_toy_dataset(tmp_path / "a", 1, 4, val_every=0)  # ["ellipsoid"], every object_id 0
+    b = _relabel(write_toy_dataset(tmp_path / "b", 1, 4, val_every=0, seed=1), ["box", "ellipsoid"], [1, 0, 1, 7])
+    ds = ShardDataset([a, b], split=None, object_labels=True)
+    assert ds.object_names == ["ellipsoid", "box"]
+    x, t, m, labels = ds[list(range(8))]
+    # b's object 1 is a's object 0; its object 7 names nothing in its list of two.
+    assert labels.dtype == torch.int64 and labels.tolist() == [0, 0, 0, 0, 0, 1, 0, -1]
+    assert x.shape == (8, 2, 96, 128) and t.shape == m.shape == (8, 1, 96, 128)
+    assert [int(v[3]) for v in ds.__getitems__([5, 7])] == [1, -1] and int(ds[5][3]) == 1
+    assert len(ShardDataset([a, b], split=None)[0]) == 3  # without labels the items are as they always were
+
+
+def test_object_head_gives_logits_and_leaves_the_thickness_alone():
+    torch.manual_seed(0)
+    base = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder="unet").eval()
+    torch.manual_seed(0)
+    model = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder="unet", object_classes=3).eval()
+    x = torch.randn(2, 3, 96, 128)
+    x[:, -1] = 1.5
+    with torch.no_grad():
+        t, s, logits = model.forward_train(x)
+        t0, _ = base.forward_all(x)
+        code = model.encoder(model.blend(x[:, :-1]))
+    assert logits.shape == (2, 3) and torch.equal(t, model.forward_all(x)[0]) and torch.equal(t, t0)
+    assert torch.allclose(logits, model.object_head(code.mean(dim=(2, 3))), atol=1e-6)
+    assert base.forward_train(x)[2] is None and "object_classes" not in base.config()
+    again = XSectionNet(pretrained=None, **model.config())
+    again.load_state_dict(model.state_dict())
+    # A checkpoint's class count is checked before the head is allocated.
+    for bad in (10**9, -1, True, 2.5):
+        with pytest.raises(ValueError, match="object_classes"):
+            XSectionNet("resnet18", pretrained=None, object_classes=bad)
+
+
+
+def test_scale_input_lets_the_network_see_the_metric_size():
+    """Without it the "+scale" network is scale-free: twice the pixel size gives twice the thickness, the crop in
+    crop pixels being the same. With it the pixel size reaches the image network as well, so it can answer
+    differently for a large object than for a small one of the same shape."""
+    x = torch.randn(1, 3, 96, 128).repeat(2, 1, 1, 1)
+    x[0, -1], x[1, -1] = 1.0, 2.0  # mm per crop pixel
+    for scale_input in (False, True):
+        torch.manual_seed(0)
+        model = XSectionNet("resnet18", "ds+scale", pretrained=None, decoder="unet", scale_input=scale_input).eval()
+        with torch.no_grad():
+            t = model.forward_all(x)[0]
+        assert torch.allclose(t[1], 2 * t[0], rtol=1e-4, atol=1e-7) != scale_input
+        assert model.blend.in_channels == 2 + scale_input and model.config().get("scale_input", False) == scale_input
+    again = XSectionNet(pretrained=None, **model.config())
+    again.load_state_dict(model.state_dict())
+    with pytest.raises(ValueError, match="scale_input needs a '\\+scale' layout"):
+        XSectionNet("resnet18", "ds", pretrained=None, scale_input=True)
+
+def test_object_loss_trains_the_head_and_a_checkpoint_without_it_fine_tunes(tmp_path):
+    from xsection_toolkit.trainer import checkpoint as ckpt_io
+
+    data = _relabel(write_toy_dataset(tmp_path / "d", 1, 8, val_every=4), ["ellipsoid", "box"], [0, 1] * 4)
+    common = dict(data=[str(data)], backbone="resnet18", decoder="unet", inputs="ds+scale", pretrained=None,
+                  batch_size=2, max_steps=3, num_workers=0, progress=False, lr=1e-3)
+    with_head = train(TrainConfig(out=str(tmp_path / "head"), object_loss=1.0, **common))
+    without = train(TrainConfig(out=str(tmp_path / "plain"), **common))
+    a, b = (ckpt_io.load(r["last"])["model"] for r in (with_head, without))
+    assert ckpt_io.load(with_head["last"])["model_config"]["object_classes"] == 2 and "object_head.weight" in a
+    # The cross-entropy reaches the encoder: the same seed and batches end at other weights.
+    assert not torch.equal(a["encoder.0.weight"], b["encoder.0.weight"])
+    model, _ = ckpt_io.load_model(with_head["last"])
+    assert model.object_classes == 2
+    # Fine-tuning from it without the head (and the other way round) keeps every other weight.
+    tuned = train(TrainConfig(out=str(tmp_path / "tuned"), init_from=with_head["last"],
+                              **{**common, "max_steps": 1, "backbone": None, "decoder": None, "inputs": None}))
+    assert "object_head.weight" not in ckpt_io.load(tuned["last"])["model"]
+    train(TrainConfig(out=str(tmp_path / "tuned2"), init_from=without["last"], object_loss=0.5,
+                      **{**common, "max_steps": 1, "backbone": None, "decoder": None, "inputs": None}))
+    for bad in (-0.1, float("nan"), True, "1"):
+        with pytest.raises(ValueError, match="'object_loss'"):
+            TrainConfig(object_loss=bad)
+
 def _local_share(decoder: str) -> float:
     """Share of |d out(40, 60) / d input| within 2 px of (40, 60)."""
     torch.manual_seed(0)

@@ -103,8 +103,16 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--crop-gain", dest="crop_gain", action="store_const", const=True, help="one learnt gain per "
                    "crop from the code's global average, multiplying the decoder's thickness (off by default)")
     p.add_argument("--no-crop-gain", dest="crop_gain", action="store_const", const=False, help="no per-crop gain")
+    p.add_argument("--scale-input", dest="scale_input", action="store_const", const=True, help="with a '+scale' "
+                   "layout, give the network the crop's pixel size as an input channel too, so it sees the object's "
+                   "metric size (off by default)")
+    p.add_argument("--no-scale-input", dest="scale_input", action="store_const", const=False,
+                   help="the pixel size only converts the output to metres")
     p.add_argument("--loss", choices=("l2", "l2+log"), help="training loss without an uncertainty head: l2 (the "
                    "paper's, default) or l2+log (L2 over the squared mean thickness plus the squared log error)")
+    p.add_argument("--object-loss", type=float, metavar="W", help="weight of an auxiliary head's cross-entropy "
+                   "that names each training crop's object, beside the thickness loss (default 0: no head; "
+                   "prediction never uses it)")
     p.add_argument("--lr-schedule", choices=LR_SCHEDULES, help="learning-rate schedule (default constant)")
     p.add_argument("--warmup-steps", type=int, metavar="N", help="linear learning-rate warm-up steps (default 0)")
     p.add_argument("--early-stopping", type=int, metavar="E", help="stop after E epochs without a better val loss")

@@ -92,14 +92,18 @@ class ShardDataset(Dataset):
         silhouette, as if no occluder were there): the silhouette the network sees, in its mask channel and as the
         object region of depth centring. The loss always uses the visible ``mask`` (thickness is defined there).
         ``"amodal"`` needs shards with ``amodal_mask`` (clutter datasets) and the ``ds`` inputs.
+    object_labels : items also carry the crop's object as an index into :attr:`object_names` (the names of every
+        folder's manifest, in first-seen order, so the same object in two folders is one class): the target of the
+        network's object head (training only)
 
     Item ``i``: ``(x, thickness, mask)`` = (C, H, W) float32, (1, H, W) float32 metres, (1, H, W) uint8 0/1
-    (uint8 keeps the worker-to-trainer transfer small; the loss casts it).
+    (uint8 keeps the worker-to-trainer transfer small; the loss casts it), and with ``object_labels`` a fourth,
+    the object index: () int64, -1 where the folder's ``object_id`` names no object of its list.
     """
 
     def __init__(self, root: PathLike | Sequence[PathLike], split: str | None = "train", inputs: str = "ds",
                  inpaint: bool = False, imagenet_norm: bool = False, augment=None, augment_seed: int = 0,
-                 mask_input: str = "visible"):
+                 mask_input: str = "visible", object_labels: bool = False):
         num_channels(inputs)
         if mask_input not in MASK_INPUTS:
             raise ValueError(f"mask_input must be one of {MASK_INPUTS}, got {mask_input!r}")
@@ -110,6 +114,9 @@ class ShardDataset(Dataset):
         self.roots = _as_roots(root)
         self.split, self.inputs, self.inpaint, self.imagenet_norm = split, inputs, inpaint, imagenet_norm
         self.paths: list[Path] = []
+        self.object_labels = object_labels
+        self.object_names: list[str] = []
+        self._labels_of_shard: list[np.ndarray] = []  # per shard: its folder's object_id -> index in object_names
         shard_of, rows = [], []
         sizes, margins = set(), []
         # shard position in self.paths -> the index of a WebDataset tar (absent: an HDF5 shard)
@@ -125,9 +132,11 @@ class ShardDataset(Dataset):
                 locations = spec.sample_locations(r, split)
             except OSError:  # h5py's message does not name the file: find the one that fails
                 raise spec.SpecError(_unreadable_shard(r, manifest)) from None
+            labels = self._object_labels(r, manifest)
             for path, row in locations:
                 if not self.paths or self.paths[-1] != path:
                     self.paths.append(path)
+                    self._labels_of_shard.append(labels)
                 shard_of.append(len(self.paths) - 1)
                 rows.append(row)
         if len(sizes) > 1:
@@ -159,6 +168,7 @@ class ShardDataset(Dataset):
     def _add_tars(self, root: Path, split: str | None, sizes: set, margins: list, shard_of: list, rows: list) -> None:
         """Index the tars of the WebDataset export ``root`` as the HDF5 branch of ``__init__`` lists shards."""
         info = wds.read_info(root)
+        labels = self._object_labels(root, info)
         sizes.add((int(info["crop_width"]), int(info["crop_height"])))
         margins.append(_crop_margin(info))
         if split is not None and split not in spec.SPLITS:
@@ -168,9 +178,22 @@ class ShardDataset(Dataset):
             if keep.size == 0:
                 continue
             self.paths.append(index.path)
+            self._labels_of_shard.append(labels)
             self._tars[len(self.paths) - 1] = index
             shard_of.extend([len(self.paths) - 1] * keep.size)
             rows.extend(int(r) for r in keep)
+
+    def _object_labels(self, root: Path, manifest: dict) -> np.ndarray:
+        """``object_id`` -> index in :attr:`object_names` for the folder ``root`` (its manifest's or info's list)."""
+        names = manifest.get("object_names")
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            if self.object_labels:
+                raise spec.SpecError(f"{root}: field 'object_names' is not a list of names (object labels need it)")
+            return np.zeros(0, dtype=np.int64)
+        for name in names:
+            if name not in self.object_names:
+                self.object_names.append(name)
+        return np.array([self.object_names.index(n) for n in names], dtype=np.int64)
 
     # -- file handles -------------------------------------------------------------------------------
     def _h5(self, shard: int):
@@ -205,9 +228,11 @@ class ShardDataset(Dataset):
     def _fields(self) -> tuple[str, ...]:
         # The "+scale" layouts need each crop's box and intrinsics for its pixel size (image_size: to flip the box).
         scale = ("crop_box", "K", "image_size") if is_scaled(self.inputs) else ()
+        labels = ("object_id",) if self.object_labels else ()
         if base_inputs(self.inputs) == "rgbd":
-            return ("rgb", "depth", "mask", "thickness") + scale
-        return ("depth", "mask", "thickness") + (("amodal_mask",) if self.mask_input == "amodal" else ()) + scale
+            return ("rgb", "depth", "mask", "thickness") + scale + labels
+        return (("depth", "mask", "thickness") + (("amodal_mask",) if self.mask_input == "amodal" else ()) + scale
+                + labels)
 
     def read_raw(self, indices: Sequence[int], fields: Sequence[str] | None = None, alloc=None
                  ) -> dict[str, np.ndarray]:
@@ -238,9 +263,9 @@ class ShardDataset(Dataset):
                     out[name][pos] = h5[name][r0:r0 + (b - a)]
         return out
 
-    def get_batch(self, indices: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Samples ``indices`` as batched tensors ``(x (N, C, H, W), thickness (N, 1, H, W), mask (N, 1, H, W))``,
-        read and preprocessed in one vectorised pass."""
+    def get_batch(self, indices: Sequence[int]) -> tuple[torch.Tensor, ...]:
+        """Samples ``indices`` as batched tensors ``(x (N, C, H, W), thickness (N, 1, H, W), mask (N, 1, H, W))``
+        (and ``labels (N,)`` with ``object_labels``), read and preprocessed in one vectorised pass."""
         # In a DataLoader worker the returned arrays are made in shared memory from the start: sending a batch to
         # the trainer then passes a handle instead of copying ~8-13 MB into a fresh shared segment.
         shared = torch.utils.data.get_worker_info() is not None
@@ -271,18 +296,29 @@ class ShardDataset(Dataset):
                        imagenet_norm=self.imagenet_norm, pixel_size=px,
                        out=alloc("x", (len(raw["depth"]), num_channels(self.inputs), *self.crop_size[::-1]), np.float32))
         t, m = (tensors[k] if k in tensors else torch.from_numpy(raw[k]) for k in ("thickness", "mask"))
-        return torch.from_numpy(x) if "x" not in tensors else tensors["x"], t[:, None], m[:, None]
+        batch = (torch.from_numpy(x) if "x" not in tensors else tensors["x"], t[:, None], m[:, None])
+        if self.object_labels:
+            batch += (torch.from_numpy(self._labels(indices, raw["object_id"])),)
+        return batch
 
-    def __getitems__(self, indices: Sequence[int]) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def _labels(self, indices: Sequence[int], object_id: np.ndarray) -> np.ndarray:
+        """(N,) int64 indices into :attr:`object_names` of stored ``object_id`` (N,); -1 where it names none."""
+        out = np.full(len(object_id), -1, dtype=np.int64)
+        for k, (i, oid) in enumerate(zip(indices, object_id)):
+            lut = self._labels_of_shard[self.shard_of[int(i)]]
+            if 0 <= int(oid) < len(lut):
+                out[k] = lut[int(oid)]
+        return out
+
+    def __getitems__(self, indices: Sequence[int]) -> list[tuple[torch.Tensor, ...]]:
         # Used by a plain DataLoader(batch_size=...): one batched read, split for its collate function.
-        x, t, m = self.get_batch(indices)
-        return [(x[k], t[k], m[k]) for k in range(len(x))]
+        batch = self.get_batch(indices)
+        return [tuple(v[k] for v in batch) for k in range(len(batch[0]))]
 
     def __getitem__(self, index):
         """One sample for an int; a whole batch (see :meth:`get_batch`) for a list of indices."""
         if isinstance(index, (int, np.integer)):
-            x, t, m = self.get_batch([int(index)])
-            return x[0], t[0], m[0]
+            return tuple(v[0] for v in self.get_batch([int(index)]))
         return self.get_batch(index)
 
     def mean_object_thickness(self) -> float:

@@ -21,6 +21,14 @@ Two options beside the paper's network (defaults keep it exactly):
   Most of a short run's error is one factor per crop (the object's overall thickness: a thin-walled bowl against a
   solid can), which a U-Net decoder otherwise has to carry from the 3x4 code through five blocks of local
   convolutions; the gain gives it one direct path. It starts at 0 (gain 1), so the network begins as without it.
+- ``scale_input=True`` (``"+scale"`` layouts only): the image network sees the crop's pixel size too, as a
+  constant channel of ``log(mm per crop pixel)``. The scale-free layouts hide an object's metric size from the
+  network (a crop shows its shape in crop pixels), and size is what tells apart objects of one shape: a sugar box
+  from a cracker box, a foam brick from a can. The output is still converted to metres by the same pixel size.
+- ``object_classes=K``: an auxiliary head for training only, a linear layer on the code's global average giving
+  (N, K) logits of which training object a crop shows (:meth:`XSectionNet.forward_train`). Its cross-entropy beside
+  the thickness loss (``TrainConfig.object_loss``) teaches the encoder to tell the objects apart, which is what
+  sets a crop's overall thickness; prediction never uses it.
 
 The paper does not give the decoder widths. The default halves the channels from ``width / 4`` each block
 (ResNet-50: 512, 256, 128, 64, 32): starting at the full 2048 would make the decoder ~7 GFLOP per crop, seven times
@@ -52,6 +60,7 @@ def default_decoder_channels(width: int) -> tuple[int, ...]:
 
 
 DECODERS = ("plain", "unet")
+MAX_OBJECT_CLASSES = 100_000  # object_classes bound: a checkpoint's value is checked before the head is allocated
 UNCERTAINTY = (None, "laplace", "gaussian")
 # Channels of the encoder maps a U-Net decoder block concatenates, by output resolution (stride 16, 8, 4, 2, 1):
 # layer3, layer2, layer1, the stem (conv1-bn-relu) and the 3-channel blended input.
@@ -131,6 +140,10 @@ class XSectionNet(nn.Module):
     decoder_channels : five decoder widths; default :func:`default_decoder_channels`
     decoder : ``"plain"`` (the paper's, no skips) or ``"unet"`` (encoder-decoder skip connections)
     uncertainty : None, ``"laplace"`` or ``"gaussian"``: add the per-pixel log-scale output channel
+    crop_gain : one learnt gain per crop from the code's global average (see the module docstring)
+    scale_input : the ``"+scale"`` layouts' pixel size as an input channel too (see the module docstring)
+    object_classes : K > 0 adds the object head, (N, K) logits from the code's global average
+        (:meth:`forward_train`; training only); at most ``MAX_OBJECT_CLASSES``
 
     ``forward``: (N, C, H, W) float32 -> (N, 1, H, W) float32 thickness in metres, any H and W (the crop size
     ``CROP_SIZE`` by default; the code is (N, width, H/32, W/32)); sides that are not multiples of 32 are padded
@@ -140,7 +153,8 @@ class XSectionNet(nn.Module):
 
     def __init__(self, backbone: str = "resnet50", inputs: str = "ds", pretrained: str | os.PathLike | None = None,
                  decoder_channels: tuple[int, ...] | None = None, decoder: str = "plain",
-                 uncertainty: str | None = None, crop_gain: bool = False):
+                 uncertainty: str | None = None, crop_gain: bool = False, object_classes: int = 0,
+                 scale_input: bool = False):
         super().__init__()
         import torchvision.models as tvm
 
@@ -150,7 +164,11 @@ class XSectionNet(nn.Module):
             raise ValueError(f"decoder must be one of {DECODERS}, got {decoder!r}")
         if uncertainty not in UNCERTAINTY:
             raise ValueError(f"uncertainty must be one of {UNCERTAINTY}, got {uncertainty!r}")
+        if (isinstance(object_classes, bool) or not isinstance(object_classes, int)
+                or not 0 <= object_classes <= MAX_OBJECT_CLASSES):
+            raise ValueError(f"object_classes must be an integer in 0..{MAX_OBJECT_CLASSES}, got {object_classes!r}")
         self.backbone, self.inputs = backbone, inputs
+        self.object_classes = object_classes
         self.decoder_kind, self.uncertainty, self.crop_gain = decoder, uncertainty, bool(crop_gain)
         self.width = BACKBONES[backbone]
         self.decoder_channels = tuple(decoder_channels or default_decoder_channels(self.width))
@@ -158,7 +176,10 @@ class XSectionNet(nn.Module):
             raise ValueError(f"decoder_channels needs 5 widths, got {self.decoder_channels}")
 
         self.scaled = is_scaled(inputs)
-        self.blend = nn.Conv2d(num_channels(base_inputs(inputs)), 3, 3, padding=1)
+        if scale_input and not self.scaled:
+            raise ValueError(f"scale_input needs a '+scale' layout of inputs, got {inputs!r}")
+        self.scale_input = bool(scale_input)
+        self.blend = nn.Conv2d(num_channels(base_inputs(inputs)) + self.scale_input, 3, 3, padding=1)
         resnet = getattr(tvm, backbone)(weights=None)
         self.weights_source = _load_encoder_weights(resnet, backbone, pretrained)
         self.encoder = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool,
@@ -172,6 +193,8 @@ class XSectionNet(nn.Module):
             self.gain = nn.Linear(self.width, 1)
             nn.init.zeros_(self.gain.weight)
             nn.init.zeros_(self.gain.bias)
+        if object_classes:
+            self.object_head = nn.Linear(self.width, object_classes)
         if uncertainty:
             # Start the log scale near a few millimetres, the order of the thickness errors, so the first steps
             # of the likelihood neither ignore nor explode on the residuals.
@@ -189,6 +212,10 @@ class XSectionNet(nn.Module):
             out["uncertainty"] = self.uncertainty
         if self.crop_gain:
             out["crop_gain"] = True
+        if self.object_classes:
+            out["object_classes"] = self.object_classes
+        if self.scale_input:
+            out["scale_input"] = True
         return out
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
@@ -197,21 +224,36 @@ class XSectionNet(nn.Module):
 
     def forward_all(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(thickness (N, 1, H, W) m, log scale (N, 1, H, W) or None without an uncertainty head)."""
+        t, log_scale, _ = self._forward(x)
+        return t, log_scale
+
+    def forward_train(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """:meth:`forward_all` and the object logits (N, object_classes) float32, None without an object head."""
+        t, log_scale, code = self._forward(x)
+        logits = self.object_head(code.mean(dim=(2, 3))) if self.object_classes else None
+        return t, log_scale, logits
+
+    def _forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """(thickness m, log scale or None, the code (N, width, h, w) of the padded crop)."""
         left, right, top, bottom = network_padding((x.shape[-1], x.shape[-2]))
         if left or right or top or bottom:
             # Edge values, not zeros: a zero border would read as a hole ring around the crop. The output is
             # cut back to the crop, so training and prediction see the same network on every crop size.
             h, w = x.shape[-2:]
-            t, log_scale = self.forward_all(F.pad(x, (left, right, top, bottom), mode="replicate"))
+            t, log_scale, code = self._forward(F.pad(x, (left, right, top, bottom), mode="replicate"))
             cut = (..., slice(top, top + h), slice(left, left + w))
-            return t[cut], None if log_scale is None else log_scale[cut]
+            return t[cut], None if log_scale is None else log_scale[cut], code
         if self.scaled:
             metres_per_unit = x[:, -1:, :1, :1] * (SCALE_UNIT_PX / 1000.0)  # (N, 1, 1, 1), from mm per pixel
-            t, log_scale = self._forward_image(x[:, :-1])
-            return t * metres_per_unit, None if log_scale is None else log_scale + torch.log(metres_per_unit)
+            # The pixel size is positive where a crop has depth; the floor keeps the log finite on one without.
+            image = (torch.cat([x[:, :-1], torch.log(x[:, -1:].clamp_min(1e-3))], dim=1) if self.scale_input
+                     else x[:, :-1])
+            t, log_scale, code = self._forward_image(image)
+            return (t * metres_per_unit, None if log_scale is None else log_scale + torch.log(metres_per_unit),
+                    code)
         return self._forward_image(x)
 
-    def _forward_image(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _forward_image(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
         if self.decoder_kind == "plain":
             code = self.encode(x)
             y = self.decoder(code)
@@ -230,7 +272,7 @@ class XSectionNet(nn.Module):
             g = self.gain(code.mean(dim=(2, 3)))[:, :, None, None].clamp(-10.0, 10.0)  # (N, 1, 1, 1) log gain
             t = t * torch.exp(g)
             log_scale = None if log_scale is None else log_scale + g
-        return t, log_scale
+        return t, log_scale, code
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Thickness (B, 1, H, W) of a batch (the scale head, if any, is in :meth:`forward_all`)."""

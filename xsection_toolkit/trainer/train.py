@@ -15,7 +15,9 @@ a learning-rate schedule (``lr_schedule`` cosine or step, with linear warm-up), 
 ``early_stopping`` epochs without a better validation loss, training augmentation (``augment``, see
 :mod:`~xsection_toolkit.trainer.augment`), the U-Net decoder (``decoder="unet"``) and the per-pixel uncertainty
 head (``uncertainty="laplace" | "gaussian"``, trained with the negative log-likelihood; its validation loss is
-then the NLL, and best.pt / early stopping follow it).
+then the NLL, and best.pt / early stopping follow it), and the object head (``object_loss`` > 0: the cross-entropy
+of naming each training crop's object, weighted beside the thickness loss; the training folders' object names
+are its classes, and the logged train loss includes it).
 
 Budget: ``max_steps``, ``epochs`` and ``steps_per_epoch`` make one number of optimiser steps, whichever ends first
 (:func:`step_budget`); the learning-rate schedule and its warm-up are laid over it, so its last step has the
@@ -98,7 +100,9 @@ class TrainConfig:
     decoder: str | None = None                            # "plain" (paper) or "unet"; None: plain or init_from's
     uncertainty: str | None = None                        # None, "laplace" or "gaussian": log-scale head + NLL loss
     crop_gain: bool | None = None                         # one learnt gain per crop (model.py); None: off or init_from's
+    scale_input: bool | None = None                       # "+scale" pixel size as an input channel too (model.py); None: off or init_from's
     loss: str = "l2"                                      # "l2" (paper) or "l2+log" (metrics.thickness_loss); an uncertainty head trains its NLL
+    object_loss: float = 0.0                              # weight of the object head's cross-entropy (model.py object_classes); 0: no head
     pretrained: str | None = "imagenet"                   # "imagenet" (cache only), a .pth path, or None
     init_from: str | None = None                          # checkpoint to fine-tune from (weights only)
     epochs: int = 40
@@ -131,6 +135,10 @@ class TrainConfig:
                                            "read_block")
 
     def __post_init__(self):
+        if (isinstance(self.object_loss, bool) or not isinstance(self.object_loss, (int, float))
+                or not math.isfinite(self.object_loss) or self.object_loss < 0):
+            raise ValueError(f"train config: field 'object_loss' (--object-loss): must be a number of at least 0, "
+                             f"got {self.object_loss!r}")
         for name in self.POSITIVE:
             value = getattr(self, name, None)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
@@ -436,7 +444,8 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     init = ckpt_io.load(config.init_from) if (config.init_from and not resume) else None
     arch = dict(init["model_config"]) if init else {}
-    for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain"), ("crop_gain", False)):
+    for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain"), ("crop_gain", False),
+                         ("scale_input", False)):
         want = getattr(config, key)
         have = arch.get(key, default)
         if init and want is not None and want != have:
@@ -454,9 +463,22 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     if config.loss not in LOSSES:  # (an uncertainty head trains its negative log-likelihood whatever it says)
         raise ValueError(f"train config: field 'loss' must be one of {LOSSES}, got {config.loss!r}")
 
+    train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm,
+                            augment=augment, augment_seed=config.seed, mask_input=config.mask_input,
+                            object_labels=config.object_loss > 0)
+    val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm,
+                          mask_input=config.mask_input)
+    if len(train_ds) == 0:
+        raise ValueError(f"{config.data}: no samples in the 'train' split")
+    if len(val_ds) == 0:
+        warnings.warn(f"{config.val_data or config.data}: no samples in the 'val' split; validation metrics are "
+                      f"NaN and best.pt simply follows last.pt", stacklevel=2)
+    # The object head's classes are the training folders' objects; a fine-tuning run's head starts afresh.
+    object_classes = len(train_ds.object_names) if config.object_loss > 0 else 0
     model = XSectionNet(config.backbone, config.inputs, pretrained=None if (init or resume) else config.pretrained,
                         decoder_channels=config.decoder_channels, decoder=config.decoder,
-                        uncertainty=config.uncertainty, crop_gain=bool(config.crop_gain))
+                        uncertainty=config.uncertainty, crop_gain=bool(config.crop_gain),
+                        object_classes=object_classes, scale_input=bool(config.scale_input))
     if init:
         # A fine-tuning run may add an uncertainty head to a checkpoint without one: the head's extra output
         # channel then starts from this model's fresh initialisation.
@@ -466,7 +488,12 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
                 own[k][: v.shape[0]] = v
                 init["model"][k] = own[k]
     if init:
-        model.load_state_dict(init["model"])
+        weights = {k: v for k, v in init["model"].items() if not k.startswith("object_head.")}
+        missing, unexpected = model.load_state_dict(weights, strict=False)
+        missing = [k for k in missing if not k.startswith("object_head.")]
+        if missing or unexpected:
+            raise ValueError(f"init_from {config.init_from}: weights do not fit the network (missing {missing}, "
+                             f"unexpected {unexpected})")
     config.decoder_channels = list(model.decoder_channels)
     model.to(device)
     if speed.channels_last:
@@ -474,15 +501,6 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
 
-    train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm,
-                            augment=augment, augment_seed=config.seed, mask_input=config.mask_input)
-    val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm,
-                          mask_input=config.mask_input)
-    if len(train_ds) == 0:
-        raise ValueError(f"{config.data}: no samples in the 'train' split")
-    if len(val_ds) == 0:
-        warnings.warn(f"{config.val_data or config.data}: no samples in the 'val' split; validation metrics are "
-                      f"NaN and best.pt simply follows last.pt", stacklevel=2)
 
     # The budget is fixed before the first step: the schedule of step k must not depend on where a run resumed.
     per_epoch = EpochBatchSampler(len(train_ds), config.batch_size, max_batches=config.steps_per_epoch).num_batches()
@@ -548,18 +566,23 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         t0, loss_sum, loss_n = time.time(), 0.0, 0
         bar = tqdm(loader, desc=f"epoch {epoch + 1}/{budget_epochs}", leave=False, disable=not config.progress,
                    initial=batch_in_epoch, total=min(sampler.num_batches(), batch_in_epoch + budget - step))
-        for x, t, m in bar:
-            x, t, m = (v.to(device, non_blocking=True) for v in (x, t, m))
+        for batch in bar:
+            x, t, m = (v.to(device, non_blocking=True) for v in batch[:3])
             if speed.channels_last:
                 x = x.contiguous(memory_format=torch.channels_last)
             for group in opt.param_groups:
                 group["lr"] = learning_rate(config, step, per_epoch)
             with torch.autocast(device.type, dtype=speed.autocast_dtype or torch.float16,
                                 enabled=speed.autocast_dtype is not None):
-                p, s = model.forward_all(x)
+                p, s, logits = model.forward_train(x)
             # The loss itself in float32.
             loss = (nll_loss(p.float(), s.float(), t, m, config.uncertainty) if config.uncertainty
                     else thickness_loss(p.float(), t, m, config.loss, baseline))
+            if logits is not None:
+                labels = batch[3].to(device, non_blocking=True)
+                if bool((labels >= 0).any()):  # (a batch of unnamed objects only would make the mean NaN)
+                    loss = loss + config.object_loss * torch.nn.functional.cross_entropy(
+                        logits.float(), labels, ignore_index=-1)
             opt.zero_grad(set_to_none=True)
             scaler.scale(loss).backward()
             scaler.step(opt)
