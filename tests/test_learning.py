@@ -342,6 +342,11 @@ def test_object_loss_trains_the_head_and_a_checkpoint_without_it_fine_tunes(tmp_
     for bad in (-0.1, float("nan"), True, "1"):
         with pytest.raises(ValueError, match="'object_loss'"):
             TrainConfig(object_loss=bad)
+    # The preset's scale_input meets a layout without a pixel size: it is off there, with a warning.
+    with pytest.warns(UserWarning, match="scale_input applies to the '\\+scale' layouts only"):
+        plain = train(TrainConfig(out=str(tmp_path / "ds"), scale_input=True,
+                                  **{**common, "inputs": "ds", "max_steps": 1}))
+    assert "scale_input" not in ckpt_io.load(plain["last"])["model_config"]
 
 def _local_share(decoder: str) -> float:
     """Share of |d out(40, 60) / d input| within 2 px of (40, 60)."""
@@ -508,6 +513,10 @@ def test_presets_sit_below_config_and_flags(tmp_path):
     cfg = train_config_from_args(p.parse_args(["--data", "d", "--preset", "small-data", "--epochs", "3"]))
     assert (cfg.decoder, cfg.backbone, cfg.lr_schedule, cfg.epochs) == ("unet", "resnet18", "cosine", 3)
     assert cfg.augment == PRESETS["small-data"]["augment"] and cfg.augment  # the recipe's flips-only mapping
+    assert (cfg.object_loss, cfg.scale_input) == (1.0, True)  # the recipe names the objects and sees their size
+    cfg = train_config_from_args(p.parse_args(["--data", "d", "--preset", "small-data", "--object-loss", "0",
+                                               "--no-scale-input"]))
+    assert (cfg.object_loss, cfg.scale_input) == (0.0, False)  # the setting for objects the training set lacks
     paper = train_config_from_args(p.parse_args(["--data", "d", "--preset", "paper"]))
     assert (paper.backbone, paper.lr, paper.batch_size, paper.epochs, paper.decoder) == ("resnet50", 1e-5, 50, 40, "plain")
     f = tmp_path / "t.json"

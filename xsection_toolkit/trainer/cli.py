@@ -95,7 +95,9 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--preset", choices=sorted(PRESETS), help="named starting point below --config and flags: 'paper' "
                    "(the defaults: ResNet-50, plain decoder, lr 1e-5, 40 epochs) or 'small-data' (ResNet-18 U-Net, "
-                   "augmentation, lr 1e-3 cosine, early stopping: for a few hundred synthetic crops from scratch)")
+                   "batch 32, flips, lr 1e-3 cosine, early stopping, the object head and, with --inputs ds+scale, the pixel "
+                   "size as an input: for a few hundred synthetic crops from scratch, of the objects it is to see; "
+                   "add --object-loss 0 --no-scale-input for objects unlike its training set)")
     p.add_argument("--decoder", choices=("plain", "unet"), help="plain = the paper's skip-free decoder (default); "
                    "unet = encoder-decoder skip connections")
     p.add_argument("--uncertainty", choices=("laplace", "gaussian"), help="add a per-pixel log-scale head trained with "

@@ -56,7 +56,7 @@ from xsection_toolkit.trainer.data import EpochBatchSampler, ShardDataset, make_
 from xsection_toolkit.trainer.metrics import LOSSES, CalibrationMetrics, ThicknessMetrics, nll_loss, thickness_loss
 from xsection_toolkit.trainer.model import XSectionNet
 from xsection_toolkit.trainer.plots import training_curves
-from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, SCALE_UNIT_PX
+from xsection_toolkit.trainer.preprocess import DEPTH_SCALE, SCALE_UNIT_PX, is_scaled
 
 CSV_FIELDS = ("epoch", "step", "train_loss", "val_loss", "val_abs_rel", "val_sq_rel", "val_rmse", "val_rmse_log",
               "lr", "seconds")
@@ -76,13 +76,18 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 # the squared log error beside the L2 (loss
 # "l2+log") moved the ratios by at most 0.05 either way (abs rel 0.62x against 0.67x, RMSE 0.88x against 0.86x)
 # and is kept for the thin rims, where thickness goes to zero and L2 does not look.
+# What 400 steps of batch 32 still lacked was telling the objects apart (per object the error was one systematic
+# factor, on the training crops too); the object head with weight 1 and the pixel size as an input
+# (object_loss, scale_input) took the held-out views from 0.72x / 0.66x to 0.60x / 0.54x over three seeds,
+# at the price of the held-out objects (0.81x / 0.79x before, 1.09x / 1.27x after): the preset is for objects
+# the training set shows. --object-loss 0 --no-scale-input is the setting for unseen ones.
 PRESETS = {
     "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
               "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
     "small-data": {"backbone": "resnet18", "decoder": "unet", "pretrained": None, "epochs": 40, "lr": 1e-3,
                    "batch_size": 32, "weight_decay": 1e-4, "lr_schedule": "cosine", "warmup_steps": 20,
                    "augment": {"box": 0.0, "depth_noise_at_1m": 0.0, "holes": 0.0, "silhouette": 0.0, "colour": 0.0},
-                   "loss": "l2+log", "early_stopping": 8},
+                   "loss": "l2+log", "object_loss": 1.0, "scale_input": True, "early_stopping": 8},
 }
 
 
@@ -447,6 +452,11 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
     for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain"), ("crop_gain", False),
                          ("scale_input", False)):
         want = getattr(config, key)
+        if key == "scale_input" and want and not is_scaled(config.inputs):
+            # A preset's scale_input (small-data) meets any layout; only the "+scale" ones carry a pixel size.
+            warnings.warn(f"train config: scale_input applies to the '+scale' layouts only; inputs "
+                          f"{config.inputs!r} has no pixel size, so it is off", stacklevel=2)
+            want = False
         have = arch.get(key, default)
         if init and want is not None and want != have:
             raise ValueError(f"init_from {config.init_from}: checkpoint has {key}={have!r}, config asks {want!r}")
