@@ -246,7 +246,6 @@ def test_crop_gain_starts_as_no_gain_and_scales_each_crop_by_one_factor(decoder)
     again.load_state_dict(model.state_dict())
 
 
-
 # -- the object head ------------------------------------------------------------------------------------------
 def _relabel(root, names, object_ids):
     """Give the toy folder ``root`` the object list ``names`` and its samples ``object_ids`` (h5py, in place)."""
@@ -276,6 +275,12 @@ def test_object_labels_name_one_object_alike_across_folders(tmp_path):
     assert x.shape == (8, 2, 96, 128) and t.shape == m.shape == (8, 1, 96, 128)
     assert [int(v[3]) for v in ds.__getitems__([5, 7])] == [1, -1] and int(ds[5][3]) == 1
     assert len(ShardDataset([a, b], split=None)[0]) == 3  # without labels the items are as they always were
+    # A folder whose object list is not a list of names: an error naming it and the field, only where labels are read.
+    manifest = json.loads((b / spec.MANIFEST).read_text())
+    (b / spec.MANIFEST).write_text(json.dumps({**manifest, "object_names": "box, ellipsoid"}))
+    with pytest.raises(spec.SpecError, match=f"{b}: field 'object_names' is not a list of names"):
+        ShardDataset([a, b], split=None, object_labels=True)
+    assert len(ShardDataset([a, b], split=None)) == 8
 
 
 def test_object_head_gives_logits_and_leaves_the_thickness_alone():
@@ -300,7 +305,6 @@ def test_object_head_gives_logits_and_leaves_the_thickness_alone():
             XSectionNet("resnet18", pretrained=None, object_classes=bad)
 
 
-
 def test_scale_input_lets_the_network_see_the_metric_size():
     """Without it the "+scale" network is scale-free: twice the pixel size gives twice the thickness, the crop in
     crop pixels being the same. With it the pixel size reaches the image network as well, so it can answer
@@ -318,6 +322,7 @@ def test_scale_input_lets_the_network_see_the_metric_size():
     again.load_state_dict(model.state_dict())
     with pytest.raises(ValueError, match="scale_input needs a '\\+scale' layout"):
         XSectionNet("resnet18", "ds", pretrained=None, scale_input=True)
+
 
 def test_object_loss_trains_the_head_and_a_checkpoint_without_it_fine_tunes(tmp_path):
     from xsection_toolkit.trainer import checkpoint as ckpt_io
@@ -347,6 +352,7 @@ def test_object_loss_trains_the_head_and_a_checkpoint_without_it_fine_tunes(tmp_
         plain = train(TrainConfig(out=str(tmp_path / "ds"), scale_input=True,
                                   **{**common, "inputs": "ds", "max_steps": 1}))
     assert "scale_input" not in ckpt_io.load(plain["last"])["model_config"]
+
 
 def _local_share(decoder: str) -> float:
     """Share of |d out(40, 60) / d input| within 2 px of (40, 60)."""

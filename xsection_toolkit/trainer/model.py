@@ -6,7 +6,7 @@ crop (``dataset_spec.crop.CROP_SIZE``, 4:3) 32x to a 3x4 code (2048 channels for
 ``bilinear upsample x2 -> conv3x3 -> conv3x3`` with ReLU bring it back to the crop size; the very last convolution is
 linear. There are no skip connections between encoder and decoder.
 
-Two options beside the paper's network (defaults keep it exactly):
+Options beside the paper's network (defaults keep it exactly):
 
 - ``decoder="unet"``: encoder-decoder skip connections, U-Net style. Each upsampling block concatenates the
   encoder feature map of its output resolution (layer3, layer2, layer1, the stem's stride-2 map, and the blended
@@ -229,28 +229,28 @@ class XSectionNet(nn.Module):
 
     def forward_train(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """:meth:`forward_all` and the object logits (N, object_classes) float32, None without an object head."""
-        t, log_scale, code = self._forward(x)
-        logits = self.object_head(code.mean(dim=(2, 3))) if self.object_classes else None
+        t, log_scale, pooled = self._forward(x)
+        logits = self.object_head(pooled) if self.object_classes else None
         return t, log_scale, logits
 
     def _forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-        """(thickness m, log scale or None, the code (N, width, h, w) of the padded crop)."""
+        """(thickness m, log scale or None, the code's global average (N, width) over the padded crop)."""
         left, right, top, bottom = network_padding((x.shape[-1], x.shape[-2]))
         if left or right or top or bottom:
             # Edge values, not zeros: a zero border would read as a hole ring around the crop. The output is
             # cut back to the crop, so training and prediction see the same network on every crop size.
             h, w = x.shape[-2:]
-            t, log_scale, code = self._forward(F.pad(x, (left, right, top, bottom), mode="replicate"))
+            t, log_scale, pooled = self._forward(F.pad(x, (left, right, top, bottom), mode="replicate"))
             cut = (..., slice(top, top + h), slice(left, left + w))
-            return t[cut], None if log_scale is None else log_scale[cut], code
+            return t[cut], None if log_scale is None else log_scale[cut], pooled
         if self.scaled:
             metres_per_unit = x[:, -1:, :1, :1] * (SCALE_UNIT_PX / 1000.0)  # (N, 1, 1, 1), from mm per pixel
             # The pixel size is positive where a crop has depth; the floor keeps the log finite on one without.
             image = (torch.cat([x[:, :-1], torch.log(x[:, -1:].clamp_min(1e-3))], dim=1) if self.scale_input
                      else x[:, :-1])
-            t, log_scale, code = self._forward_image(image)
+            t, log_scale, pooled = self._forward_image(image)
             return (t * metres_per_unit, None if log_scale is None else log_scale + torch.log(metres_per_unit),
-                    code)
+                    pooled)
         return self._forward_image(x)
 
     def _forward_image(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
@@ -268,11 +268,12 @@ class XSectionNet(nn.Module):
             for block, skip in zip(self.decoder, reversed(feats)):
                 y = block(y, skip)
         t, log_scale = (y[:, :1], y[:, 1:2]) if self.uncertainty else (y, None)
+        pooled = code.mean(dim=(2, 3))  # (N, width): what the crop gain and the object head read
         if self.crop_gain:
-            g = self.gain(code.mean(dim=(2, 3)))[:, :, None, None].clamp(-10.0, 10.0)  # (N, 1, 1, 1) log gain
+            g = self.gain(pooled)[:, :, None, None].clamp(-10.0, 10.0)  # (N, 1, 1, 1) log gain
             t = t * torch.exp(g)
             log_scale = None if log_scale is None else log_scale + g
-        return t, log_scale, code
+        return t, log_scale, pooled
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Thickness (B, 1, H, W) of a batch (the scale head, if any, is in :meth:`forward_all`)."""

@@ -449,14 +449,15 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
 
     init = ckpt_io.load(config.init_from) if (config.init_from and not resume) else None
     arch = dict(init["model_config"]) if init else {}
+    inputs = config.inputs or arch.get("inputs", "ds")
+    if config.scale_input and not is_scaled(inputs):
+        # A preset's scale_input (small-data) meets any layout; only the "+scale" ones carry a pixel size.
+        warnings.warn(f"train config: scale_input applies to the '+scale' layouts only; inputs {inputs!r} has no "
+                      f"pixel size, so it is off", stacklevel=2)
+        config.scale_input = False
     for key, default in (("backbone", "resnet50"), ("inputs", "ds"), ("decoder", "plain"), ("crop_gain", False),
                          ("scale_input", False)):
         want = getattr(config, key)
-        if key == "scale_input" and want and not is_scaled(config.inputs):
-            # A preset's scale_input (small-data) meets any layout; only the "+scale" ones carry a pixel size.
-            warnings.warn(f"train config: scale_input applies to the '+scale' layouts only; inputs "
-                          f"{config.inputs!r} has no pixel size, so it is off", stacklevel=2)
-            want = False
         have = arch.get(key, default)
         if init and want is not None and want != have:
             raise ValueError(f"init_from {config.init_from}: checkpoint has {key}={have!r}, config asks {want!r}")
