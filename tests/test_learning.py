@@ -354,6 +354,28 @@ def test_object_loss_trains_the_head_and_a_checkpoint_without_it_fine_tunes(tmp_
     assert "scale_input" not in ckpt_io.load(plain["last"])["model_config"]
 
 
+def test_inpaint_fills_the_holes_of_training_and_validation_crops(tmp_path):
+    """``inpaint`` gives training and validation the input evaluation and prediction see: with holes only in the
+    validation folder the weights after a step are the same either way and the validation loss is not; with holes
+    in the training folder the weights differ too."""
+    from xsection_toolkit.trainer import checkpoint as ckpt_io
+
+    whole = write_toy_dataset(tmp_path / "whole", 1, 4, val_every=0)
+    holey_val = write_toy_dataset(tmp_path / "holey_val", 1, 4, split="val", hole_fraction=0.2, seed=1)
+    holey = write_toy_dataset(tmp_path / "holey", 1, 4, val_every=0, hole_fraction=0.2)
+    common = dict(backbone="resnet18", decoder="unet", pretrained=None, batch_size=2, max_steps=1, num_workers=0,
+                  progress=False, lr=1e-3, val_data=[str(holey_val)])
+
+    def run(name, data, inpaint):
+        res = train(TrainConfig(out=str(tmp_path / name), data=[str(data)], inpaint=inpaint, **common))
+        return ckpt_io.load(res["last"])["model"]["encoder.0.weight"], res["val"]["loss"]
+
+    (w0, v0), (w1, v1) = run("a", whole, False), run("b", whole, True)
+    assert torch.equal(w0, w1) and v0 != pytest.approx(v1, rel=1e-4)
+    (h0, _), (h1, _) = run("c", holey, False), run("d", holey, True)
+    assert not torch.equal(h0, h1)
+
+
 def _local_share(decoder: str) -> float:
     """Share of |d out(40, 60) / d input| within 2 px of (40, 60)."""
     torch.manual_seed(0)
@@ -523,6 +545,8 @@ def test_presets_sit_below_config_and_flags(tmp_path):
     cfg = train_config_from_args(p.parse_args(["--data", "d", "--preset", "small-data", "--object-loss", "0",
                                                "--no-scale-input"]))
     assert (cfg.object_loss, cfg.scale_input) == (0.0, False)  # the setting for objects the training set lacks
+    assert train_config_from_args(p.parse_args(["--data", "d", "--inpaint"])).inpaint is True
+    assert train_config_from_args(p.parse_args(["--data", "d", "--no-inpaint"])).inpaint is False
     paper = train_config_from_args(p.parse_args(["--data", "d", "--preset", "paper"]))
     assert (paper.backbone, paper.lr, paper.batch_size, paper.epochs, paper.decoder) == ("resnet50", 1e-5, 50, 40, "plain")
     f = tmp_path / "t.json"

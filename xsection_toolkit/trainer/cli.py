@@ -83,6 +83,10 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu-bf16", action="store_const", const=True, help="bfloat16 autocast on a CPU with native bf16 "
                    "kernels (AVX-512 BF16, AMX): faster, but moves losses by about 1e-3 relative (default off)")
     p.add_argument("--imagenet-norm", action="store_const", const=True, help="ImageNet-normalise RGB (rgbd input)")
+    p.add_argument("--inpaint", dest="inpaint", action="store_const", const=True, help="Telea-inpaint the depth "
+                   "holes of training and validation crops, as evaluation and prediction do (default off)")
+    p.add_argument("--no-inpaint", dest="inpaint", action="store_const", const=False,
+                   help="train on the crops' holes as they are (they read as their region's mean depth)")
     p.add_argument("--no-progress", dest="progress", action="store_const", const=False, help="no tqdm bars")
     p.add_argument("--resume", action="store_true", help="continue --out/last.pt (same run, same batches); "
                    "--epochs/--max-steps may be raised")

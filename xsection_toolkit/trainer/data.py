@@ -83,7 +83,7 @@ class ShardDataset(Dataset):
         (concatenated in order, the two kinds mixed as they come)
     split : ``"train"``, ``"val"`` or None (all samples)
     inputs : ``"ds"``, ``"rgbd"`` or their ``"+scale"`` layouts (see :mod:`xsection_toolkit.trainer.preprocess`)
-    inpaint : fill depth holes with Telea inpainting (test-time setting; False for training)
+    inpaint : fill depth holes with Telea inpainting (the test-time setting; training's ``inpaint`` field)
     imagenet_norm : ImageNet-normalise RGB (``rgbd`` only)
     augment : an :class:`~xsection_toolkit.trainer.augment.AugmentConfig` to augment every read (training only;
         None = the stored crops as they are). Draws come from ``(augment_seed, epoch, indices)``: set ``epoch``

@@ -133,6 +133,7 @@ class TrainConfig:
     channels_last: bool | None = None                     # NHWC tensors; None: on the CPU where oneDNN runs them
     cpu_bf16: bool = False                                # bfloat16 autocast on a CPU that has bf16 kernels
     imagenet_norm: bool = False                           # ImageNet-normalise RGB (rgbd)
+    inpaint: bool = False                                 # fill training and val depth holes as evaluate/predict do
     progress: bool = True                                 # tqdm bars
 
     #: Counts that must be at least 1 when given: a batch of 0 crops would allocate nothing and never step.
@@ -475,10 +476,10 @@ def train(config: TrainConfig, resume: bool = False, overwrite: bool = False) ->
         raise ValueError(f"train config: field 'loss' must be one of {LOSSES}, got {config.loss!r}")
 
     train_ds = ShardDataset(config.data, "train", config.inputs, imagenet_norm=config.imagenet_norm,
-                            augment=augment, augment_seed=config.seed, mask_input=config.mask_input,
+                            inpaint=config.inpaint, augment=augment, augment_seed=config.seed, mask_input=config.mask_input,
                             object_labels=config.object_loss > 0)
     val_ds = ShardDataset(config.val_data or config.data, "val", config.inputs, imagenet_norm=config.imagenet_norm,
-                          mask_input=config.mask_input)
+                          inpaint=config.inpaint, mask_input=config.mask_input)
     if len(train_ds) == 0:
         raise ValueError(f"{config.data}: no samples in the 'train' split")
     if len(val_ds) == 0:
