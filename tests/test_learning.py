@@ -542,6 +542,7 @@ def test_presets_sit_below_config_and_flags(tmp_path):
     assert (cfg.decoder, cfg.backbone, cfg.lr_schedule, cfg.epochs) == ("unet", "resnet18", "cosine", 3)
     assert cfg.augment == PRESETS["small-data"]["augment"] and cfg.augment  # the recipe's flips-only mapping
     assert (cfg.object_loss, cfg.scale_input) == (1.0, True)  # the recipe names the objects and sees their size
+    assert cfg.inpaint is True  # and trains on the filled holes evaluation and prediction see
     cfg = train_config_from_args(p.parse_args(["--data", "d", "--preset", "small-data", "--object-loss", "0",
                                                "--no-scale-input"]))
     assert (cfg.object_loss, cfg.scale_input) == (0.0, False)  # the setting for objects the training set lacks

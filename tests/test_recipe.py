@@ -107,10 +107,12 @@ def test_a_run_trains_on_the_loss_it_names(tmp_path):
 
 
 def test_the_small_data_preset_is_the_400_step_recipe():
-    """What BENCHMARKS.md measured: l2+log, flips as the only augmentation, batch 32 (bench_recipe.py)."""
+    """What BENCHMARKS.md measured: l2+log, flips as the only augmentation, batch 32, the object head, the pixel
+    size as an input and inpainted holes (bench_recipe.py)."""
     from xsection_toolkit.trainer.augment import AugmentConfig
 
     cfg = TrainConfig.from_dict({**PRESETS["small-data"], "data": ["d"]})
     assert (cfg.loss, cfg.batch_size, cfg.uncertainty, cfg.crop_gain) == ("l2+log", 32, None, None)
+    assert (cfg.object_loss, cfg.scale_input, cfg.inpaint) == (1.0, True, True)
     aug = AugmentConfig.from_value(cfg.augment)
     assert aug.flip > 0 and aug.box == aug.holes == aug.silhouette == aug.colour == aug.depth_noise_at_1m == 0

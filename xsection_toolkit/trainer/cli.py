@@ -84,7 +84,8 @@ def train_add_arguments(p: argparse.ArgumentParser) -> None:
                    "kernels (AVX-512 BF16, AMX): faster, but moves losses by about 1e-3 relative (default off)")
     p.add_argument("--imagenet-norm", action="store_const", const=True, help="ImageNet-normalise RGB (rgbd input)")
     p.add_argument("--inpaint", dest="inpaint", action="store_const", const=True, help="Telea-inpaint the depth "
-                   "holes of training and validation crops, as evaluation and prediction do (default off)")
+                   "holes of training and validation crops, as evaluation and prediction do (default off; on in the "
+                   "small-data preset)")
     p.add_argument("--no-inpaint", dest="inpaint", action="store_const", const=False,
                    help="train on the crops' holes as they are (they read as their region's mean depth)")
     p.add_argument("--no-progress", dest="progress", action="store_const", const=False, help="no tqdm bars")
@@ -100,7 +101,8 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=sorted(PRESETS), help="named starting point below --config and flags: 'paper' "
                    "(the defaults: ResNet-50, plain decoder, lr 1e-5, 40 epochs) or 'small-data' (ResNet-18 U-Net, "
                    "batch 32, flips, lr 1e-3 cosine, early stopping, the object head and, with --inputs ds+scale, the pixel "
-                   "size as an input: for a few hundred synthetic crops from scratch, of the objects it is to see; "
+                   "size as an input, inpainted depth holes: for a few hundred synthetic crops from scratch, of the "
+                   "objects it is to see; "
                    "add --object-loss 0 --no-scale-input for objects unlike its training set)")
     p.add_argument("--decoder", choices=("plain", "unet"), help="plain = the paper's skip-free decoder (default); "
                    "unet = encoder-decoder skip connections")

@@ -9,8 +9,10 @@ cliff of minus several metres.
 Real sensors leave holes; at test time (``inpaint=True``, the default on the eval and predict paths) they are
 filled first with Telea's method (``cv2.inpaint``), as the paper does, each region from its own pixels (object
 holes from the object's depth: :func:`inpaint_depth`). Training data is synthetic and has holes only where the
-renderer's noise or sensor model adds them, so training uses ``inpaint=False`` (holes then take the neutral value
-described above).
+renderer's noise or sensor model adds them; training leaves them as they are unless its ``inpaint`` field is set
+(holes then take the neutral value described above). A network trained on unfilled holes and evaluated on filled
+ones sees a background it never saw in training, which costs accuracy, so the ``small-data`` preset trains on
+inpainted crops (``BENCHMARKS.md``, "The 400-step recipe").
 
 The centred depth is multiplied by ``DEPTH_SCALE`` = 10 / m (i.e. expressed in decimetres), so object-scale
 relief of a few centimetres spans about +-1 like the silhouette and RGB channels, the usual conditioning for a

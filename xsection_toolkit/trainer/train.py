@@ -81,13 +81,17 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 # (object_loss, scale_input) took the held-out views from 0.72x / 0.66x to 0.60x / 0.54x over three seeds,
 # at the price of the held-out objects (0.81x / 0.79x before, 1.09x / 1.27x after): the preset is for objects
 # the training set shows. --object-loss 0 --no-scale-input is the setting for unseen ones.
+# Training on crops whose depth holes are filled (inpaint), as evaluation and prediction fill them, took the
+# held-out views to 0.58x / 0.53x over the same three seeds (held-out objects 1.11x / 1.24x); shape alone was
+# not helped by it (one seed: 0.77x / 0.76x against 0.73x / 0.66x), so unseen objects also want --no-inpaint.
 PRESETS = {
     "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
               "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
     "small-data": {"backbone": "resnet18", "decoder": "unet", "pretrained": None, "epochs": 40, "lr": 1e-3,
                    "batch_size": 32, "weight_decay": 1e-4, "lr_schedule": "cosine", "warmup_steps": 20,
                    "augment": {"box": 0.0, "depth_noise_at_1m": 0.0, "holes": 0.0, "silhouette": 0.0, "colour": 0.0},
-                   "loss": "l2+log", "object_loss": 1.0, "scale_input": True, "early_stopping": 8},
+                   "loss": "l2+log", "object_loss": 1.0, "scale_input": True, "inpaint": True,
+                   "early_stopping": 8},
 }
 
 
