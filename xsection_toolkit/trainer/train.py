@@ -83,7 +83,7 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 # the training set shows. --object-loss 0 --no-scale-input is the setting for unseen ones.
 # Training on crops whose depth holes are filled (inpaint), as evaluation and prediction fill them, took the
 # held-out views to 0.58x / 0.53x over the same three seeds (held-out objects 1.11x / 1.24x); shape alone was
-# not helped by it (one seed: 0.77x / 0.76x against 0.73x / 0.66x), so unseen objects also want --no-inpaint.
+# made worse by it (three seeds: 0.73x / 0.71x against 0.72x / 0.66x), so unseen objects also want --no-inpaint.
 PRESETS = {
     "paper": {"backbone": "resnet50", "decoder": "plain", "pretrained": "imagenet", "epochs": 40, "lr": 1e-5,
               "batch_size": 50, "lr_schedule": "constant", "augment": False, "early_stopping": None},
