@@ -103,7 +103,7 @@ def _train_learning_arguments(p: argparse.ArgumentParser) -> None:
                    "batch 32, flips, lr 1e-3 cosine, early stopping, the object head and, with --inputs ds+scale, the pixel "
                    "size as an input, inpainted depth holes: for a few hundred synthetic crops from scratch, of the "
                    "objects it is to see; "
-                   "add --object-loss 0 --no-scale-input for objects unlike its training set)")
+                   "add --object-loss 0 --no-scale-input --no-inpaint for objects unlike its training set)")
     p.add_argument("--decoder", choices=("plain", "unet"), help="plain = the paper's skip-free decoder (default); "
                    "unet = encoder-decoder skip connections")
     p.add_argument("--uncertainty", choices=("laplace", "gaussian"), help="add a per-pixel log-scale head trained with "
